@@ -1,0 +1,61 @@
+"""``covpr-sim render MESH --pose x,y,z,yaw_deg --out view.png [--depth d.png]``: render any mesh file."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from ..errors import UsageError
+from ..records import CameraIntrinsics, Pose
+
+
+def parse_pose(text: str) -> Pose:
+    """``x,y,z,yaw_deg[,pitch_deg]`` (metres, degrees) -> Pose."""
+    parts = text.split(",")
+    if len(parts) not in (4, 5):
+        raise UsageError(f"--pose: expected x,y,z,yaw_deg[,pitch_deg] (metres, degrees), got {text!r}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise UsageError(f"--pose: expected numbers x,y,z,yaw_deg[,pitch_deg], got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"--pose: values must be finite, got {text!r}")
+    pitch = math.radians(vals[4]) if len(vals) == 5 else 0.0
+    return Pose(vals[0], vals[1], vals[2], math.radians(vals[3]), pitch)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="render one view of any mesh trimesh loads (.glb/.obj/.ply)")
+    p.add_argument("mesh", help="mesh or scene file (.glb, .gltf, .obj, .ply, ...)")
+    p.add_argument("--pose", required=True, help="camera pose x,y,z,yaw_deg[,pitch_deg] in the mesh's frame (Z up)")
+    p.add_argument("--out", required=True, help="RGB output, 8-bit PNG")
+    p.add_argument("--depth", help="optional depth output, 16-bit PNG in millimetres (0 = no hit)")
+    p.add_argument("--width", type=int, default=256)
+    p.add_argument("--height", type=int, default=256)
+    p.add_argument("--hfov-deg", type=float, default=90.0)
+    p.add_argument("--up-axis", choices=("y", "z"), default="z", help="the mesh's up axis (glTF files are y-up)")
+    p.add_argument("--double-sided", action="store_true", help="draw back faces (single-sided scans)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..imageio import write_depth_png, write_rgb_png
+    from ..meshio import load_mesh
+
+    pose = parse_pose(args.pose)
+    intr = CameraIntrinsics(args.width, args.height, args.hfov_deg)
+    for flag, path in (("--out", args.out), ("--depth", args.depth)):
+        if path is not None and Path(path).suffix.lower() != ".png":
+            raise UsageError(f"{flag}: expected a .png path, got {path!r}")
+    scene = load_mesh(args.mesh, up_axis=args.up_axis)
+
+    from ..render.renderer import Renderer
+
+    with Renderer(scene, intr, robot_body=None, double_sided=args.double_sided) as r:
+        res = r.render(pose, depth=args.depth is not None)
+    write_rgb_png(args.out, res.rgb)
+    if args.depth is not None:
+        write_depth_png(args.depth, res.depth_m)
+    print(f"wrote {args.out}" + (f" and {args.depth}" if args.depth else "") + f" ({intr.width}x{intr.height})")
+    return 0

@@ -1,0 +1,67 @@
+"""Image files of the dataset format: RGB as 8-bit PNG, depth as 16-bit PNG in millimetres (0 = no hit).
+
+PNG bytes depend only on the pixels and the fixed compression level, so equal images give equal files.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+PNG_COMPRESSION = 3  # fast, and fixed so files are byte-stable
+DEPTH_MAX_M = 65.535  # 16-bit millimetres
+
+
+def encode_rgb_png(rgb: np.ndarray) -> bytes:
+    """rgb: (H, W, 3) uint8 -> PNG bytes."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    ok, buf = cv2.imencode(".png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    assert ok
+    return buf.tobytes()
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) float metres -> (H, W) uint16 millimetres, 0 = no hit; beyond 65.535 m is stored as no hit."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    mm = np.rint(d * 1000.0)
+    mm[(d <= 0) | (d > DEPTH_MAX_M) | ~np.isfinite(d)] = 0
+    return mm.astype(np.uint16)
+
+
+def encode_depth_png(depth_m: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", depth_to_mm(depth_m), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    assert ok
+    return buf.tobytes()
+
+
+def _write(path: str | os.PathLike, data: bytes) -> None:
+    os.makedirs(os.path.dirname(os.fspath(path)) or ".", exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(data)
+
+
+def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    _write(path, encode_rgb_png(rgb))
+
+
+def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray) -> None:
+    _write(path, encode_depth_png(depth_m))
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """(H, W, 3) uint8 RGB; raises ValueError if the file does not decode."""
+    img = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image")
+    return np.ascontiguousarray(img[..., ::-1])
+
+
+def read_depth(path: str | os.PathLike) -> np.ndarray:
+    """(H, W) float32 metres, 0 = no hit."""
+    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint16 or img.ndim != 2:
+        raise ValueError(f"{path}: not a 16-bit single-channel depth PNG")
+    return img.astype(np.float32) / 1000.0

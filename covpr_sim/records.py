@@ -1,0 +1,469 @@
+"""Records that cross module and process boundaries, and the on-disk dataset layout.
+
+This module is the contract between the simulator (which writes datasets) and every reader (the
+training stack, ``validate``, ``export``). It imports only the standard library and numpy.
+
+Conventions (stated once here and in the README; everything else points to this docstring)
+------------------------------------------------------------------------------------------
+- World frame: right-handed, **Z up**, metres. The floor is the plane z = 0.
+- Pose of a camera: position ``(x_m, y_m, z_m)``; ``yaw_rad`` counter-clockwise about +Z measured from +X
+  (yaw 0 looks along +X, yaw pi/2 along +Y); ``pitch_rad`` 0 = level, positive looks up. Robots are
+  upright: there is no roll.
+- Camera body frame (see :mod:`covpr_sim.geometry`): x forward, y left, z up. The renderer's OpenGL
+  camera frame (looks along -Z, +Y up) is private to :mod:`covpr_sim.render.renderer`.
+- Intrinsics: pinhole, ``width x height`` pixels, horizontal field of view ``hfov_deg``, square pixels,
+  principal point at the image centre. Pixel (u, v): u to the right, v down, pixel centres at +0.5.
+- Depth: metres along the optical axis (not along the ray), 0 = no hit. On disk: 16-bit PNG in
+  millimetres. RGB: 8-bit PNG. Never JPEG.
+- Randomness: every stochastic function takes a ``numpy.random.Generator``; seeds derive per scene and
+  per item from the spec seed (:func:`derive_seed`), so output never depends on worker count or order.
+
+On-disk layout (DESIGN.md section 4)
+------------------------------------
+::
+
+    <out>/manifest.json                                  written last, atomically: presence = complete
+    <out>/scenes/<scene_id>/scene.json | scene.glb | free_space.npz
+    <out>/<split>/database.jsonl                         one Frame per line
+    <out>/<split>/queries.jsonl                          one QueryGroup per line
+    <out>/<split>/database/<scene_id>/<frame_id>.png
+    <out>/<split>/queries/<scene_id>/<query_id>/a<k>.png k = 0 ego, 1..N collaborators
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+
+# --- path templates: the on-disk format as code, in one place ------------------------------------
+MANIFEST_FILE = "manifest.json"
+SCENE_DIR = "scenes/{scene_id}"
+SCENE_JSON = SCENE_DIR + "/scene.json"
+SCENE_GLB = SCENE_DIR + "/scene.glb"
+FREE_SPACE_NPZ = SCENE_DIR + "/free_space.npz"
+DATABASE_JSONL = "{split}/database.jsonl"
+QUERIES_JSONL = "{split}/queries.jsonl"
+DATABASE_RGB = "{split}/database/{scene_id}/{frame_id}.png"
+DATABASE_DEPTH = "{split}/database/{scene_id}/{frame_id}.depth.png"
+QUERY_RGB = "{split}/queries/{scene_id}/{query_id}/a{agent}.png"
+QUERY_DEPTH = "{split}/queries/{scene_id}/{query_id}/a{agent}.depth.png"
+
+
+class RecordError(ValueError):
+    """A record or file violates the dataset contract. The message names the field and what is allowed."""
+
+
+# --- small validation helpers -----------------------------------------------------------------------
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise RecordError(f"{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _ident(name: str, value: Any) -> str:
+    """Identifiers become path components: letters, digits, '_', '-' and '.' only, not '.' or '..'."""
+    if not isinstance(value, str) or not value or value in (".", ".."):
+        raise RecordError(f"{name}: expected a non-empty identifier, got {value!r}")
+    if not all(c.isalnum() or c in "_-." for c in value):
+        raise RecordError(f"{name}: only letters, digits, '_', '-' and '.' are allowed, got {value!r}")
+    return value
+
+
+def check_relpath(name: str, value: Any) -> str:
+    """Return ``value`` if it is a relative POSIX path that stays inside the dataset folder."""
+    if not isinstance(value, str) or not value:
+        raise RecordError(f"{name}: expected a relative path, got {value!r}")
+    p = PurePosixPath(value)
+    if p.is_absolute() or value.startswith(("/", "\\")) or ":" in p.parts[0] or "\\" in value:
+        raise RecordError(f"{name}: absolute paths are not allowed, got {value!r}")
+    if any(part == ".." for part in p.parts):
+        raise RecordError(f"{name}: path escapes the dataset folder, got {value!r}")
+    return value
+
+
+def resolve_in(root: str | os.PathLike, relpath: str, name: str = "path") -> Path:
+    """``root / relpath`` after checking that ``relpath`` cannot escape ``root``."""
+    return Path(root) / check_relpath(name, relpath)
+
+
+def _require(d: Mapping[str, Any], keys: Iterable[str], what: str) -> None:
+    if not isinstance(d, Mapping):
+        raise RecordError(f"{what}: expected an object, got {type(d).__name__}")
+    keys = tuple(keys)
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise RecordError(f"{what}: missing field(s) {', '.join(missing)}")
+    extra = sorted(set(d) - set(keys))
+    if extra:
+        raise RecordError(f"{what}: unknown field(s) {', '.join(extra)}; allowed: {', '.join(keys)}")
+
+
+# --- records -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Camera pose in the world frame (module docstring): metres and radians."""
+
+    x_m: float
+    y_m: float
+    z_m: float
+    yaw_rad: float
+    pitch_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in ("x_m", "y_m", "z_m", "yaw_rad", "pitch_rad"):
+            object.__setattr__(self, f, _finite(f"pose.{f}", getattr(self, f)))
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        """(x_m, y_m, z_m)."""
+        return (self.x_m, self.y_m, self.z_m)
+
+    def to_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in ("x_m", "y_m", "z_m", "yaw_rad", "pitch_rad")}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Pose:
+        _require(d, ("x_m", "y_m", "z_m", "yaw_rad", "pitch_rad"), "pose")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole camera: ``width x height`` pixels, horizontal FOV ``hfov_deg`` in (0, 180), square pixels."""
+
+    width: int
+    height: int
+    hfov_deg: float
+
+    def __post_init__(self) -> None:
+        for f in ("width", "height"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 8192:
+                raise RecordError(f"camera.{f}: expected an integer number of pixels in 1..8192, got {v!r}")
+        h = _finite("camera.hfov_deg", self.hfov_deg)
+        if not 0.0 < h < 180.0:
+            raise RecordError(f"camera.hfov_deg: expected degrees strictly between 0 and 180, got {h!r}")
+        object.__setattr__(self, "hfov_deg", h)
+
+    @property
+    def fx(self) -> float:
+        """Focal length in pixels (fx = fy)."""
+        return 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def fy(self) -> float:
+        return self.fx
+
+    @property
+    def cx(self) -> float:
+        return self.width / 2.0
+
+    @property
+    def cy(self) -> float:
+        return self.height / 2.0
+
+    @property
+    def vfov_deg(self) -> float:
+        return math.degrees(2.0 * math.atan(self.height / (2.0 * self.fy)))
+
+    def matrix(self) -> list[list[float]]:
+        """3x3 calibration matrix K (pixels), as nested lists (np.asarray it)."""
+        return [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"width": self.width, "height": self.height, "hfov_deg": self.hfov_deg}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> CameraIntrinsics:
+        _require(d, ("width", "height", "hfov_deg"), "camera")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered image with its pose. ``rgb``/``depth`` are paths relative to the dataset folder."""
+
+    frame_id: str
+    scene_id: str
+    agent: int
+    pose: Pose
+    rgb: str
+    depth: str | None = None
+
+    def __post_init__(self) -> None:
+        _ident("frame_id", self.frame_id)
+        _ident("scene_id", self.scene_id)
+        if isinstance(self.agent, bool) or not isinstance(self.agent, int) or self.agent < 0:
+            raise RecordError(f"agent: expected a non-negative integer, got {self.agent!r}")
+        if not isinstance(self.pose, Pose):
+            raise RecordError(f"pose: expected a Pose, got {type(self.pose).__name__}")
+        check_relpath("rgb", self.rgb)
+        if self.depth is not None:
+            check_relpath("depth", self.depth)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frame_id": self.frame_id,
+            "scene_id": self.scene_id,
+            "agent": self.agent,
+            "pose": self.pose.to_dict(),
+            "rgb": self.rgb,
+            "depth": self.depth,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Frame:
+        _require(d, ("frame_id", "scene_id", "agent", "pose", "rgb", "depth"), "frame")
+        return cls(**{**d, "pose": Pose.from_dict(d["pose"])})
+
+
+Scalar = bool | int | float | str
+
+
+@dataclass(frozen=True)
+class QueryGroup:
+    """A multi-robot query: ``agents[0]`` is the ego robot, ``agents[1:]`` its N collaborators.
+
+    distance_m : (N,) Euclidean ego-to-collaborator camera distance, metres.
+    geodesic_m : (N,) path distance through free space, metres (``inf`` is stored as null when unreachable).
+    sees       : (N+1, N+1) bool, ``sees[i][j]`` = agent i's camera sees agent j's body (diagonal False).
+    overlap    : (N,) fraction in [0, 1] of the ego's visible surface that collaborator n also sees.
+    condition  : what was applied at query time, e.g. ``{"distance_bin_m": 5, "occluder": True}``.
+    """
+
+    query_id: str
+    scene_id: str
+    agents: tuple[Frame, ...]
+    distance_m: tuple[float, ...]
+    geodesic_m: tuple[float, ...]
+    sees: tuple[tuple[bool, ...], ...]
+    overlap: tuple[float, ...]
+    condition: Mapping[str, Scalar] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _ident("query_id", self.query_id)
+        _ident("scene_id", self.scene_id)
+        agents = tuple(self.agents)
+        if not agents:
+            raise RecordError("agents: a query group needs at least the ego agent")
+        n = len(agents) - 1
+        for k, a in enumerate(agents):
+            if not isinstance(a, Frame):
+                raise RecordError(f"agents[{k}]: expected a Frame")
+            if a.scene_id != self.scene_id:
+                raise RecordError(f"agents[{k}].scene_id: {a.scene_id!r} differs from the group's {self.scene_id!r}")
+        object.__setattr__(self, "agents", agents)
+        for name in ("distance_m", "geodesic_m", "overlap"):
+            vals = tuple(getattr(self, name))
+            if len(vals) != n:
+                raise RecordError(f"{name}: expected {n} value(s), one per collaborator, got {len(vals)}")
+            if name == "geodesic_m":
+                vals = tuple(math.inf if v is None else _finite(f"{name}[{i}]", v) for i, v in enumerate(vals))
+            else:
+                vals = tuple(_finite(f"{name}[{i}]", v) for i, v in enumerate(vals))
+            if any(v < 0 for v in vals):
+                raise RecordError(f"{name}: values must be >= 0, got {vals}")
+            if name == "overlap" and any(v > 1 for v in vals):
+                raise RecordError(f"overlap: values must lie in [0, 1], got {vals}")
+            object.__setattr__(self, name, vals)
+        sees = tuple(tuple(bool(x) for x in row) for row in self.sees)
+        if len(sees) != n + 1 or any(len(r) != n + 1 for r in sees):
+            raise RecordError(f"sees: expected a {n + 1}x{n + 1} boolean matrix")
+        object.__setattr__(self, "sees", sees)
+        if not isinstance(self.condition, Mapping):
+            raise RecordError("condition: expected an object")
+        for k, v in self.condition.items():
+            if not isinstance(k, str) or not isinstance(v, (bool, int, float, str)):
+                raise RecordError(f"condition.{k}: expected a bool, number or string, got {v!r}")
+        object.__setattr__(self, "condition", dict(sorted(self.condition.items())))
+
+    @property
+    def ego(self) -> Frame:
+        return self.agents[0]
+
+    @property
+    def collaborators(self) -> tuple[Frame, ...]:
+        return self.agents[1:]
+
+    @property
+    def num_collaborators(self) -> int:
+        return len(self.agents) - 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "query_id": self.query_id,
+            "scene_id": self.scene_id,
+            "agents": [a.to_dict() for a in self.agents],
+            "distance_m": list(self.distance_m),
+            "geodesic_m": [None if math.isinf(v) else v for v in self.geodesic_m],
+            "sees": [list(r) for r in self.sees],
+            "overlap": list(self.overlap),
+            "condition": dict(self.condition),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> QueryGroup:
+        keys = ("query_id", "scene_id", "agents", "distance_m", "geodesic_m", "sees", "overlap", "condition")
+        _require(d, keys, "query group")
+        return cls(**{**d, "agents": tuple(Frame.from_dict(a) for a in d["agents"])})
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The dataset's table of contents; its presence means the dataset is complete.
+
+    spec   : the resolved generation spec (plain JSON data).
+    splits : split name -> scene ids (disjoint across splits).
+    counts : split name -> {"database": int, "queries": int, "images": int}.
+    files  : relative path -> sha256 hex of every file in the dataset except the manifest itself.
+    """
+
+    name: str
+    code_version: str
+    spec: Mapping[str, Any]
+    spec_sha256: str
+    seed: int
+    splits: Mapping[str, tuple[str, ...]]
+    counts: Mapping[str, Mapping[str, int]]
+    files: Mapping[str, str]
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if self.format_version != FORMAT_VERSION:
+            raise RecordError(
+                f"format_version: this reader understands version {FORMAT_VERSION}, got {self.format_version!r}"
+            )
+        seen: dict[str, str] = {}
+        for split, scene_ids in self.splits.items():
+            if split not in SPLITS:
+                raise RecordError(f"splits: unknown split {split!r}; allowed: {', '.join(SPLITS)}")
+            for sid in scene_ids:
+                _ident(f"splits.{split}", sid)
+                if sid in seen:
+                    raise RecordError(f"splits: scene {sid!r} is in both {seen[sid]!r} and {split!r}")
+                seen[sid] = split
+        for path in self.files:
+            check_relpath(f"files[{path!r}]", path)
+        object.__setattr__(self, "splits", {k: tuple(v) for k, v in self.splits.items()})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format_version": self.format_version,
+            "name": self.name,
+            "code_version": self.code_version,
+            "spec": self.spec,
+            "spec_sha256": self.spec_sha256,
+            "seed": self.seed,
+            "splits": {k: list(v) for k, v in self.splits.items()},
+            "counts": self.counts,
+            "files": dict(sorted(self.files.items())),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Manifest:
+        if isinstance(d, Mapping) and d.get("format_version") != FORMAT_VERSION:
+            raise RecordError(
+                f"format_version: this reader understands version {FORMAT_VERSION}, "
+                f"got {d.get('format_version')!r}"
+            )
+        keys = ("format_version", "name", "code_version", "spec", "spec_sha256", "seed", "splits", "counts", "files")
+        _require(d, keys, "manifest")
+        return cls(**d)
+
+
+# --- JSON helpers: canonical bytes so that equal records give byte-identical files -------------------
+
+
+def dumps(obj: Any) -> str:
+    """Canonical JSON: sorted keys, no whitespace variance, no NaN."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True)
+
+
+def write_jsonl(path: str | os.PathLike, records: Iterable[Frame | QueryGroup]) -> None:
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        for r in records:
+            f.write(dumps(r.to_dict()) + "\n")
+
+
+def iter_jsonl(path: str | os.PathLike, cls: type[Frame] | type[QueryGroup]) -> Iterator[Any]:
+    """Yield records of ``cls`` from a JSON-lines file; errors name the file and line."""
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                yield cls.from_dict(json.loads(line))
+            except (json.JSONDecodeError, RecordError, TypeError) as e:
+                raise RecordError(f"{path}:{lineno}: {e}") from None
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
+    """Write to a temporary sibling, fsync, then rename: readers never see a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode("utf-8") if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def derive_seed(seed: int, *keys: str | int) -> int:
+    """A 63-bit seed derived from the spec seed and a path of keys (scene id, item index, purpose).
+
+    Independent of process, worker count and iteration order: ``derive_seed(7, "train", 3, "db")``.
+    """
+    h = hashlib.sha256(repr((int(seed), *keys)).encode()).digest()
+    return int.from_bytes(h[:8], "little") >> 1
+
+
+# --- reading a whole dataset --------------------------------------------------------------------------
+
+
+def read_manifest(root: str | os.PathLike) -> Manifest:
+    """Load and check ``<root>/manifest.json``. Raises RecordError if missing (= incomplete) or invalid."""
+    path = Path(root) / MANIFEST_FILE
+    if not path.is_file():
+        raise RecordError(f"{root}: no {MANIFEST_FILE}; the dataset is missing or incomplete")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise RecordError(f"{path}: unreadable manifest ({e})") from None
+    try:
+        return Manifest.from_dict(data)
+    except (RecordError, TypeError) as e:
+        raise RecordError(f"{path}: {e}") from None
+
+
+def read_split(root: str | os.PathLike, split: str) -> tuple[list[Frame], list[QueryGroup]]:
+    """Database frames and query groups of one split, as listed in the dataset folder."""
+    root = Path(root)
+    db = list(iter_jsonl(root / DATABASE_JSONL.format(split=split), Frame))
+    qs = list(iter_jsonl(root / QUERIES_JSONL.format(split=split), QueryGroup))
+    return db, qs
+
+
+def frames_of(groups: Sequence[QueryGroup]) -> Iterator[Frame]:
+    for g in groups:
+        yield from g.agents

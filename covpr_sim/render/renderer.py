@@ -1,0 +1,360 @@
+"""Headless renderer: a scene built once on the GPU (or llvmpipe), many poses rendered from it.
+
+Poses follow :mod:`covpr_sim.records` (Z up, yaw CCW from +X). Internally pyrender's OpenGL camera looks
+along its -Z axis with +Y up; :func:`_gl_camera_pose` is the only place that knows this.
+
+Speed: the scene's geometries are merged into one pyrender primitive per distinct material (texture image
+and colour factor), so a frame costs a handful of draw calls whatever the number of objects.
+
+Lighting (pyrender allows at most 4 lights of each type): a uniform ambient term, a dim directional
+headlight that follows the camera (gives walls at different angles different shades), and the 4 scene
+point lights nearest to the camera, re-chosen each frame. ``light_scale`` / ``light_tint`` scale all of it
+for appearance change at query time.
+
+Robot bodies: a base cylinder, a mast and a head per robot (:class:`RobotBody`), drawn for the poses passed
+to :meth:`Renderer.render` so that robots see each other. Pass the *other* robots only: a camera inside its
+own body would see the inside of its head.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import rotation_world_from_body
+from ..records import CameraIntrinsics, Pose
+from .backend import ensure_platform
+
+ensure_platform()
+
+import pyrender  # noqa: E402  (must follow ensure_platform)
+import trimesh  # noqa: E402
+
+MAX_POINT_LIGHTS = 4
+ROBOT_INSTANCE_BASE = 1 << 16
+_PARKED = np.diag([1.0, 1.0, 1.0, 1.0])
+_PARKED[2, 3] = -1.0e4  # robots not in use wait far below the floor
+
+
+@dataclass(frozen=True)
+class PointLight:
+    """A light in the scene. position_m: (3,) world metres; color: (3,) in [0, 1]; intensity in pyrender units."""
+
+    position_m: tuple[float, float, float]
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    intensity: float = 8.0
+
+
+@dataclass(frozen=True)
+class RobotBody:
+    """The body drawn for other robots: all sizes in metres, colour RGB in [0, 1]."""
+
+    radius_m: float = 0.22
+    base_height_m: float = 0.3
+    mast_radius_m: float = 0.035
+    head_size_m: float = 0.14
+    color: tuple[float, float, float] = (0.95, 0.45, 0.08)
+
+    def mesh(self, camera_height_m: float) -> trimesh.Trimesh:
+        """Body mesh in the robot frame (origin on the floor under the camera, x forward)."""
+        base = trimesh.creation.cylinder(radius=self.radius_m, height=self.base_height_m, sections=24)
+        base.apply_translation([0, 0, self.base_height_m / 2])
+        mast_h = max(camera_height_m - self.base_height_m, 0.05)
+        mast = trimesh.creation.cylinder(radius=self.mast_radius_m, height=mast_h, sections=12)
+        mast.apply_translation([-0.08, 0, self.base_height_m + mast_h / 2])
+        head = trimesh.creation.box([self.head_size_m] * 3)
+        # the head sits behind and above the camera so it never enters its own view frustum
+        head.apply_translation([-0.08 - self.head_size_m / 2, 0, camera_height_m + self.head_size_m / 4])
+        body = trimesh.util.concatenate([base, mast, head])
+        body.visual.face_colors = [int(255 * c) for c in self.color] + [255]
+        return body
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres along the optical axis, 0 = no hit.
+    instance_id: (H, W) int32, 0 = background, 1..M scene nodes (``Renderer.instance_names``),
+    ``ROBOT_INSTANCE_BASE + k`` the k-th robot passed to render()."""
+
+    rgb: np.ndarray
+    depth_m: np.ndarray | None = None
+    instance_id: np.ndarray | None = None
+
+
+def _gl_camera_pose(pose: Pose) -> np.ndarray:
+    """(4, 4) world-from-camera in OpenGL's convention: camera -Z = forward, +X = right, +Y = up."""
+    r = rotation_world_from_body(pose.yaw_rad, pose.pitch_rad)  # columns forward, left, up
+    m = np.eye(4)
+    m[:3, 0] = -r[:, 1]  # right
+    m[:3, 1] = r[:, 2]  # up
+    m[:3, 2] = -r[:, 0]  # backward
+    m[:3, 3] = pose.position
+    return m
+
+
+def _robot_pose(pose: Pose) -> np.ndarray:
+    """(4, 4) world-from-robot for a camera pose: on the floor, upright, rotated by yaw."""
+    c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+    m = np.eye(4)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:2, 3] = (pose.x_m, pose.y_m)
+    return m
+
+
+def scene_items(scene: trimesh.Scene | trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh]]:
+    """(node name, mesh in world coordinates) for every triangle mesh in the scene, in sorted node order."""
+    if isinstance(scene, trimesh.Trimesh):
+        return [("mesh", scene)]
+    items = []
+    for node in sorted(scene.graph.nodes_geometry):
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry[geom_name]
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue
+        g = geom.copy()
+        g.apply_transform(transform)
+        items.append((node, g))
+    return items
+
+
+def _image_of(material) -> np.ndarray | None:
+    img = getattr(material, "baseColorTexture", None)
+    if img is None:
+        img = getattr(material, "image", None)
+    if img is None:
+        return None
+    arr = np.asarray(img.convert("RGBA") if hasattr(img, "convert") else img)
+    return arr if arr.ndim == 3 else None
+
+
+def _color_factor(material) -> tuple[float, ...]:
+    f = getattr(material, "baseColorFactor", None)
+    if f is None:
+        f = getattr(material, "diffuse", None)
+    if f is None:
+        return (1.0, 1.0, 1.0, 1.0)
+    f = np.asarray(f, dtype=np.float64).ravel()
+    if f.max() > 1.0:
+        f = f / 255.0
+    return tuple(np.r_[f, [1.0] * (4 - len(f))][:4].round(6))
+
+
+def _flat_arrays(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
+    """Non-indexed triangle soup with face normals (flat shading, crisp box edges)."""
+    faces = mesh.faces
+    out = {
+        "positions": mesh.vertices[faces].reshape(-1, 3).astype(np.float32),
+        "normals": np.repeat(mesh.face_normals, 3, axis=0).astype(np.float32),
+    }
+    vis = mesh.visual
+    if vis.kind == "texture" and getattr(vis, "uv", None) is not None and len(vis.uv) == len(mesh.vertices):
+        out["texcoord_0"] = vis.uv[faces].reshape(-1, 2).astype(np.float32)
+    elif vis.kind == "face":
+        out["color_0"] = np.repeat(vis.face_colors, 3, axis=0).astype(np.float32) / 255.0
+    elif vis.kind == "vertex":
+        out["color_0"] = vis.vertex_colors[faces].reshape(-1, 4).astype(np.float32) / 255.0
+    return out
+
+
+def _material_key(mesh: trimesh.Trimesh, cache: dict[int, str]) -> tuple:
+    vis = mesh.visual
+    if vis.kind == "texture" and getattr(vis, "uv", None) is not None and len(vis.uv) == len(mesh.vertices):
+        mat = vis.material
+        if id(mat) not in cache:
+            img = _image_of(mat)
+            cache[id(mat)] = "" if img is None else hashlib.sha1(img.tobytes()).hexdigest()
+        if cache[id(mat)]:
+            return ("tex", cache[id(mat)], _color_factor(mat))
+        return ("factor", _color_factor(mat))
+    if vis.kind in ("face", "vertex"):
+        return ("color",)
+    return ("factor", _color_factor(getattr(vis, "material", None)))
+
+
+def merge_by_material(
+    items: Sequence[tuple[str, trimesh.Trimesh]], double_sided: bool = False
+) -> list[pyrender.Primitive]:
+    """One pyrender primitive per distinct material, in a deterministic order."""
+    groups: dict[tuple, list[dict[str, np.ndarray]]] = {}
+    materials: dict[tuple, object] = {}
+    cache: dict[int, str] = {}
+    for _, mesh in items:
+        key = _material_key(mesh, cache)
+        groups.setdefault(key, []).append(_flat_arrays(mesh))
+        materials.setdefault(key, getattr(mesh.visual, "material", None))
+    prims = []
+    for key in sorted(groups, key=repr):
+        arrays = groups[key]
+        fields = set.intersection(*(set(a) for a in arrays))
+        merged = {f: np.concatenate([a[f] for a in arrays]) for f in fields}
+        tex = None
+        if key[0] == "tex":
+            img = _image_of(materials[key])
+            tex = pyrender.Texture(source=img, source_channels="RGBA", sampler=pyrender.Sampler())
+        factor = key[-1] if key[0] in ("tex", "factor") else (1.0, 1.0, 1.0, 1.0)
+        mat = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=factor, baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.9,
+            doubleSided=double_sided,
+        )
+        prims.append(pyrender.Primitive(material=mat, mode=pyrender.constants.GLTF.TRIANGLES, **merged))
+    return prims
+
+
+class Renderer:
+    """Render RGB, depth and instance ids of one scene from many poses.
+
+    scene      : a trimesh.Scene (node names become instance names) or a single Trimesh, world frame.
+    intrinsics : the pinhole camera.
+    lights     : scene point lights; the 4 nearest to the camera are used per frame.
+    robot_body : body drawn for the robot poses passed to :meth:`render`; ``None`` draws no bodies.
+    camera_height_m : height of the camera above the floor on a robot (sets the mast length).
+    double_sided : draw back faces too (for external scans whose walls are single-sided).
+    """
+
+    def __init__(
+        self,
+        scene: trimesh.Scene | trimesh.Trimesh,
+        intrinsics: CameraIntrinsics,
+        *,
+        lights: Sequence[PointLight] = (),
+        ambient: float = 0.45,
+        headlight_intensity: float = 1.6,
+        robot_body: RobotBody | None = RobotBody(),
+        camera_height_m: float = 1.0,
+        max_robots: int = 8,
+        double_sided: bool = False,
+        znear: float = 0.05,
+        zfar: float = 200.0,
+        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        self.intrinsics = intrinsics
+        self._items = scene_items(scene)
+        if not self._items:
+            raise ValueError("scene: no triangle geometry to render")
+        self.instance_names = tuple(name for name, _ in self._items)
+        self._lights = tuple(lights)
+        self._light_xyz = np.array([lt.position_m for lt in self._lights], dtype=np.float64).reshape(-1, 3)
+        self._ambient = float(ambient)
+        self._headlight = float(headlight_intensity)
+        self._double_sided = double_sided
+        self._flags = pyrender.RenderFlags.SKIP_CULL_FACES if double_sided else pyrender.RenderFlags.NONE
+
+        self._scene = pyrender.Scene(bg_color=(*background, 1.0), ambient_light=(ambient,) * 3)
+        self._scene.add(pyrender.Mesh(merge_by_material(self._items, double_sided)))
+        yfov = math.radians(intrinsics.vfov_deg)
+        camera = pyrender.PerspectiveCamera(
+            yfov=yfov, aspectRatio=intrinsics.width / intrinsics.height, znear=znear, zfar=zfar
+        )
+        self._camera = self._scene.add(camera, pose=np.eye(4))
+        self._head = self._scene.add(
+            pyrender.DirectionalLight(color=np.ones(3), intensity=self._headlight), pose=np.eye(4),
+            parent_node=self._camera,
+        )
+        self._point_nodes = [
+            self._scene.add(pyrender.PointLight(color=np.ones(3), intensity=0.0), pose=_PARKED.copy())
+            for _ in range(min(MAX_POINT_LIGHTS, len(self._lights)))
+        ]
+        self._robot_nodes = []
+        self._robot_mesh = None
+        if robot_body is not None:
+            self._robot_mesh = robot_body.mesh(camera_height_m)
+            for _ in range(max_robots):  # a primitive binds to one mesh: build one per robot
+                prims = merge_by_material([("robot", self._robot_mesh)])
+                self._robot_nodes.append(self._scene.add(pyrender.Mesh(prims), pose=_PARKED.copy()))
+        self._id_scene = None
+        self._gl = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
+
+    # -- lighting ----------------------------------------------------------------------------------------
+    def _set_lights(self, pose: Pose, scale: float, tint: np.ndarray) -> None:
+        self._scene.ambient_light = np.clip(self._ambient * scale * tint, 0, None)
+        self._head.light.intensity = self._headlight * scale
+        self._head.light.color = tint
+        if not self._point_nodes:
+            return
+        d2 = ((self._light_xyz - np.asarray(pose.position)) ** 2).sum(axis=1)
+        nearest = np.argsort(d2, kind="stable")[: len(self._point_nodes)]
+        for node, idx in zip(self._point_nodes, nearest, strict=False):
+            lt = self._lights[int(idx)]
+            m = np.eye(4)
+            m[:3, 3] = lt.position_m
+            self._scene.set_pose(node, m)
+            node.light.color = np.asarray(lt.color, dtype=np.float64) * tint
+            node.light.intensity = lt.intensity * scale
+
+    def _place_robots(self, robots: Sequence[Pose]) -> None:
+        if len(robots) > len(self._robot_nodes):
+            raise ValueError(f"robots: at most {len(self._robot_nodes)} bodies can be drawn, got {len(robots)}")
+        for k, node in enumerate(self._robot_nodes):
+            self._scene.set_pose(node, _robot_pose(robots[k]) if k < len(robots) else _PARKED)
+
+    # -- rendering ---------------------------------------------------------------------------------------
+    def render(
+        self,
+        pose: Pose,
+        *,
+        depth: bool = True,
+        ids: bool = False,
+        robots: Sequence[Pose] = (),
+        light_scale: float = 1.0,
+        light_tint: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    ) -> RenderResult:
+        """Render one view. ``robots``: camera poses of the other robots whose bodies are drawn."""
+        if robots and not self._robot_nodes:
+            raise ValueError("robots: this renderer was built with robot_body=None")
+        self._scene.set_pose(self._camera, _gl_camera_pose(pose))
+        self._set_lights(pose, float(light_scale), np.asarray(light_tint, dtype=np.float64))
+        self._place_robots(robots)
+        color, z = self._gl.render(self._scene, flags=self._flags)
+        rgb = np.ascontiguousarray(color[..., :3])
+        inst = self._render_ids(pose, robots) if ids else None
+        return RenderResult(rgb=rgb, depth_m=z.astype(np.float32, copy=False) if depth else None, instance_id=inst)
+
+    def render_depth(self, pose: Pose, robots: Sequence[Pose] = ()) -> np.ndarray:
+        """Depth only (faster): (H, W) float32 metres along the optical axis, 0 = no hit."""
+        self._scene.set_pose(self._camera, _gl_camera_pose(pose))
+        self._place_robots(robots)
+        z = self._gl.render(self._scene, flags=self._flags | pyrender.RenderFlags.DEPTH_ONLY)
+        return z.astype(np.float32, copy=False)
+
+    def _render_ids(self, pose: Pose, robots: Sequence[Pose]) -> np.ndarray:
+        """Instance ids by a segmentation pass over an un-merged copy of the scene (built on first use)."""
+        if self._id_scene is None:
+            s = pyrender.Scene(bg_color=(0, 0, 0, 1))
+            seg: dict = {}
+            for i, (_, mesh) in enumerate(self._items, start=1):
+                seg[s.add(pyrender.Mesh(merge_by_material([("m", mesh)], self._double_sided)))] = _id_color(i)
+            robot_nodes = []
+            if self._robot_mesh is not None:
+                for k in range(len(self._robot_nodes)):
+                    prims = merge_by_material([("robot", self._robot_mesh)])
+                    node = s.add(pyrender.Mesh(prims), pose=_PARKED.copy())
+                    seg[node] = _id_color(ROBOT_INSTANCE_BASE + k)
+                    robot_nodes.append(node)
+            cam = s.add(self._camera.camera, pose=np.eye(4))
+            self._id_scene = (s, seg, cam, robot_nodes)
+        s, seg, cam, robot_nodes = self._id_scene
+        s.set_pose(cam, _gl_camera_pose(pose))
+        for k, node in enumerate(robot_nodes):
+            s.set_pose(node, _robot_pose(robots[k]) if k < len(robots) else _PARKED)
+        color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG, seg_node_map=seg)
+        c = color[..., :3].astype(np.int32)
+        return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+
+    def close(self) -> None:
+        if self._gl is not None:
+            self._gl.delete()
+            self._gl = None
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _id_color(i: int) -> np.ndarray:
+    return np.array([(i >> 16) & 255, (i >> 8) & 255, i & 255], dtype=np.uint8)
