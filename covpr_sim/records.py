@@ -271,7 +271,9 @@ class QueryGroup:
             if len(vals) != n:
                 raise RecordError(f"{name}: expected {n} value(s), one per collaborator, got {len(vals)}")
             if name == "geodesic_m":
-                vals = tuple(math.inf if v is None else _finite(f"{name}[{i}]", v) for i, v in enumerate(vals))
+                vals = tuple(
+                    math.inf if v is None or v == math.inf else _finite(f"{name}[{i}]", v) for i, v in enumerate(vals)
+                )
             else:
                 vals = tuple(_finite(f"{name}[{i}]", v) for i, v in enumerate(vals))
             if any(v < 0 for v in vals):

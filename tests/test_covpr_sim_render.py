@@ -1,0 +1,123 @@
+"""Renderer: analytic depth, the yaw convention, determinism, a golden image, robot bodies, ids."""
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from covpr_sim.records import CameraIntrinsics, Pose
+
+pytestmark = pytest.mark.gl
+GOLDEN = Path(__file__).parent / "golden" / "box_room_32.png"
+REGENERATE = os.environ.get("COVPR_REGEN_GOLDEN") == "1"  # COVPR_REGEN_GOLDEN=1 pytest ... rewrites it
+
+
+def box_room(half=5.0, height=3.0) -> trimesh.Scene:
+    """A closed room [-half, half]^2 x [0, height]: +X wall red, +Y green, -X blue, -Y grey."""
+    s = trimesh.Scene()
+
+    def slab(name, center, extents, rgb):
+        b = trimesh.creation.box(extents)
+        b.apply_translation(center)
+        b.visual.face_colors = [*rgb, 255]
+        s.add_geometry(b, node_name=name, geom_name=name)
+
+    t = 0.2
+    slab("wall_px", (half + t / 2, 0, height / 2), (t, 2 * half, height), (255, 0, 0))
+    slab("wall_py", (0, half + t / 2, height / 2), (2 * half, t, height), (0, 255, 0))
+    slab("wall_nx", (-half - t / 2, 0, height / 2), (t, 2 * half, height), (0, 0, 255))
+    slab("wall_ny", (0, -half - t / 2, height / 2), (2 * half, t, height), (128, 128, 128))
+    slab("floor", (0, 0, -t / 2), (2 * half, 2 * half, t), (90, 70, 50))
+    slab("ceiling", (0, 0, height + t / 2), (2 * half, 2 * half, t), (230, 230, 230))
+    return s
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    from covpr_sim.render.renderer import Renderer
+
+    with Renderer(box_room(), CameraIntrinsics(32, 32, 90.0), camera_height_m=1.0) as r:
+        yield r
+
+
+@pytest.mark.parametrize("x,yaw_deg,expected", [(0.0, 0, 5.0), (1.5, 0, 3.5), (-2.0, 180, 3.0), (0.0, 90, 5.0)])
+def test_centre_depth_equals_wall_distance(renderer, x, yaw_deg, expected):
+    res = renderer.render(Pose(x, 0.0, 1.0, math.radians(yaw_deg)))
+    centre = res.depth_m[15:17, 15:17]  # the 4 pixels around the optical axis
+    assert np.all(np.abs(centre - expected) < 0.01)
+
+
+def test_yaw_convention_colours(renderer):
+    red = renderer.render(Pose(0, 0, 1.0, 0.0)).rgb[16, 16].astype(int)
+    green = renderer.render(Pose(0, 0, 1.0, math.pi / 2)).rgb[16, 16].astype(int)
+    assert red[0] > 2 * max(red[1], red[2]) and red[0] > 60
+    assert green[1] > 2 * max(green[0], green[2]) and green[1] > 60
+
+
+def test_pitch_up_sees_the_ceiling(renderer):
+    d = renderer.render(Pose(0, 0, 1.0, 0.0, math.pi / 2)).depth_m
+    assert abs(float(d[16, 16]) - 2.0) < 0.01
+
+
+def test_same_pose_gives_identical_pixels(renderer):
+    a = renderer.render(Pose(0.3, -0.4, 1.0, 0.8))
+    b = renderer.render(Pose(0.3, -0.4, 1.0, 0.8))
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth_m, b.depth_m)
+
+
+def test_golden_image(renderer):
+    from covpr_sim.imageio import read_rgb, write_rgb_png
+
+    rgb = renderer.render(Pose(-1.0, -1.0, 1.0, math.radians(45))).rgb
+    if REGENERATE or not GOLDEN.exists():
+        write_rgb_png(GOLDEN, rgb)
+        if not REGENERATE:
+            pytest.fail(f"golden image was missing and has been written to {GOLDEN}; commit it")
+    ref = read_rgb(GOLDEN)
+    diff = np.abs(rgb.astype(int) - ref.astype(int))
+    assert diff.mean() < 2.0 and np.percentile(diff, 99) < 24, f"mean {diff.mean():.2f}"
+
+
+def test_robot_bodies_are_seen_and_occlude(renderer):
+    pose = Pose(0, 0, 1.0, 0.0)
+    without = renderer.render(pose, ids=True)
+    with_robot = renderer.render(pose, ids=True, robots=[Pose(2.0, 0.0, 1.0, 0.0)])
+    from covpr_sim.render.renderer import ROBOT_INSTANCE_BASE
+
+    assert not (without.instance_id >= ROBOT_INSTANCE_BASE).any()
+    robot_px = with_robot.instance_id == ROBOT_INSTANCE_BASE
+    assert robot_px.sum() > 10
+    assert (with_robot.depth_m[robot_px] < 2.1).all()  # the body stands 2 m away, in front of the wall
+    assert not np.array_equal(without.rgb, with_robot.rgb)
+
+
+def test_instance_ids_name_the_walls(renderer):
+    res = renderer.render(Pose(0, 0, 1.0, 0.0), ids=True)
+    name = renderer.instance_names[res.instance_id[16, 16] - 1]
+    assert name == "wall_px"
+
+
+def test_light_scale_darkens(renderer):
+    pose = Pose(0, 0, 1.0, 0.3)
+    bright = renderer.render(pose).rgb.astype(float).mean()
+    dark = renderer.render(pose, light_scale=0.4).rgb.astype(float).mean()
+    assert dark < 0.7 * bright
+
+
+def test_renderer_works_in_spawned_worker_processes():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        depths = pool.map(_render_centre_depth, [0.0, 1.0])
+    assert depths == pytest.approx([5.0, 4.0], abs=0.01)
+
+
+def _render_centre_depth(x: float) -> float:
+    from covpr_sim.render.renderer import Renderer
+
+    with Renderer(box_room(), CameraIntrinsics(16, 16, 60.0), robot_body=None) as r:
+        return float(r.render(Pose(x, 0, 1.0, 0.0)).depth_m[7:9, 7:9].mean())
