@@ -1,0 +1,127 @@
+"""ResNet18 written with torch alone, with torchvision's state-dict key layout.
+
+Keys match ``torchvision.models.resnet18`` exactly (``conv1.weight``, ``bn1.running_mean``,
+``layer1.0.conv1.weight``, ``layer2.0.downsample.0.weight``, ..., ``fc.weight``), so torchvision checkpoints
+load directly. The network can be truncated after ``layer3`` (256 channels, stride 16, faster on CPU) or
+``layer4`` (512 channels, stride 32, the paper's choice); ``None`` keeps avgpool + fc (the classifier).
+
+Input: images ``(B, 3, H, W)`` float, normalised with the ImageNet mean and std (see
+:data:`IMAGENET_MEAN`). Output: feature maps ``(B, C, H/s, W/s)``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from ..errors import UsageError
+
+IMAGENET_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+LAYERS = ("layer1", "layer2", "layer3", "layer4")
+OUT_CHANNELS = {"layer1": 64, "layer2": 128, "layer3": 256, "layer4": 512}
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3 convolutions with a residual connection (torchvision's ``BasicBlock``)."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.downsample = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNet18(nn.Module):
+    """ResNet18 truncated after ``truncate`` ("layer3" or "layer4"), or complete with ``truncate=None``."""
+
+    def __init__(self, truncate: str | None = "layer4") -> None:
+        super().__init__()
+        if truncate is not None and truncate not in LAYERS:
+            raise UsageError(f"backbone layer: expected one of {', '.join(LAYERS)}, got {truncate!r}")
+        self.truncate = truncate
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin = 64
+        last = LAYERS.index(truncate) if truncate else len(LAYERS) - 1
+        for i, name in enumerate(LAYERS[: last + 1]):
+            cout = OUT_CHANNELS[name]
+            stride = 1 if i == 0 else 2
+            setattr(self, name, nn.Sequential(BasicBlock(cin, cout, stride), BasicBlock(cout, cout)))
+            cin = cout
+        self.out_channels = cin
+        self.avgpool = nn.AdaptiveAvgPool2d(1) if truncate is None else None
+        self.fc = nn.Linear(512, 1000) if truncate is None else None
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    @property
+    def layer_names(self) -> tuple[str, ...]:
+        return LAYERS if self.truncate is None else LAYERS[: LAYERS.index(self.truncate) + 1]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # (B, 64, H/4, W/4)
+        for name in self.layer_names:
+            x = getattr(self, name)(x)
+        if self.fc is not None:
+            x = self.fc(torch.flatten(self.avgpool(x), 1))  # (B, 1000) logits
+        return x
+
+    def load_torchvision_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Load a torchvision ResNet18 state dict, dropping the layers this truncated network lacks."""
+        own = self.state_dict()
+        keep = {k: v for k, v in state.items() if k in own}
+        missing = sorted(set(own) - set(keep))
+        if missing:
+            raise UsageError(f"backbone weights: missing key(s) {', '.join(missing[:5])}"
+                             + (" ..." if len(missing) > 5 else ""))
+        for k, v in keep.items():
+            if tuple(v.shape) != tuple(own[k].shape):
+                raise UsageError(f"backbone weights: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
+        self.load_state_dict(keep, strict=True)
+
+
+def load_backbone_weights(net: ResNet18, weights: str) -> None:
+    """``weights``: "none" (random init), "imagenet" (torch.hub download, only when asked) or a file path
+    to a torchvision-layout state dict (loaded with ``weights_only=True``)."""
+    if weights == "none":
+        return
+    if weights == "imagenet":
+        try:
+            state = torch.hub.load_state_dict_from_url(IMAGENET_URL, progress=True, map_location="cpu")
+        except Exception as e:  # URLError, socket errors, HTTP errors: all mean "not available here"
+            raise UsageError(
+                f"model.weights = 'imagenet': could not download {IMAGENET_URL} ({type(e).__name__}: {e}); "
+                "use weights = 'none' or a local path to resnet18 weights"
+            ) from None
+    else:
+        if not os.path.isfile(weights):
+            raise UsageError(f"model.weights: expected 'none', 'imagenet' or an existing file, got {weights!r}")
+        try:
+            state = torch.load(weights, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise UsageError(f"model.weights: cannot read {weights!r} ({e})") from None
+        if isinstance(state, Mapping) and "state_dict" in state:
+            state = state["state_dict"]
+    net.load_torchvision_state_dict(state)

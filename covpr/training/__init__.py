@@ -1,0 +1,1 @@
+"""Triplet training with hard-negative mining from a descriptor cache."""
