@@ -17,7 +17,6 @@ import tomllib
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -237,7 +236,7 @@ def apply_overrides(data: dict[str, dict[str, Any]], overrides: Sequence[str]) -
 
 
 def preset_path(name: str) -> Path:
-    return Path(str(resources.files("covpr") / "configs" / f"{name}.toml"))
+    return Path(__file__).resolve().parent / "configs" / f"{name}.toml"
 
 
 def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:

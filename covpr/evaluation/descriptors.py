@@ -1,0 +1,68 @@
+"""Embedding a split: database descriptors and per-agent query descriptors, computed once.
+
+Groups of different team sizes share one padded array with a validity mask, so every method (and later
+sweeps over distance or team size) works from the same descriptors without re-embedding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..data.reader import DatasetSplit
+from ..data.torch_data import SplitImages, load_split_images
+
+
+@dataclass(frozen=True)
+class Descriptors:
+    """database : (Ndb, D) float32 unit rows, row i = split.database[i].
+    agents   : (Q, N_max + 1, D) float32, agents[q, 0] = ego; zero rows where padded.
+    valid    : (Q, N_max + 1) bool, False = padding (valid[:, 0] is always True).
+    """
+
+    database: np.ndarray
+    agents: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        return int(self.database.shape[1])
+
+    def take_queries(self, index: np.ndarray) -> Descriptors:
+        return Descriptors(self.database, self.agents[index], self.valid[index])
+
+
+@torch.no_grad()
+def embed(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 32) -> torch.Tensor:
+    """uint8 (M, 3, S, S) -> (M, D) float32 descriptors, in eval mode (BatchNorm running statistics)."""
+    was_training = model.training
+    model.eval()
+    try:
+        parts = [model(images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
+    finally:
+        model.train(was_training)
+    if not parts:
+        return torch.zeros(0, model.output_dim)
+    return torch.cat(parts)
+
+
+def compute_descriptors(model: torch.nn.Module, split: DatasetSplit, image_size: int, batch_size: int = 32,
+                        images: SplitImages | None = None, ego_only: bool = False) -> Descriptors:
+    """Embed every database frame and every agent of every query group of ``split``.
+
+    images   : already decoded images of ``split`` (else they are decoded here at ``image_size`` px).
+    ego_only : embed only agents[0] (single-agent use); collaborators are then marked invalid.
+    """
+    if images is None:
+        images = load_split_images(split, image_size)
+    db = embed(model, images.database, batch_size).numpy()
+    index = images.agent_index.clone()
+    if ego_only:
+        index[:, 1:] = -1
+    valid = index >= 0
+    flat = embed(model, images.agents[index[valid]], batch_size)
+    agents = torch.zeros(*index.shape, db.shape[1])
+    agents[valid] = flat
+    return Descriptors(db.astype(np.float32), agents.numpy(), valid.numpy())

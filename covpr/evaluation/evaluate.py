@@ -1,0 +1,156 @@
+"""Evaluate every method on one split and write ``metrics.json``, ``metrics.md`` and ``per_query.jsonl``.
+
+:func:`evaluate_descriptors` works from :class:`~covpr.evaluation.descriptors.Descriptors`, so analyses
+(distance sweep, team-size sweep, conditions) re-use one embedding; :func:`group_recall` groups the
+per-query records by any key, e.g. ``lambda r: r.condition.get("distance_bin_m")``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from covpr_sim.records import dumps, write_atomic
+
+from ..data.reader import DatasetSplit
+from ..data.torch_data import SplitImages
+from .descriptors import Descriptors, compute_descriptors
+from .recall import hits_at_k
+from .retrieval import rank_method
+
+METRICS_JSON = "metrics.json"
+METRICS_MD = "metrics.md"
+PER_QUERY_JSONL = "per_query.jsonl"
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """One query under one method.
+
+    hits         : one bool per K of ``EvalResult.ks``: a correct item within the top K.
+    distance_m   : (N,) ego-to-collaborator distances, metres (from the dataset).
+    top1_error_m : distance of the top-1 item to the ego position, metres (inf if another scene).
+    """
+
+    query_id: str
+    scene_id: str
+    method: str
+    num_agents: int
+    distance_m: tuple[float, ...]
+    condition: Mapping[str, Any]
+    hits: tuple[bool, ...]
+    top1_index: int
+    top1_error_m: float
+
+    def to_dict(self, ks: Sequence[int]) -> dict[str, Any]:
+        return {"query_id": self.query_id, "scene_id": self.scene_id, "method": self.method,
+                "num_agents": self.num_agents, "distance_m": list(self.distance_m),
+                "condition": dict(self.condition), "hits": {f"@{k}": h for k, h in zip(ks, self.hits, strict=True)},
+                "top1_index": self.top1_index,
+                "top1_error_m": None if not np.isfinite(self.top1_error_m) else self.top1_error_m}
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """recall : method -> {K: recall in [0, 1]}; per_query : one record per (query, method)."""
+
+    ks: tuple[int, ...]
+    threshold_m: float
+    num_queries: int
+    recall: Mapping[str, Mapping[int, float]]
+    per_query: tuple[QueryResult, ...] = field(repr=False)
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return tuple(self.recall)
+
+
+def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequence[str],
+                         ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
+                         num_clusters: int | None = None, reorder_depth: int = 25) -> EvalResult:
+    """Rank, score and record every query of ``split`` under every method (descriptors already computed)."""
+    ks = tuple(int(k) for k in ks)
+    kmax = max(ks)
+    recall: dict[str, dict[int, float]] = {}
+    records: list[QueryResult] = []
+    for method in methods:
+        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth)
+        hits = hits_at_k(ranked, split.query_position, split.db_position, ks, threshold_m,
+                         split.query_scene, split.db_scene)
+        recall[method] = {k: float(hits[:, j].mean()) if len(hits) else 0.0 for j, k in enumerate(ks)}
+        top = ranked[:, 0]
+        for i, g in enumerate(split.queries):
+            t = int(top[i])
+            same = t >= 0 and split.db_scene[t] == split.query_scene[i]
+            err = float(np.linalg.norm(split.db_position[t] - split.query_position[i])) if same else float("inf")
+            records.append(QueryResult(g.query_id, g.scene_id, method, len(g.agents), tuple(g.distance_m),
+                                       dict(g.condition), tuple(bool(h) for h in hits[i]), t, err))
+    return EvalResult(ks, float(threshold_m), len(split.queries), recall, tuple(records))
+
+
+def evaluate_model(model: torch.nn.Module, split: DatasetSplit, methods: Sequence[str], image_size: int,
+                   ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5, batch_size: int = 32,
+                   reorder_depth: int = 25, images: SplitImages | None = None) -> tuple[EvalResult, Descriptors]:
+    """Embed ``split`` with ``model`` (collaborators only when a method needs them) and evaluate."""
+    ego_only = all(m == "single" for m in methods)
+    desc = compute_descriptors(model, split, image_size, batch_size, images, ego_only=ego_only)
+    res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth)
+    return res, desc
+
+
+def group_recall(per_query: Sequence[QueryResult], key: Callable[[QueryResult], Hashable],
+                 ks: Sequence[int]) -> dict[tuple[str, Hashable], dict[int, float]]:
+    """(method, key(record)) -> {K: recall} over the records of that group."""
+    groups: dict[tuple[str, Hashable], list[tuple[bool, ...]]] = defaultdict(list)
+    for r in per_query:
+        groups[(r.method, key(r))].append(r.hits)
+    return {g: {k: float(np.mean([h[j] for h in hs])) for j, k in enumerate(ks)} for g, hs in groups.items()}
+
+
+def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ...}}, "threshold_m",
+    "num_queries", "ks", ...extra}``."""
+    methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()}}
+               for m, r in result.recall.items()}
+    out = {"methods": methods, "threshold_m": result.threshold_m, "num_queries": result.num_queries,
+           "ks": list(result.ks), "per_query": PER_QUERY_JSONL}
+    out.update(extra or {})
+    return out
+
+
+def markdown_table(result: EvalResult, title: str = "") -> str:
+    head = "| method | " + " | ".join(f"R@{k}" for k in result.ks) + " | " + \
+        " | ".join(f"err@{k}" for k in result.ks) + " |"
+    lines = [title, ""] if title else []
+    lines += [head, "|" + "---|" * (1 + 2 * len(result.ks))]
+    for m, r in result.recall.items():
+        lines.append(f"| {m} | " + " | ".join(f"{r[k]:.3f}" for k in result.ks) + " | "
+                     + " | ".join(f"{1 - r[k]:.3f}" for k in result.ks) + " |")
+    lines.append("")
+    lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego.")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out_dir: str | os.PathLike, result: EvalResult, extra: Mapping[str, Any] | None = None,
+                  title: str = "") -> Path:
+    """Write per_query.jsonl, metrics.md, then metrics.json (last, atomically). Returns metrics.json."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = "".join(dumps(r.to_dict(result.ks)) + "\n" for r in result.per_query)
+    write_atomic(out / PER_QUERY_JSONL, lines)
+    write_atomic(out / METRICS_MD, markdown_table(result, title))
+    write_atomic(out / METRICS_JSON, json.dumps(metrics_dict(result, extra), indent=2, sort_keys=False) + "\n")
+    return out / METRICS_JSON
+
+
+def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]

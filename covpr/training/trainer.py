@@ -1,0 +1,319 @@
+"""The training loop: k-means centroid init, cache refresh, mining, batched triplet steps, validation,
+checkpoints and exact resumption.
+
+Run folder::
+
+    RUN/config.toml              the resolved config
+    RUN/log.jsonl                one line per step ("step") and per epoch ("epoch"): loss, mining statistics
+    RUN/checkpoints/last.pt      full state after the last completed epoch (what --resume reads)
+    RUN/checkpoints/epoch_XXX.pt weights + config after each epoch
+    RUN/checkpoints/best.pt      the epoch with the best validation recall@1
+    RUN/metrics.json             validation recall of best.pt (metrics.json format of covpr eval)
+
+Validation uses the ``val`` split when the dataset has one, else ``data.val_fraction`` of the train scenes
+(at least one, chosen with the seed) are held out from training; with a single train scene and no ``val``
+split there is no validation and the last epoch is "best". The validation method is the training fusion
+(``single`` for ``none``).
+
+Determinism: everything random draws from one ``numpy.random.Generator`` seeded by ``train.seed`` and from
+torch's seeded generator; both states are checkpointed. The descriptor cache is recomputed at the start of
+every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import faiss
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from covpr_sim.records import write_atomic
+
+from ..config import RunConfig, dump_toml
+from ..data.ground_truth import TrainingTargets, training_targets
+from ..data.reader import DatasetSplit, available_splits, open_split
+from ..data.torch_data import SplitImages, load_split_images
+from ..errors import CheckpointError, UsageError
+from ..evaluation.descriptors import embed
+from ..evaluation.evaluate import evaluate_model, write_results
+from ..models.placenet import PlaceNet, build_placenet
+from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
+from .loss import triplet_loss
+from .mining import mine_query
+
+LOG_JSONL = "log.jsonl"
+CKPT_DIR = "checkpoints"
+
+
+@dataclass(frozen=True)
+class TrainSummary:
+    run_dir: Path
+    epochs: int
+    best_epoch: int
+    best_recall_at_1: float
+    train_queries: int
+    images_per_s: float
+
+
+def eval_method_for(fusion: str) -> str:
+    return "single" if fusion == "none" else fusion
+
+
+def split_train_val(root: Path, cfg: RunConfig, rng: np.random.Generator) -> tuple[DatasetSplit, DatasetSplit | None]:
+    train = open_split(root, "train")
+    if "val" in available_splits(root):
+        return train, open_split(root, "val")
+    scenes = list(train.scene_ids)
+    if len(scenes) < 2 or cfg.data.val_fraction == 0:
+        return train, None
+    n_val = min(len(scenes) - 1, max(1, round(cfg.data.val_fraction * len(scenes))))
+    val_ids = tuple(sorted(rng.choice(scenes, size=n_val, replace=False).tolist()))
+    return train.take_scenes(tuple(s for s in scenes if s not in val_ids)), train.take_scenes(val_ids)
+
+
+@torch.no_grad()
+def init_centroids(model: PlaceNet, images: torch.Tensor, cfg: RunConfig, rng: np.random.Generator) -> float:
+    """k-means (faiss) on L2-normalised local features of sampled database images -> NetVLAD init."""
+    t = cfg.train
+    n = min(t.kmeans_images, len(images))
+    pick = np.sort(rng.choice(len(images), size=n, replace=False))
+    model.eval()
+    feats = []
+    for i in range(0, n, 32):
+        f = model.local_features(images[torch.from_numpy(pick[i:i + 32])])  # (b, C, h, w)
+        f = torch.nn.functional.normalize(f, dim=1).flatten(2).transpose(1, 2)  # (b, hw, C)
+        per = min(t.kmeans_features_per_image, f.shape[1])
+        for row in f:
+            feats.append(row[torch.from_numpy(rng.choice(row.shape[0], size=per, replace=False))])
+    model.train()
+    x = torch.cat(feats).numpy().astype(np.float32)
+    k = model.num_clusters
+    if len(x) < k:
+        raise UsageError(f"train.kmeans_images: {len(x)} local features cannot make {k} clusters; sample more")
+    km = faiss.Kmeans(x.shape[1], k, niter=t.kmeans_iters, seed=int(rng.integers(2**31 - 1)), verbose=False)
+    km.train(x)
+    return model.netvlad.init_params(km.centroids, x)
+
+
+class Trainer:
+    """Holds the model, optimiser, data and mining state of one run; :meth:`run` trains to the last epoch."""
+
+    def __init__(self, cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike,
+                 resume: bool = False, progress: bool | None = None) -> None:
+        self.cfg = cfg
+        self.root = Path(data_root)
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        t = cfg.train
+        torch.manual_seed(t.seed)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        if t.num_threads:
+            torch.set_num_threads(t.num_threads)
+        self.rng = np.random.default_rng(t.seed)
+
+        self.train_split, self.val_split = split_train_val(self.root, cfg, self.rng)
+        self.targets: TrainingTargets = training_targets(self.train_split, cfg.data.pos_radius_m, cfg.data.neg_radius_m)
+        if len(self.targets) == 0:
+            raise UsageError(f"{self.root}: no training query has a database frame within data.pos_radius_m = "
+                             f"{cfg.data.pos_radius_m} m")
+        size = cfg.data.image_size
+        self.images: SplitImages = load_split_images(self.train_split, size)
+        self.val_images = load_split_images(self.val_split, size) if self.val_split else None
+        self.multi = t.fusion != "none"
+        self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
+                                    "none" if (resume or t.init_from) else cfg.model.weights)
+        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
+                                          lr=t.lr, weight_decay=t.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
+        self.hardest = np.full((len(self.targets), t.num_negatives), -1, np.int64)
+        self.epoch = 0
+        self.best_recall = -1.0
+        self.best_epoch = -1
+        self.history: list[dict[str, Any]] = []
+        self.ckpt_dir = self.run_dir / CKPT_DIR
+        if resume:
+            self._resume()
+        else:
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
+            (self.run_dir / LOG_JSONL).write_text("")
+            if t.init_from:
+                ck = load_checkpoint(t.init_from)
+                check_model_matches(ck, cfg)
+                load_model_state(self.model, ck)
+                self._log({"event": "init_from", "checkpoint": str(t.init_from), "source_fusion": ck.config.train.fusion})
+            else:
+                alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
+                self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
+
+    # --- state ----------------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        path = self.ckpt_dir / "last.pt"
+        ck = load_checkpoint(path)
+        a, b = dict(ck.config.__dict__), dict(self.cfg.__dict__)
+        for section in ("model", "data", "train", "eval"):
+            sa, sb = a[section].__dict__, b[section].__dict__
+            for key in sa:
+                if key != "epochs" and sa[key] != sb[key]:
+                    raise CheckpointError(f"{path}: {section}.{key} is {sa[key]!r} in the run but {sb[key]!r} "
+                                          "in the config; resume with the run's config.toml")
+        load_model_state(self.model, ck)
+        st = ck.train_state
+        if st is None:
+            raise CheckpointError(f"{path}: holds no training state to resume from")
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.scheduler.load_state_dict(st["scheduler"])
+        torch.set_rng_state(st["torch_rng"])
+        self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        self.hardest = st["hardest"].numpy().copy()
+        if self.hardest.shape != (len(self.targets), self.cfg.train.num_negatives):
+            raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
+        self.epoch, self.best_recall, self.best_epoch, self.history = ck.epoch, ck.best_recall, ck.best_epoch, ck.history
+        log = self.run_dir / LOG_JSONL
+        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) < self.epoch] \
+            if log.is_file() else []
+        log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
+        write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
+        self._log({"event": "resume", "epoch": self.epoch})
+
+    def _train_state(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(self.rng.bit_generator.state),
+                "hardest": torch.from_numpy(self.hardest.copy())}
+
+    def _log(self, rec: dict[str, Any]) -> None:
+        with open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
+            f.write(json.dumps({"epoch": self.epoch, **rec}) + "\n")
+
+    # --- one epoch ------------------------------------------------------------------------------------
+    def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
+        """(Ndb, D) database and (Qt, D) training-query descriptors (fused with the training fusion)."""
+        bs = self.cfg.eval.batch_size
+        db = embed(self.model, self.images.database, bs)
+        qidx = self.images.agent_index[torch.from_numpy(self.targets.query_index)]  # (Qt, N_max+1)
+        if not self.multi:
+            q = embed(self.model, self.images.agents[qidx[:, 0]], bs)
+        else:
+            valid = qidx >= 0
+            flat = embed(self.model, self.images.agents[qidx[valid]], bs)
+            agents = torch.zeros(*qidx.shape, db.shape[1])
+            agents[valid] = flat
+            with torch.no_grad():
+                q = self.model.fuse_agents(agents, valid)
+        return db.numpy(), q.numpy()
+
+    def train_step(self, batch: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> dict[str, Any]:
+        t = self.cfg.train
+        mined = []
+        for i in batch:
+            m = mine_query(q_cache[i], db_cache, self.targets.positives[i], self.targets.non_negatives[i],
+                           self.hardest[i], t.num_negatives, t.neg_pool_size, t.margin, self.rng)
+            self.hardest[i] = m.negatives
+            mined.append((i, m))
+        stats = {"queries": len(batch), "violating_frac": float(np.mean([m.any_violating for _, m in mined])),
+                 "d_pos": float(np.mean([m.d_pos for _, m in mined])),
+                 "d_neg": float(np.mean([m.d_neg.mean() for _, m in mined]))}
+        use = [(i, m) for i, m in mined if m.any_violating]  # NetVLAD: queries without a violation are skipped
+        if not use:
+            return {**stats, "loss": 0.0, "images": 0}
+        b = len(use)
+        qrows = self.images.agent_index[torch.from_numpy(self.targets.query_index[[i for i, _ in use]])]
+        if not self.multi:
+            qrows = qrows[:, :1]
+        valid = qrows >= 0  # (b, A)
+        db_rows = torch.from_numpy(np.stack([np.concatenate([[m.positive], m.negatives]) for _, m in use]))  # (b, 1+M)
+        imgs = torch.cat([self.images.agents[qrows[valid]], self.images.database[db_rows.flatten()]])
+        desc = self.model(imgs)  # one batched forward of agents + positives + negatives
+        na = int(valid.sum())
+        agents = desc.new_zeros(*valid.shape, desc.shape[1])
+        agents[valid] = desc[:na]
+        query = self.model.fuse_agents(agents, valid) if self.multi else agents[:, 0]
+        rest = desc[na:].reshape(b, 1 + t.num_negatives, -1)
+        loss = triplet_loss(query, rest[:, 0], rest[:, 1:], t.margin)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return {**stats, "loss": float(loss.detach()), "images": len(imgs)}
+
+    def validate(self) -> float:
+        if self.val_split is None:
+            return float("nan")
+        method = eval_method_for(self.cfg.train.fusion)
+        e = self.cfg.eval
+        res, _ = evaluate_model(self.model, self.val_split, [method], self.cfg.data.image_size, e.ks, e.threshold_m,
+                                e.batch_size, e.reorder_depth, self.val_images)
+        self.last_val = res
+        return res.recall[method][1]
+
+    def run_epoch(self) -> dict[str, Any]:
+        t = self.cfg.train
+        order = self.rng.permutation(len(self.targets))
+        if t.max_queries_per_epoch:
+            order = order[: t.max_queries_per_epoch]
+        start = time.perf_counter()
+        db_cache, q_cache = self.refresh_cache()
+        since, n_img, losses, viol, train_time = 0, 0, [], [], 0.0
+        bar = tqdm(range(0, len(order), t.batch_size), desc=f"epoch {self.epoch + 1}/{t.epochs}",
+                   disable=self.progress is False if self.progress is not None else None, leave=False)
+        for s in bar:
+            if since >= t.cache_refresh_queries:
+                db_cache, q_cache = self.refresh_cache()
+                since = 0
+            batch = order[s:s + t.batch_size]
+            t0 = time.perf_counter()
+            st = self.train_step(batch, db_cache, q_cache)
+            train_time += time.perf_counter() - t0
+            since += len(batch)
+            n_img += st["images"]
+            losses.append(st["loss"])
+            viol.append(st["violating_frac"])
+            self._log({"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
+            bar.set_postfix(loss=f"{st['loss']:.4f}", viol=f"{st['violating_frac']:.2f}")
+        bar.close()
+        self.scheduler.step()
+        elapsed = time.perf_counter() - start
+        self.epoch += 1
+        r1 = self.validate()
+        improved = math.isnan(r1) or r1 > self.best_recall
+        if improved:
+            self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
+        rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
+               "violating_frac": float(np.mean(viol)) if viol else 0.0, "val_recall@1": None if math.isnan(r1) else r1,
+               "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9)}
+        self.history.append(rec)
+        self._log(rec)
+        save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
+                        self.best_recall, self.best_epoch, self.history)
+        if improved:
+            save_checkpoint(self.ckpt_dir / "best.pt", self.cfg, self.model, self.epoch, self.best_recall,
+                            self.best_epoch, self.history)
+            if self.val_split is not None:
+                write_results(self.run_dir, self.last_val,
+                              {"split": self.val_split.split, "train_fusion": self.cfg.train.fusion,
+                               "epoch": self.epoch, "checkpoint": f"{CKPT_DIR}/best.pt"},
+                              title=f"validation, epoch {self.epoch}")
+        # last.pt is written last: its presence means the epoch (and best.pt) is complete
+        save_checkpoint(self.ckpt_dir / "last.pt", self.cfg, self.model, self.epoch, self.best_recall,
+                        self.best_epoch, self.history, self._train_state())
+        return rec
+
+    def run(self) -> TrainSummary:
+        recs = []
+        while self.epoch < self.cfg.train.epochs:
+            recs.append(self.run_epoch())
+        ips = float(np.mean([r["images_per_s"] for r in recs])) if recs else 0.0
+        return TrainSummary(self.run_dir, self.epoch, self.best_epoch, self.best_recall, len(self.targets), ips)
+
+
+def train(cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike, resume: bool = False,
+          progress: bool | None = None) -> TrainSummary:
+    """Train ``cfg`` on ``data_root`` into ``run_dir`` (see the module docstring for the folder layout)."""
+    return Trainer(cfg, data_root, run_dir, resume=resume, progress=progress).run()
