@@ -11,7 +11,7 @@ import sys
 from scenes.errors import SpecError
 
 from .errors import UsageError
-from .records import RecordError
+from .records import ConfigError, RecordError
 
 COMMANDS = ("scene", "render", "generate", "validate", "preview", "export")
 
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args) or 0)
-    except (UsageError, RecordError, SpecError) as e:
+    except (UsageError, RecordError, ConfigError, SpecError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

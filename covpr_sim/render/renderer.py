@@ -11,6 +11,12 @@ headlight that follows the camera (gives walls at different angles different sha
 point lights nearest to the camera, re-chosen each frame. ``light_scale`` / ``light_tint`` scale all of it
 for appearance change at query time.
 
+Variants: :meth:`Renderer.add_variant` adds another version of the static scene (for example with
+furniture moved, for appearance change at query time) to the same GL context; ``render(variant=...)``
+shows one of them.
+
+Occluders: person-sized bodies (:class:`PersonBody`) placed with ``render(occluders=...)``.
+
 Robot bodies: a base cylinder, a mast and a head per robot (:class:`RobotBody`), drawn for the poses passed
 to :meth:`Renderer.render` so that robots see each other. Pass the *other* robots only: a camera inside its
 own body would see the inside of its head.
@@ -75,6 +81,32 @@ class RobotBody:
 
 
 @dataclass(frozen=True)
+class PersonBody:
+    """A person-sized dynamic occluder: body cylinder and head, metres. Colours cycle over slots."""
+
+    radius_m: float = 0.22
+    height_m: float = 1.7
+    colors: tuple[tuple[float, float, float], ...] = ((0.2, 0.25, 0.55), (0.55, 0.15, 0.15), (0.2, 0.45, 0.25),
+                                                      (0.35, 0.3, 0.3))
+
+    def mesh(self, slot: int) -> trimesh.Trimesh:
+        """Mesh standing on the floor at the origin."""
+        torso_h = self.height_m * 0.85
+        torso = trimesh.creation.cylinder(radius=self.radius_m, height=torso_h, sections=16)
+        torso.apply_translation([0, 0, torso_h / 2])
+        torso.visual.face_colors = [int(255 * c) for c in self.colors[slot % len(self.colors)]] + [255]
+        head = trimesh.creation.icosphere(subdivisions=1, radius=self.height_m * 0.075)
+        head.apply_translation([0, 0, torso_h + self.height_m * 0.075])
+        head.visual.face_colors = [224, 180, 150, 255]
+        return trimesh.util.concatenate([torso, head])
+
+
+def body_sample_points(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(P, 3) points on a body's surface (vertices and face centres) in its own frame, for visibility tests."""
+    return np.concatenate([mesh.vertices, mesh.triangles_center]).astype(np.float64)
+
+
+@dataclass(frozen=True)
 class RenderResult:
     """rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres along the optical axis, 0 = no hit.
     instance_id: (H, W) int32, 0 = background, 1..M scene nodes (``Renderer.instance_names``),
@@ -96,13 +128,18 @@ def _gl_camera_pose(pose: Pose) -> np.ndarray:
     return m
 
 
-def _robot_pose(pose: Pose) -> np.ndarray:
-    """(4, 4) world-from-robot for a camera pose: on the floor, upright, rotated by yaw."""
-    c, s = math.cos(pose.yaw_rad), math.sin(pose.yaw_rad)
+def floor_pose(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
+    """(4, 4) world-from-body for an upright body standing on the floor at (x, y), rotated by yaw."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     m = np.eye(4)
     m[:2, :2] = [[c, -s], [s, c]]
-    m[:2, 3] = (pose.x_m, pose.y_m)
+    m[:2, 3] = (x_m, y_m)
     return m
+
+
+def _robot_pose(pose: Pose) -> np.ndarray:
+    """(4, 4) world-from-robot for a camera pose."""
+    return floor_pose(pose.x_m, pose.y_m, pose.yaw_rad)
 
 
 def scene_items(scene: trimesh.Scene | trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh]]:
@@ -211,6 +248,7 @@ class Renderer:
     intrinsics : the pinhole camera.
     lights     : scene point lights; the 4 nearest to the camera are used per frame.
     robot_body : body drawn for the robot poses passed to :meth:`render`; ``None`` draws no bodies.
+    max_occluders : person-sized occluder slots (``render(occluders=...)``); 0 = none.
     camera_height_m : height of the camera above the floor on a robot (sets the mast length).
     double_sided : draw back faces too (for external scans whose walls are single-sided).
     """
@@ -226,6 +264,8 @@ class Renderer:
         robot_body: RobotBody | None = RobotBody(),
         camera_height_m: float = 1.0,
         max_robots: int = 8,
+        person_body: PersonBody = PersonBody(),
+        max_occluders: int = 0,
         double_sided: bool = False,
         znear: float = 0.05,
         zfar: float = 200.0,
@@ -244,7 +284,8 @@ class Renderer:
         self._flags = pyrender.RenderFlags.SKIP_CULL_FACES if double_sided else pyrender.RenderFlags.NONE
 
         self._scene = pyrender.Scene(bg_color=(*background, 1.0), ambient_light=(ambient,) * 3)
-        self._scene.add(pyrender.Mesh(merge_by_material(self._items, double_sided)))
+        self._variants = {"default": self._scene.add(pyrender.Mesh(merge_by_material(self._items, double_sided)))}
+        self._variant = "default"
         yfov = math.radians(intrinsics.vfov_deg)
         camera = pyrender.PerspectiveCamera(
             yfov=yfov, aspectRatio=intrinsics.width / intrinsics.height, znear=znear, zfar=zfar
@@ -259,14 +300,35 @@ class Renderer:
             for _ in range(min(MAX_POINT_LIGHTS, len(self._lights)))
         ]
         self._robot_nodes = []
-        self._robot_mesh = None
+        self.robot_mesh: trimesh.Trimesh | None = None
         if robot_body is not None:
-            self._robot_mesh = robot_body.mesh(camera_height_m)
+            self.robot_mesh = robot_body.mesh(camera_height_m)
             for _ in range(max_robots):  # a primitive binds to one mesh: build one per robot
-                prims = merge_by_material([("robot", self._robot_mesh)])
+                prims = merge_by_material([("robot", self.robot_mesh)])
                 self._robot_nodes.append(self._scene.add(pyrender.Mesh(prims), pose=_PARKED.copy()))
+        self._occluder_nodes = [
+            self._scene.add(pyrender.Mesh(merge_by_material([("person", person_body.mesh(k))])), pose=_PARKED.copy())
+            for k in range(max_occluders)
+        ]
         self._id_scene = None
         self._gl = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
+
+    def add_variant(self, name: str, scene: trimesh.Scene | trimesh.Trimesh) -> None:
+        """Add another version of the static scene (same frame), shown by ``render(variant=name)``."""
+        if name in self._variants:
+            raise ValueError(f"variant {name!r} exists already")
+        node = self._scene.add(pyrender.Mesh(merge_by_material(scene_items(scene), self._double_sided)))
+        node.mesh.is_visible = False
+        self._variants[name] = node
+
+    def _show_variant(self, name: str) -> None:
+        if name == self._variant:
+            return
+        if name not in self._variants:
+            raise ValueError(f"variant: unknown {name!r}; have {', '.join(self._variants)}")
+        self._variants[self._variant].mesh.is_visible = False
+        self._variants[name].mesh.is_visible = True
+        self._variant = name
 
     # -- lighting ----------------------------------------------------------------------------------------
     def _set_lights(self, pose: Pose, scale: float, tint: np.ndarray) -> None:
@@ -285,11 +347,17 @@ class Renderer:
             node.light.color = np.asarray(lt.color, dtype=np.float64) * tint
             node.light.intensity = lt.intensity * scale
 
-    def _place_robots(self, robots: Sequence[Pose]) -> None:
+    def _place_dynamic(self, robots: Sequence[Pose], occluders: Sequence[tuple[float, float, float]]) -> None:
+        if robots and not self._robot_nodes:
+            raise ValueError("robots: this renderer was built with robot_body=None")
         if len(robots) > len(self._robot_nodes):
             raise ValueError(f"robots: at most {len(self._robot_nodes)} bodies can be drawn, got {len(robots)}")
+        if len(occluders) > len(self._occluder_nodes):
+            raise ValueError(f"occluders: at most {len(self._occluder_nodes)} (max_occluders), got {len(occluders)}")
         for k, node in enumerate(self._robot_nodes):
             self._scene.set_pose(node, _robot_pose(robots[k]) if k < len(robots) else _PARKED)
+        for k, node in enumerate(self._occluder_nodes):
+            self._scene.set_pose(node, floor_pose(*occluders[k]) if k < len(occluders) else _PARKED)
 
     # -- rendering ---------------------------------------------------------------------------------------
     def render(
@@ -299,24 +367,35 @@ class Renderer:
         depth: bool = True,
         ids: bool = False,
         robots: Sequence[Pose] = (),
+        occluders: Sequence[tuple[float, float, float]] = (),
         light_scale: float = 1.0,
         light_tint: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        variant: str = "default",
     ) -> RenderResult:
-        """Render one view. ``robots``: camera poses of the other robots whose bodies are drawn."""
-        if robots and not self._robot_nodes:
-            raise ValueError("robots: this renderer was built with robot_body=None")
+        """Render one view.
+
+        robots    : camera poses of the other robots whose bodies are drawn.
+        occluders : (x_m, y_m, yaw_rad) of person-sized occluders standing on the floor.
+        light_scale, light_tint : multiply every light (appearance change).
+        variant   : which version of the static scene to show (:meth:`add_variant`).
+        """
         self._scene.set_pose(self._camera, _gl_camera_pose(pose))
         self._set_lights(pose, float(light_scale), np.asarray(light_tint, dtype=np.float64))
-        self._place_robots(robots)
+        self._place_dynamic(robots, occluders)
+        self._show_variant(variant)
         color, z = self._gl.render(self._scene, flags=self._flags)
         rgb = np.ascontiguousarray(color[..., :3])
         inst = self._render_ids(pose, robots) if ids else None
         return RenderResult(rgb=rgb, depth_m=z.astype(np.float32, copy=False) if depth else None, instance_id=inst)
 
-    def render_depth(self, pose: Pose, robots: Sequence[Pose] = ()) -> np.ndarray:
+    def render_depth(
+        self, pose: Pose, robots: Sequence[Pose] = (), occluders: Sequence[tuple[float, float, float]] = (),
+        variant: str = "default",
+    ) -> np.ndarray:
         """Depth only (faster): (H, W) float32 metres along the optical axis, 0 = no hit."""
         self._scene.set_pose(self._camera, _gl_camera_pose(pose))
-        self._place_robots(robots)
+        self._place_dynamic(robots, occluders)
+        self._show_variant(variant)
         z = self._gl.render(self._scene, flags=self._flags | pyrender.RenderFlags.DEPTH_ONLY)
         return z.astype(np.float32, copy=False)
 
@@ -328,9 +407,9 @@ class Renderer:
             for i, (_, mesh) in enumerate(self._items, start=1):
                 seg[s.add(pyrender.Mesh(merge_by_material([("m", mesh)], self._double_sided)))] = _id_color(i)
             robot_nodes = []
-            if self._robot_mesh is not None:
+            if self.robot_mesh is not None:
                 for k in range(len(self._robot_nodes)):
-                    prims = merge_by_material([("robot", self._robot_mesh)])
+                    prims = merge_by_material([("robot", self.robot_mesh)])
                     node = s.add(pyrender.Mesh(prims), pose=_PARKED.copy())
                     seg[node] = _id_color(ROBOT_INSTANCE_BASE + k)
                     robot_nodes.append(node)

@@ -1,0 +1,264 @@
+"""``covpr-sim generate``: from a DatasetSpec to a complete dataset folder (DESIGN.md section 4).
+
+Work is cut into units that depend only on the spec: one *scene unit* per scene (build it, write its
+files, choose its database poses), then *render units* of up to ``DB_CHUNK`` database frames or
+``QUERY_CHUNK`` query groups. Every unit seeds its own generators from the spec seed and its ids
+(:func:`covpr_sim.records.derive_seed`), so the bytes written never depend on the number of workers or the
+order in which units finish. Units run in worker processes (spawn; one GL context each), stream their
+images to disk and return only records, so memory does not grow with the dataset.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .errors import UsageError
+from .imageio import encode_depth_png, encode_rgb_png
+from .records import (
+    DATABASE_DEPTH,
+    DATABASE_RGB,
+    QUERY_DEPTH,
+    QUERY_RGB,
+    Frame,
+    Manifest,
+    Pose,
+    QueryGroup,
+    derive_seed,
+)
+from .spec import DatasetSpec, spec_from_data
+from .writer import finish, load_unit, prepare_output, save_unit, write_bytes
+
+DB_CHUNK = 64
+QUERY_CHUNK = 8
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One piece of work. kind: "scene", "db" or "q"; [start, stop) indexes database frames or groups."""
+
+    split: str
+    scene_id: str
+    scene_index: int
+    kind: str
+    start: int = 0
+    stop: int = 0
+
+    @property
+    def unit_id(self) -> str:
+        return f"{self.scene_id}/{self.kind}_{self.start:06d}"
+
+
+def queries_per_scene(total: int, num_scenes: int) -> list[int]:
+    """Spread ``total`` groups over scenes: the first ``total % n`` scenes get one more."""
+    return [total // num_scenes + (i < total % num_scenes) for i in range(num_scenes)]
+
+
+def scene_units(spec: DatasetSpec) -> list[Unit]:
+    units, index = [], 0
+    for split, ids in spec.scene_ids().items():
+        for sid in ids:
+            units.append(Unit(split, sid, index, "scene"))
+            index += 1
+    return units
+
+
+def render_units(spec: DatasetSpec, scene: Unit, num_db: int) -> list[Unit]:
+    n_scenes = getattr(spec.scenes, scene.split)
+    local = int(scene.scene_id.rsplit("_", 1)[1])
+    nq = queries_per_scene(getattr(spec.queries, scene.split), n_scenes)[local]
+    units = [Unit(scene.split, scene.scene_id, scene.scene_index, "db", a, min(a + DB_CHUNK, num_db))
+             for a in range(0, num_db, DB_CHUNK)]
+    units += [Unit(scene.split, scene.scene_id, scene.scene_index, "q", a, min(a + QUERY_CHUNK, nq))
+              for a in range(0, nq, QUERY_CHUNK)]
+    return units
+
+
+# --- work done inside workers ---------------------------------------------------------------------------
+
+_CACHE: dict[str, Any] = {}
+
+
+def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
+    """(asset, renderer, placer) of the unit's scene, kept for the next unit of the same scene."""
+    if _CACHE.get("scene_id") != unit.scene_id:
+        old = _CACHE.pop("renderer", None)
+        if old is not None:
+            old.close()
+        _CACHE.clear()
+        from .placement.queries import GroupPlacer
+        from .render.renderer import PointLight, Renderer
+        from .scene_asset import build_scene_asset, moved_variant
+
+        asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
+        lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in asset.lights]
+        renderer = Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, camera_height_m=spec.camera.height_m,
+                            robot_body=_robot_body(spec), max_robots=max(spec.robots.team_size),
+                            max_occluders=max(spec.robots.team_size) if spec.appearance.occluder_prob > 0 else 0,
+                            double_sided=asset.double_sided)
+        moved = moved_variant(asset, spec)
+        if moved is not None:
+            renderer.add_variant("moved", moved[0])
+        placer = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer)
+        _CACHE.update(scene_id=unit.scene_id, asset=asset, renderer=renderer, placer=placer)
+    return _CACHE["asset"], _CACHE["renderer"], _CACHE["placer"]
+
+
+def _robot_body(spec: DatasetSpec):
+    from .render.renderer import RobotBody
+
+    return RobotBody(radius_m=min(spec.robots.radius_m, 0.5))
+
+
+def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str) -> dict[str, Any]:
+    """Build the scene, write scene.json / scene.glb / free_space.npz, choose the database poses."""
+    from .placement.database import grid_poses, trajectory_poses
+    from .scene_asset import build_scene_asset, write_scene_files
+
+    asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
+    hashes: dict[str, str] = {}
+    write_scene_files(asset, out, hashes)
+    rng = np.random.default_rng(derive_seed(spec.seed, unit.scene_id, "database"))
+    place = grid_poses if spec.database.mode == "grid" else trajectory_poses
+    poses = place(asset.free, spec.database, spec.camera, rng)
+    return {"files": hashes, "database": [p.to_dict() for p in poses]}
+
+
+def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str, db: list[Pose]) -> dict[str, Any]:
+    """Render database frames [start, stop) or query groups [start, stop) of one scene and write them."""
+    db_xy = np.array([[p.x_m, p.y_m] for p in db]).reshape(-1, 2)
+    _, renderer, placer = _scene_runtime(spec, unit, mesh_base_dir, db_xy)
+    hashes: dict[str, str] = {}
+    records: list[dict[str, Any]] = []
+    sid, split = unit.scene_id, unit.split
+    if unit.kind == "db":
+        for k in range(unit.start, unit.stop):
+            fid = f"{sid}_d{k:05d}"
+            res = renderer.render(db[k], depth=spec.depth)
+            rgb = DATABASE_RGB.format(split=split, scene_id=sid, frame_id=fid)
+            write_bytes(out, rgb, encode_rgb_png(res.rgb), hashes)
+            depth = None
+            if spec.depth:
+                depth = DATABASE_DEPTH.format(split=split, scene_id=sid, frame_id=fid)
+                write_bytes(out, depth, encode_depth_png(res.depth_m), hashes)
+            records.append(Frame(fid, sid, 0, db[k], rgb, depth).to_dict())
+    else:
+        for q in range(unit.start, unit.stop):
+            qid = f"{sid}_q{q:05d}"
+            g = placer.place(q, np.random.default_rng(derive_seed(spec.seed, sid, "query", q)))
+            agents = []
+            for k, pose in enumerate(g.poses):
+                rgb = QUERY_RGB.format(split=split, scene_id=sid, query_id=qid, agent=k)
+                write_bytes(out, rgb, encode_rgb_png(g.rgb[k]), hashes)
+                depth = None
+                if spec.depth:
+                    depth = QUERY_DEPTH.format(split=split, scene_id=sid, query_id=qid, agent=k)
+                    write_bytes(out, depth, encode_depth_png(g.depth[k]), hashes)
+                agents.append(Frame(f"{qid}_a{k}", sid, k, pose, rgb, depth))
+            group = QueryGroup(qid, sid, tuple(agents), g.distance_m, g.geodesic_m, g.sees, g.overlap, g.condition)
+            records.append(group.to_dict())
+    return {"files": hashes, "records": records}
+
+
+def _worker_entry(spec_data: dict, unit: Unit, out: str, mesh_base_dir: str, db: list[dict] | None):
+    spec = spec_from_data(spec_data)
+    if unit.kind == "scene":
+        return run_scene_unit(spec, unit, Path(out), mesh_base_dir)
+    return run_render_unit(spec, unit, Path(out), mesh_base_dir, [Pose.from_dict(p) for p in db])
+
+
+# --- orchestration ---------------------------------------------------------------------------------------
+
+
+def generate(
+    spec: DatasetSpec,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    resume: bool = False,
+    mesh_base_dir: str = ".",
+    progress: bool = True,
+) -> Manifest:
+    """Build the dataset described by ``spec`` into ``out``; return its manifest.
+
+    workers : worker processes (1 = in this process). resume : continue an interrupted run.
+    mesh_base_dir : folder that relative ``scenes.meshes`` paths are relative to (the spec's folder).
+    """
+    if workers < 1 or workers > 64:
+        raise UsageError(f"--workers: expected 1..64, got {workers}")
+    out = Path(out)
+    sha = spec.sha256()
+    if prepare_output(out, sha, resume):
+        from .records import read_manifest
+
+        return read_manifest(out)
+    data = spec.to_data()
+    from tqdm import tqdm
+
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+
+    def run(units: list[Unit], extra) -> dict[str, dict]:
+        """Run units not finished yet (in parallel when a pool exists); return unit_id -> result."""
+        results, todo = {}, []
+        for u in units:
+            r = load_unit(out, u.unit_id)
+            if r is None:
+                todo.append(u)
+            else:
+                results[u.unit_id] = r
+        bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=extra["desc"], disable=not progress,
+                   unit="unit", leave=False)
+        if pool is None:
+            for u in todo:
+                r = _worker_entry(data, u, str(out), mesh_base_dir, extra["db"](u))
+                save_unit(out, u.unit_id, r)
+                results[u.unit_id] = r
+                bar.update()
+        else:
+            futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, extra["db"](u)): u for u in todo}
+            try:
+                for fut in as_completed(futures):
+                    u = futures[fut]
+                    r = fut.result()
+                    save_unit(out, u.unit_id, r)
+                    results[u.unit_id] = r
+                    bar.update()
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+        bar.close()
+        return results
+
+    try:
+        scenes = scene_units(spec)
+        scene_res = run(scenes, {"desc": "scenes", "db": lambda u: None})
+        db_of = {s.scene_id: scene_res[s.unit_id]["database"] for s in scenes}
+        units = [u for s in scenes for u in render_units(spec, s, len(db_of[s.scene_id]))]
+        render_res = run(units, {"desc": "images", "db": lambda u: db_of[u.scene_id]})
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    files: dict[str, str] = {}
+    database: dict[str, list[Frame]] = {}
+    queries: dict[str, list[QueryGroup]] = {}
+    for s in scenes:
+        files.update(scene_res[s.unit_id]["files"])
+    for u in units:
+        r = render_res[u.unit_id]
+        files.update(r["files"])
+        if u.kind == "db":
+            database.setdefault(u.split, []).extend(Frame.from_dict(d) for d in r["records"])
+        else:
+            queries.setdefault(u.split, []).extend(QueryGroup.from_dict(d) for d in r["records"])
+    return finish(out, name=spec.name, code_version=__version__, spec=data, spec_sha=sha, seed=spec.seed,
+                  splits=spec.scene_ids(), database=database, queries=queries, files=files)
+

@@ -1,0 +1,1 @@
+"""Where robots stand: database poses, query groups (ego + collaborators), and who sees whom."""

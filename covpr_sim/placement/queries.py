@@ -1,0 +1,215 @@
+"""Query groups: an ego robot and its collaborators, placed and rendered together.
+
+Placement honours the spec exactly or fails loudly:
+- every camera stands in free space for the robot radius (in the moved variant too, when it is used);
+- robots keep 2 x radius + 5 cm between their centres (bodies never overlap);
+- each collaborator's distance to the ego (Euclidean or geodesic) lies in the group's range;
+- ``visible`` / ``occluded``: the ego sees all / none of the collaborators' bodies in the final images;
+- the ego has a database image within the positive radius.
+After ``queries.max_tries`` failed attempts a :class:`PlacementError` names the scene and the request.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..appearance import AppearanceDraw, draw_appearance, occluder_xy
+from ..geometry import forward_vector, yaw_towards
+from ..records import Pose
+from ..spec import DatasetSpec
+from .visibility import MIN_VISIBLE_POINTS, overlap_fraction, sees_matrix, visible_points
+
+CLEARANCE_M = 0.05
+PERSON_RADIUS_M = 0.22
+
+
+class PlacementError(ValueError):
+    """The scene cannot host the requested query group (message names scene, keys and values)."""
+
+
+@dataclass(frozen=True)
+class RenderedGroup:
+    """A placed and rendered query group (images in memory until the writer streams them out).
+
+    poses : agent poses, ego first. rgb / depth : per agent (H, W, 3) uint8 / (H, W) float32 metres.
+    """
+
+    poses: tuple[Pose, ...]
+    distance_m: tuple[float, ...]
+    geodesic_m: tuple[float, ...]
+    sees: tuple[tuple[bool, ...], ...]
+    overlap: tuple[float, ...]
+    condition: dict
+    rgb: tuple[np.ndarray, ...]
+    depth: tuple[np.ndarray, ...]
+
+
+class GroupPlacer:
+    """Places and renders the query groups of one scene.
+
+    grid       : free space for the robot radius (``scenes.OccupancyGrid``); moved_grid likewise for the
+                 moved variant (or None).
+    db_xy      : (M, 2) database positions of the scene, metres.
+    renderer   : a covpr_sim Renderer of the scene (variant "moved" present when moved_grid is not None).
+    """
+
+    def __init__(self, spec: DatasetSpec, scene_id: str, grid, moved_grid, db_xy: np.ndarray, renderer) -> None:
+        from scipy.spatial import cKDTree
+
+        self.spec, self.scene_id, self.grid, self.moved_grid = spec, scene_id, grid, moved_grid
+        self.renderer = renderer
+        self.intr = spec.camera.intrinsics
+        self.body_points = _body_points(renderer)
+        cells = np.argwhere(grid.free)
+        xy = grid.cell_to_world(cells)
+        if len(db_xy) == 0:
+            raise PlacementError(f"scene {scene_id}: no database poses, so no query has a positive")
+        near = cKDTree(db_xy).query(xy, k=1, distance_upper_bound=spec.queries.positive_radius_m)[0]
+        ok = np.isfinite(near)
+        self.cells, self.cell_xy = cells, xy
+        self.ego_ok = ok & (self._free_in(moved_grid, xy) if moved_grid is not None else True)
+        if not self.ego_ok.any():
+            raise PlacementError(f"scene {scene_id}: no free position within queries.positive_radius_m = "
+                                 f"{spec.queries.positive_radius_m} m of a database image")
+        span = np.ptp(xy, axis=0) if len(xy) else np.zeros(2)
+        self.max_extent_m = float(np.hypot(*span))
+
+    @staticmethod
+    def _free_in(grid, xy: np.ndarray) -> np.ndarray:
+        return grid.is_free(xy) if grid is not None else np.ones(len(xy), dtype=bool)
+
+    # ------------------------------------------------------------------------------------------------------
+    def place(self, q: int, rng: np.random.Generator) -> RenderedGroup:
+        """Place and render query group ``q`` of this scene, using only ``rng``."""
+        spec, qs = self.spec, self.spec.queries
+        team = spec.robots.team_size[q % len(spec.robots.team_size)]
+        (lo, hi), bin_m = qs.distance_range(q)
+        if team > 1 and lo > self.max_extent_m:
+            raise PlacementError(
+                f"scene {self.scene_id} cannot host queries.distance_m [{lo:g}, {hi:g}] m: its free space spans "
+                f"only {self.max_extent_m:.1f} m (choose a larger scene family or a smaller distance)")
+        app = draw_appearance(spec.appearance, rng, team, can_move=self.moved_grid is not None)
+        grid_q = self.moved_grid if app.moved else self.grid
+        variant = "moved" if app.moved else "default"
+        pitch = math.radians(spec.camera.pitch_deg)
+        ego_idx = np.flatnonzero(self.ego_ok)
+        for _ in range(qs.max_tries):
+            exy = self.cell_xy[ego_idx[rng.integers(len(ego_idx))]]
+            ego = Pose(round(float(exy[0]), 4), round(float(exy[1]), 4), spec.camera.height_m,
+                       round(float(rng.uniform(-math.pi, math.pi)), 6), pitch)
+            geo = self.grid.geodesic_from(exy[None])  if team > 1 else None
+            poses = [ego] if team == 1 else self._collaborators(ego, team - 1, lo, hi, geo, grid_q, variant, rng)
+            if poses is None:
+                continue
+            group = self._render(poses, app, variant, grid_q, rng)
+            if group is None:
+                continue
+            dist = tuple(round(math.hypot(p.x_m - ego.x_m, p.y_m - ego.y_m), 6) for p in poses[1:])
+            geod = tuple(self._geodesic_at(geo, p) for p in poses[1:])
+            cond = {"team_size": team, "light_scale": app.light_scale, "light_changed": app.light_changed,
+                    "moved": app.moved, "occluders": group[2], "occluder": group[2] > 0}
+            if bin_m is not None:
+                cond["distance_bin_m"] = bin_m
+            rgb, depth, _, sees, overlap = group
+            return RenderedGroup(tuple(poses), dist, geod, sees, overlap, cond, rgb, depth)
+        raise PlacementError(
+            f"scene {self.scene_id} cannot host query group {q}: no placement with queries.distance_m "
+            f"[{lo:g}, {hi:g}] m ({qs.measure}), visibility {qs.visibility!r} and team size {team} after "
+            f"queries.max_tries = {qs.max_tries} attempts")
+
+    def _geodesic_at(self, geo, p: Pose) -> float:
+        rc = self.grid.world_to_cell(np.array([[p.x_m, p.y_m]]))[0]
+        v = float(geo[rc[0], rc[1]])
+        return round(v, 6) if math.isfinite(v) else math.inf
+
+    def _collaborators(self, ego: Pose, n: int, lo: float, hi: float, geo, grid_q, variant: str, rng):
+        """Collaborator poses satisfying distance, clearance and the visibility requirement, or None."""
+        spec, qs = self.spec, self.spec.queries
+        exy = np.array([ego.x_m, ego.y_m])
+        d = geo[self.cells[:, 0], self.cells[:, 1]] if qs.measure == "geodesic" else np.hypot(
+            *(self.cell_xy - exy).T)
+        cand = np.flatnonzero((d >= lo) & (d <= hi) & self._free_in(grid_q, self.cell_xy))
+        if len(cand) == 0:
+            return None
+        ego_depth = None
+        if qs.visibility != "any" or qs.heading == "shared":
+            ego_depth = self.renderer.render_depth(ego, variant=variant)
+        target = None
+        if qs.heading == "shared":
+            c = ego_depth[self.intr.height // 2, self.intr.width // 2]
+            target = np.array(ego.position) + forward_vector(ego) * (float(c) if c > 0 else 3.0)
+        min_sep = 2 * spec.robots.radius_m + CLEARANCE_M
+        jitter = math.radians(qs.heading_jitter_deg)
+        poses = [ego]
+        for _ in range(n):
+            placed = None
+            for idx in rng.permutation(cand)[:50]:
+                xy = self.cell_xy[idx]
+                if any(math.hypot(xy[0] - p.x_m, xy[1] - p.y_m) < min_sep for p in poses):
+                    continue
+                if qs.heading == "same":
+                    yaw = ego.yaw_rad + rng.uniform(-jitter, jitter)
+                elif qs.heading == "random":
+                    yaw = rng.uniform(-math.pi, math.pi)
+                else:
+                    yaw = yaw_towards(xy, target[:2]) + rng.uniform(-jitter, jitter)
+                p = Pose(round(float(xy[0]), 4), round(float(xy[1]), 4), ego.z_m,
+                         round(math.remainder(float(yaw), 2 * math.pi), 6), ego.pitch_rad)
+                if qs.visibility != "any":
+                    seen = self._ego_sees(ego, ego_depth, p)
+                    if seen != (qs.visibility == "visible"):
+                        continue
+                placed = p
+                break
+            if placed is None:
+                return None
+            poses.append(placed)
+        return poses
+
+    def _ego_sees(self, ego: Pose, ego_depth: np.ndarray, other: Pose) -> bool:
+        from ..render.renderer import floor_pose
+
+        m = floor_pose(other.x_m, other.y_m, other.yaw_rad)
+        pts = self.body_points @ m[:3, :3].T + m[:3, 3]
+        return int(visible_points(pts, ego, ego_depth, self.intr).sum()) >= MIN_VISIBLE_POINTS
+
+    def _render(self, poses: list[Pose], app: AppearanceDraw, variant: str, grid_q, rng):
+        """Render every agent; None if the final images break the visibility requirement."""
+        spec = self.spec
+        occluders = []
+        min_sep = spec.robots.radius_m + PERSON_RADIUS_M + CLEARANCE_M
+        for p, dist, off in zip(poses, app.occluder_m, app.occluder_offset_m, strict=True):
+            if dist is None:
+                continue
+            xy = occluder_xy(p.x_m, p.y_m, p.yaw_rad, dist, off)
+            if not grid_q.is_free(np.array([xy]))[0]:
+                continue  # would stand inside a wall or furniture
+            if any(math.hypot(xy[0] - o.x_m, xy[1] - o.y_m) < min_sep for o in poses):
+                continue
+            occluders.append((round(xy[0], 4), round(xy[1], 4), round(float(rng.uniform(-math.pi, math.pi)), 6)))
+        rgbs, depths = [], []
+        for k, p in enumerate(poses):
+            others = [o for j, o in enumerate(poses) if j != k] if spec.robots.bodies else []
+            res = self.renderer.render(p, robots=others, occluders=occluders, light_scale=app.light_scale,
+                                       light_tint=app.light_tint, variant=variant)
+            rgbs.append(res.rgb)
+            depths.append(res.depth_m)
+        sees = sees_matrix(poses, depths, self.body_points, self.intr)
+        vis = spec.queries.visibility
+        if vis != "any" and len(poses) > 1:
+            ego_row = sees[0][1:]
+            if (vis == "visible" and not all(ego_row)) or (vis == "occluded" and any(ego_row)):
+                return None
+        overlap = tuple(overlap_fraction(poses[0], depths[0], poses[n], depths[n], self.intr)
+                        for n in range(1, len(poses)))
+        return tuple(rgbs), tuple(depths), len(occluders), sees, overlap
+
+
+def _body_points(renderer) -> np.ndarray:
+    from ..render.renderer import RobotBody, body_sample_points
+
+    mesh = renderer.robot_mesh if renderer.robot_mesh is not None else RobotBody().mesh(1.0)
+    return body_sample_points(mesh)

@@ -1,0 +1,78 @@
+"""One scene as the simulator uses it, whether procedural or an external scan, and its files on disk.
+
+A :class:`SceneAsset` is everything needed to place robots and render: the mesh, the lights, the free space
+for the robot radius, and (for procedural scenes) the layout that rebuilds the mesh exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import scenes
+
+from .records import FREE_SPACE_NPZ, SCENE_GLB, SCENE_JSON, derive_seed, dumps
+from .spec import DatasetSpec, resolve_mesh
+
+
+@dataclass(frozen=True)
+class SceneAsset:
+    """scene_id; mesh : trimesh.Scene (world frame, Z up); lights : scene lights (position_m, color,
+    intensity); free : scenes.OccupancyGrid for the robot radius (one connected component);
+    layout : the procedural layout, or None for an external scan; double_sided : draw back faces."""
+
+    scene_id: str
+    mesh: object
+    lights: tuple
+    free: object
+    layout: object | None
+    double_sided: bool
+    source: str
+
+
+def build_scene_asset(spec: DatasetSpec, scene_id: str, index: int, mesh_base_dir: str = ".") -> SceneAsset:
+    """Build scene ``index`` (in train, val, test order) of the spec; seeded by the spec seed and scene id."""
+    r = spec.robots.radius_m
+    if spec.scenes.family == "mesh":
+        path = resolve_mesh(mesh_base_dir, spec.scenes.meshes[index])
+        ext = scenes.load_external(path, up_axis=spec.scenes.up_axis, robot_radius_m=r,
+                                   camera_height_m=spec.camera.height_m)
+        return SceneAsset(scene_id, ext.mesh, (), ext.free, None, True, os.path.basename(path))
+    sspec = scenes.load_preset(spec.scenes.family, spec.scenes.overrides)
+    layout = scenes.generate_layout(sspec, np.random.default_rng(derive_seed(spec.seed, scene_id, "layout")))
+    free = scenes.free_space(layout, r).largest_component()
+    return SceneAsset(scene_id, scenes.build_mesh(layout), tuple(layout.lights), free, layout, False,
+                      spec.scenes.family)
+
+
+def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object] | None:
+    """(mesh, free grid) of the scene with furniture moved, or None when the scene has no layout."""
+    if asset.layout is None or spec.appearance.move_prob == 0:
+        return None
+    a = spec.appearance
+    rng = np.random.default_rng(derive_seed(spec.seed, asset.scene_id, "moved"))
+    moved = scenes.perturb_layout(asset.layout, rng, a.move_fraction, a.move_shift_m, np.radians(a.move_rotate_deg))
+    return scenes.build_mesh(moved), scenes.free_space(moved, spec.robots.radius_m)
+
+
+def write_scene_files(asset: SceneAsset, root: str | os.PathLike, hashes: dict[str, str]) -> None:
+    """Write scene.json, scene.glb and free_space.npz (deterministic bytes) and record their sha256."""
+    from .records import sha256_file
+
+    sid = asset.scene_id
+    scene_json = asset.layout.to_json() if asset.layout is not None else dumps(
+        {"kind": "external", "source": asset.source})
+    paths = {SCENE_JSON: scene_json.encode("utf-8"), SCENE_GLB: asset.mesh.export(file_type="glb")}
+    for template, data in paths.items():
+        rel = template.format(scene_id=sid)
+        p = Path(root) / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(data)
+        hashes[rel] = hashlib.sha256(data).hexdigest()
+    rel = FREE_SPACE_NPZ.format(scene_id=sid)
+    asset.free.save_npz(Path(root) / rel)
+    hashes[rel] = sha256_file(Path(root) / rel)

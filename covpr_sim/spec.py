@@ -1,0 +1,280 @@
+"""DatasetSpec: what ``covpr-sim generate`` builds, read strictly from TOML (``datasets/*.toml``).
+
+Every field is documented where it is declared; units are in the names (``_m`` metres, ``_deg`` degrees).
+The resolved spec (defaults filled in, ``--set`` overrides applied) is stored in the manifest, and its
+sha256 identifies the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from .records import (
+    CameraIntrinsics,
+    ConfigError,
+    RecordError,
+    apply_overrides,
+    dumps,
+    from_mapping,
+    load_toml,
+    to_mapping,
+)
+
+
+def _check(cond: bool, key: str, allowed: str, value: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{key}: expected {allowed}, got {value!r}")
+
+
+def _check_range(key: str, pair: tuple[float, float], lo: float = 0.0) -> None:
+    a, b = pair
+    _check(a >= lo and b >= a, key, f"[min, max] with {lo} <= min <= max", list(pair))
+
+
+@dataclass(frozen=True)
+class ScenesSpec:
+    """Which scenes, and how many per split (splits are disjoint by scene)."""
+
+    family: str = "apartment"
+    """A ``scenes`` family (apartment, office, hall), or "mesh" to use the files in ``meshes``."""
+    train: int = 1
+    """Number of training scenes."""
+    val: int = 0
+    """Number of validation scenes."""
+    test: int = 1
+    """Number of test scenes."""
+    overrides: dict = field(default_factory=dict)
+    """Scene spec overrides passed to ``scenes.load_preset`` (e.g. ``{aliasing = 0.5}``)."""
+    meshes: tuple[str, ...] = ()
+    """External scans (.glb/.obj/.ply) when family = "mesh", assigned to train, val, test in order."""
+    up_axis: Literal["y", "z"] = "z"
+    """Up axis of the external scans (glTF/Gibson/Replica exports are often y-up)."""
+
+    def __post_init__(self) -> None:
+        for split in ("train", "val", "test"):
+            n = getattr(self, split)
+            _check(0 <= n <= 1000, f"scenes.{split}", "a scene count in 0..1000", n)
+        _check(self.train + self.val + self.test > 0, "scenes", "at least one scene", 0)
+        if self.family == "mesh":
+            _check(len(self.meshes) == self.train + self.val + self.test, "scenes.meshes",
+                   "one mesh path per scene (train + val + test)", list(self.meshes))
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """The robots' cameras (all robots share one camera model)."""
+
+    width: int = 200
+    """Image width in pixels."""
+    height: int = 200
+    """Image height in pixels."""
+    hfov_deg: float = 90.0
+    """Horizontal field of view in degrees, strictly between 0 and 180."""
+    height_m: float = 1.0
+    """Camera height above the floor, metres."""
+    pitch_deg: float = 0.0
+    """Camera pitch, degrees (positive looks up)."""
+
+    def __post_init__(self) -> None:
+        try:
+            CameraIntrinsics(self.width, self.height, self.hfov_deg)
+        except RecordError as e:
+            raise ConfigError(str(e)) from None
+        _check(0.1 <= self.height_m <= 2.5, "camera.height_m", "metres in 0.1..2.5", self.height_m)
+        _check(-60 <= self.pitch_deg <= 60, "camera.pitch_deg", "degrees in -60..60", self.pitch_deg)
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return CameraIntrinsics(self.width, self.height, self.hfov_deg)
+
+
+@dataclass(frozen=True)
+class RobotsSpec:
+    """The robot team."""
+
+    team_size: tuple[int, ...] = (2,)
+    """Robots per query group (ego + collaborators): one number, or a list cycled over the groups."""
+    radius_m: float = 0.25
+    """Robot footprint radius, metres: cameras keep this clearance from walls and furniture."""
+    bodies: bool = True
+    """Render the other robots' bodies so that robots can see each other."""
+
+    def __post_init__(self) -> None:
+        _check(len(self.team_size) > 0 and all(1 <= t <= 8 for t in self.team_size), "robots.team_size",
+               "robots per group in 1..8 (1 = the ego alone)", list(self.team_size))
+        _check(0.05 <= self.radius_m <= 1.0, "robots.radius_m", "metres in 0.05..1.0", self.radius_m)
+
+
+@dataclass(frozen=True)
+class DatabaseSpec:
+    """Single-robot database images with known poses."""
+
+    mode: Literal["grid", "trajectory"] = "grid"
+    """"grid": a lattice over the free space; "trajectory": poses along random paths through it."""
+    spacing_m: float = 1.0
+    """Grid spacing, or the step between trajectory poses, metres."""
+    headings: int = 4
+    """Headings per grid position (evenly spaced, with a per-scene random offset); ignored for trajectories."""
+    trajectories: int = 4
+    """Number of random trajectories per scene (mode = "trajectory")."""
+    trajectory_length_m: float = 30.0
+    """Length of each trajectory, metres."""
+
+    def __post_init__(self) -> None:
+        _check(0.2 <= self.spacing_m <= 10, "database.spacing_m", "metres in 0.2..10", self.spacing_m)
+        _check(1 <= self.headings <= 36, "database.headings", "an integer in 1..36", self.headings)
+        _check(1 <= self.trajectories <= 100, "database.trajectories", "an integer in 1..100", self.trajectories)
+        _check(self.trajectory_length_m > 0, "database.trajectory_length_m", "a positive length", self.trajectory_length_m)
+
+
+@dataclass(frozen=True)
+class QueriesSpec:
+    """Multi-robot query groups: an ego robot and its collaborators."""
+
+    train: int = 20
+    """Query groups in the training split (spread evenly over its scenes)."""
+    val: int = 0
+    """Query groups in the validation split."""
+    test: int = 20
+    """Query groups in the test split."""
+    positive_radius_m: float = 1.5
+    """The ego must have at least one database image within this distance."""
+    distance_m: tuple[float, float] = (0.5, 1.0)
+    """[d_min, d_max]: ego-to-collaborator distance, metres (ignored where distance_bins_m is set)."""
+    distance_bins_m: tuple[float, ...] = ()
+    """Sweep: groups cycle through these distances (metres); each collaborator stands within
+    bin_halfwidth_m of its group's bin, and the group's condition records ``distance_bin_m``."""
+    bin_halfwidth_m: float = 0.25
+    """Half-width of a distance bin, metres."""
+    measure: Literal["euclidean", "geodesic"] = "euclidean"
+    """How the collaborator distance is measured: straight line, or path length through free space."""
+    visibility: Literal["any", "visible", "occluded"] = "any"
+    """"visible": the ego sees every collaborator's body; "occluded": the ego sees none of them."""
+    heading: Literal["same", "random", "shared"] = "same"
+    """Collaborator heading: the ego's plus jitter, uniform, or facing the point the ego looks at."""
+    heading_jitter_deg: float = 15.0
+    """Uniform jitter, +- degrees, for heading = "same" and "shared"."""
+    max_tries: int = 200
+    """Placement attempts per query group before the scene is declared unable to host the request."""
+
+    def __post_init__(self) -> None:
+        for split in ("train", "val", "test"):
+            n = getattr(self, split)
+            _check(0 <= n <= 1_000_000, f"queries.{split}", "a count >= 0", n)
+        _check(self.positive_radius_m > 0, "queries.positive_radius_m", "a positive radius", self.positive_radius_m)
+        _check_range("queries.distance_m", self.distance_m)
+        _check(all(b > 0 for b in self.distance_bins_m), "queries.distance_bins_m", "positive distances",
+               list(self.distance_bins_m))
+        _check(0 < self.bin_halfwidth_m <= 2, "queries.bin_halfwidth_m", "metres in (0, 2]", self.bin_halfwidth_m)
+        _check(0 <= self.heading_jitter_deg <= 180, "queries.heading_jitter_deg", "degrees in 0..180",
+               self.heading_jitter_deg)
+        _check(1 <= self.max_tries <= 100_000, "queries.max_tries", "an integer in 1..100000", self.max_tries)
+
+    def distance_range(self, group_index: int) -> tuple[tuple[float, float], float | None]:
+        """([lo, hi] metres, bin or None) for the group with this index."""
+        if self.distance_bins_m:
+            b = self.distance_bins_m[group_index % len(self.distance_bins_m)]
+            return (max(b - self.bin_halfwidth_m, 0.0), b + self.bin_halfwidth_m), b
+        return self.distance_m, None
+
+
+@dataclass(frozen=True)
+class AppearanceSpec:
+    """Changes between database time and query time, each applied with its own probability per group."""
+
+    light_prob: float = 0.0
+    """Probability that a group's lighting differs from the database's."""
+    light_scale: tuple[float, float] = (0.6, 1.4)
+    """Range of the overall light intensity factor."""
+    light_tint: float = 0.15
+    """Maximum per-channel deviation of the light colour from white."""
+    move_prob: float = 0.0
+    """Probability that a group sees the scene with furniture and objects moved."""
+    move_fraction: float = 0.3
+    """Fraction of furniture items moved in the moved variant of a scene."""
+    move_shift_m: float = 0.3
+    """Largest furniture shift, metres."""
+    move_rotate_deg: float = 20.0
+    """Largest furniture rotation, degrees."""
+    occluder_prob: float = 0.0
+    """Probability, per agent, of a person-sized obstacle standing in front of its camera."""
+    occluder_distance_m: tuple[float, float] = (0.8, 2.0)
+    """Range of the occluder's distance in front of the camera, metres."""
+
+    def __post_init__(self) -> None:
+        for name in ("light_prob", "move_prob", "occluder_prob", "move_fraction"):
+            v = getattr(self, name)
+            _check(0.0 <= v <= 1.0, f"appearance.{name}", "a probability in [0, 1]", v)
+        _check_range("appearance.light_scale", self.light_scale, lo=0.05)
+        _check(0 <= self.light_tint <= 0.5, "appearance.light_tint", "a value in [0, 0.5]", self.light_tint)
+        _check(0 <= self.move_shift_m <= 2, "appearance.move_shift_m", "metres in [0, 2]", self.move_shift_m)
+        _check(0 <= self.move_rotate_deg <= 180, "appearance.move_rotate_deg", "degrees in [0, 180]",
+               self.move_rotate_deg)
+        _check_range("appearance.occluder_distance_m", self.occluder_distance_m, lo=0.3)
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """A whole dataset: scenes, camera, robots, database, queries, appearance change, seed."""
+
+    name: str = "dataset"
+    """Dataset name (recorded in the manifest)."""
+    seed: int = 0
+    """Root seed: every scene and item derives its own seed from it."""
+    depth: bool = False
+    """Also write 16-bit depth PNGs (millimetres) next to every RGB image."""
+    scenes: ScenesSpec = field(default_factory=ScenesSpec)
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    robots: RobotsSpec = field(default_factory=RobotsSpec)
+    database: DatabaseSpec = field(default_factory=DatabaseSpec)
+    queries: QueriesSpec = field(default_factory=QueriesSpec)
+    appearance: AppearanceSpec = field(default_factory=AppearanceSpec)
+
+    def __post_init__(self) -> None:
+        _check(0 <= self.seed < 2**63, "seed", "an integer in 0..2^63-1", self.seed)
+        min_sep = 2 * self.robots.radius_m
+        if max(self.robots.team_size) > 1:
+            hi = (max(self.queries.distance_bins_m) + self.queries.bin_halfwidth_m
+                  if self.queries.distance_bins_m else self.queries.distance_m[1])
+            _check(hi > min_sep, "queries.distance_m", f"a maximum above 2 x robots.radius_m = {min_sep:g} m "
+                   "(robot bodies cannot overlap)", hi)
+        for split in ("train", "val", "test"):
+            nq, ns = getattr(self.queries, split), getattr(self.scenes, split)
+            _check(nq == 0 or ns > 0, f"queries.{split}", f"0 when scenes.{split} = 0", nq)
+
+    def to_data(self) -> dict[str, Any]:
+        return to_mapping(self)
+
+    def sha256(self) -> str:
+        return hashlib.sha256(dumps(self.to_data()).encode()).hexdigest()
+
+    def scene_ids(self) -> dict[str, tuple[str, ...]]:
+        """Split -> scene ids, e.g. ``{"train": ("train_000", ...), ...}`` (disjoint by construction)."""
+        return {s: tuple(f"{s}_{i:03d}" for i in range(getattr(self.scenes, s)))
+                for s in ("train", "val", "test") if getattr(self.scenes, s) > 0}
+
+
+def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> DatasetSpec:
+    """Read ``path`` strictly, apply ``--set`` overrides, check every value (mesh files must exist,
+    relative to the spec file's folder). Mesh paths stay as written, so no machine path enters a dataset."""
+    data = apply_overrides(load_toml(path), overrides)
+    spec = from_mapping(DatasetSpec, data)
+    base = os.path.dirname(os.path.abspath(path))
+    for m in spec.scenes.meshes:
+        _check(os.path.isfile(resolve_mesh(base, m)), "scenes.meshes", "paths of existing mesh files", m)
+    return spec
+
+
+def resolve_mesh(base_dir: str | os.PathLike, mesh: str) -> str:
+    """A spec's mesh path, resolved against the folder of the spec file."""
+    return mesh if os.path.isabs(mesh) else os.path.normpath(os.path.join(base_dir, mesh))
+
+
+def spec_from_data(data: dict[str, Any]) -> DatasetSpec:
+    """Rebuild a resolved spec (e.g. from a manifest)."""
+    return from_mapping(DatasetSpec, data)
+
