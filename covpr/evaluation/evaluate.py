@@ -154,3 +154,34 @@ def write_results(out_dir: str | os.PathLike, result: EvalResult, extra: Mapping
 def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
     with open(path, encoding="utf-8") as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
+                        out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
+                        batch_size: int | None = None) -> tuple[EvalResult, Path]:
+    """Load a checkpoint (its stored config builds the model), evaluate ``methods`` on ``split`` and write
+    the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded."""
+    from ..data.reader import open_split
+    from ..errors import UsageError
+    from ..models.placenet import PlaceNet
+    from ..training.checkpoint import load_checkpoint, load_model_state
+
+    if threshold_m is not None and not threshold_m > 0:
+        raise UsageError(f"--threshold-m: must be > 0, got {threshold_m}")
+    if batch_size is not None and batch_size <= 0:
+        raise UsageError(f"--batch-size: must be > 0, got {batch_size}")
+    ck = load_checkpoint(checkpoint)
+    cfg = ck.config
+    model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
+    load_model_state(model, ck)
+    data = open_split(data_root, split)
+    e = cfg.eval
+    thr = e.threshold_m if threshold_m is None else float(threshold_m)
+    res, _ = evaluate_model(model, data, methods, cfg.data.image_size, e.ks, thr, batch_size or e.batch_size,
+                            e.reorder_depth)
+    extra = {"split": split, "train_fusion": cfg.train.fusion, "checkpoint": str(checkpoint),
+             "checkpoint_epoch": ck.epoch, "dataset": data.manifest.name,
+             "model": {"layer": cfg.model.layer, "num_clusters": cfg.model.num_clusters,
+                       "image_size": cfg.data.image_size}}
+    path = write_results(out_dir, res, extra, title=f"{split} split, trained with fusion = {cfg.train.fusion}")
+    return res, path

@@ -1,0 +1,34 @@
+"""``covpr eval --checkpoint CKPT --data DIR --methods single,avg,reorder,srf,srf-cluster --out DIR``."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..config import EVAL_METHODS
+from ._common import parse_methods, prepare_out
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="recall@K of every method on one split -> metrics.json")
+    p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train")
+    p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
+    p.add_argument("--methods", default=",".join(EVAL_METHODS), help=f"comma-separated: {', '.join(EVAL_METHODS)}")
+    p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md, per_query.jsonl")
+    p.add_argument("--split", default="test", help="split to evaluate (default test)")
+    p.add_argument("--threshold-m", type=float, default=None, help="correct within this distance of the ego (m); "
+                   "default: the checkpoint's eval.threshold_m")
+    p.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..evaluation.evaluate import evaluate_checkpoint
+
+    methods = parse_methods(args.methods, EVAL_METHODS)
+    out = prepare_out(args.out, args.force)
+    res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
+                                    threshold_m=args.threshold_m, batch_size=args.batch_size)
+    best = ", ".join(f"{m} {r[1]:.3f}" for m, r in res.recall.items())
+    print(f"recall@1 on {res.num_queries} {args.split} queries: {best}; wrote {path}")
+    return 0

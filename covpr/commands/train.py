@@ -1,0 +1,43 @@
+"""``covpr train CONFIG.toml --data DIR --out RUN [--set k=v] [--resume | --force]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import UsageError
+from ._common import prepare_out
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train NetVLAD (+ fusion) with hard-negative mining")
+    p.add_argument("config", help="config TOML file, or a preset name: smoke, cpu, paper")
+    p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
+    p.add_argument("--out", required=True, help="run folder: config.toml, checkpoints/, log.jsonl, metrics.json")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override a config field")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from checkpoints/last.pt")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import load_config
+    from ..training.trainer import CKPT_DIR, train
+
+    if args.resume and args.force:
+        raise UsageError("--resume and --force exclude each other")
+    if args.resume:
+        last = Path(args.out) / CKPT_DIR / "last.pt"
+        if not last.is_file():
+            raise UsageError(f"--resume: no {last} to continue from")
+        source = args.config
+        cfg = load_config(source, args.set)
+    else:
+        cfg = load_config(args.config, args.set)
+        prepare_out(args.out, args.force)
+    s = train(cfg, args.data, args.out, resume=args.resume, progress=False if args.no_progress else None)
+    r1 = "n/a" if s.best_recall_at_1 < 0 else f"{s.best_recall_at_1:.3f}"
+    print(f"trained {s.epochs} epoch(s) on {s.train_queries} queries ({s.images_per_s:.1f} img/s); "
+          f"best val recall@1 {r1} at epoch {s.best_epoch}; run in {args.out}")
+    return 0
