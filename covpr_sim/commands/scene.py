@@ -1,0 +1,143 @@
+"""``covpr-sim scene``: write one procedural scene (``--family F --seed S``) or an external scan
+(``--mesh PATH``) as scene.json (procedural only), scene.glb, free_space.npz, topdown.png and views.png."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UsageError
+from ..records import CameraIntrinsics, Pose
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("scene", help="write one procedural scene or an external scan with its free space")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--family", help="procedural family: apartment, office or hall")
+    src.add_argument("--mesh", help="external scan (.glb/.gltf/.obj/.ply)")
+    p.add_argument("--seed", type=int, default=0, help="layout seed (procedural)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a SceneSpec field")
+    p.add_argument("--up-axis", choices=("y", "z"), default="z", help="the scan's up axis (glTF files are y-up)")
+    p.add_argument("--robot-radius", type=float, default=0.25, help="robot radius for free space, metres")
+    p.add_argument("--resolution", type=float, default=0.05, help="free-space cell size, metres")
+    p.add_argument("--out", required=True, help="output folder (must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty folder")
+    p.add_argument("--views", type=int, default=6, help="views in views.png (0 = skip rendering)")
+    p.set_defaults(run=run)
+
+
+def _overrides(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"--set: expected key=value, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def view_poses(grid, layout, n: int, camera_height_m: float = 1.0) -> list[tuple[Pose, str]]:
+    """Up to n (pose, label): one per room (largest first), at the free cell nearest the room centre,
+    looking along the direction with the most free space; for scans, spread over the free space."""
+    free_xy = grid.free_xy()
+    if len(free_xy) == 0:
+        return []
+    picks: list[tuple[np.ndarray, str, np.ndarray]] = []
+    if layout is not None:
+        rooms = sorted(layout.rooms, key=lambda r: (-r.area_m2, r.room_id))
+        ids = layout.rooms_at(free_xy)
+        for room in rooms:
+            sel = free_xy[ids == room.room_id]
+            if len(sel) == 0:
+                continue
+            c = np.array([(room.rect[0] + room.rect[2]) / 2, (room.rect[1] + room.rect[3]) / 2])
+            corner = np.array([room.rect[0], room.rect[1]])
+            target = c + 0.6 * (corner - c)  # stand off-centre, look across the room
+            picks.append((sel[int(np.argmin(np.linalg.norm(sel - target, axis=1)))], f"{room.number} {room.name}", c))
+            if len(picks) == n:
+                break
+    else:
+        k = np.linspace(0, len(free_xy) - 1, num=min(n, len(free_xy))).astype(int)
+        centre = free_xy.mean(axis=0)
+        picks = [(free_xy[i], f"view {j}", centre) for j, i in enumerate(k)]
+    out = []
+    for xy, label, look_at in picks:
+        d = look_at - xy
+        if np.linalg.norm(d) > 0.3:
+            yaw = math.atan2(d[1], d[0])
+        else:  # at the centre already: look along the direction with the most free space
+            lengths = []
+            for cand in np.arange(8) * math.pi / 4:
+                steps = np.arange(1, 400)[:, None] * grid.resolution_m * np.array([math.cos(cand), math.sin(cand)])
+                lengths.append(int(np.argmin(np.r_[grid.is_free(xy + steps), False])))
+            yaw = float(np.argmax(lengths)) * math.pi / 4
+        out.append((Pose(float(xy[0]), float(xy[1]), camera_height_m, float(yaw), 0.0), label))
+    return out
+
+
+def contact_sheet(images: list[np.ndarray], labels: list[str], cols: int = 3) -> np.ndarray:
+    import cv2
+
+    h, w = images[0].shape[:2]
+    rows = math.ceil(len(images) / cols)
+    sheet = np.full((rows * (h + 18), cols * w, 3), 255, np.uint8)
+    for k, (im, lab) in enumerate(zip(images, labels, strict=True)):
+        r, c = divmod(k, cols)
+        sheet[r * (h + 18) : r * (h + 18) + h, c * w : (c + 1) * w] = im
+        cv2.putText(sheet, lab, (c * w + 4, r * (h + 18) + h + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    return sheet
+
+
+def run(args: argparse.Namespace) -> int:
+    from scenes import build_mesh, free_space, generate_layout, load_external, load_preset, render_topdown
+    from scenes.io import FREE_SPACE_NPZ, SCENE_GLB, SCENE_JSON, TOPDOWN_PNG, VIEWS_PNG, write_png
+    from scenes.mesh import export_glb
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {str(out)!r} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise UsageError(f"--out: {str(out)!r} is not empty; use --force to write into it")
+    if not args.robot_radius > 0 or not args.resolution > 0:
+        raise UsageError("--robot-radius and --resolution must be > 0")
+    if args.family is not None:
+        spec = load_preset(args.family, _overrides(args.set))
+        layout = generate_layout(spec, np.random.default_rng(args.seed))
+        scene = build_mesh(layout)
+        grid = free_space(layout, args.robot_radius, args.resolution)
+        lights = layout.lights
+        double_sided, z0 = False, 0.0
+    else:
+        if args.set:
+            raise UsageError("--set applies to procedural scenes (--family) only")
+        ext = load_external(args.mesh, up_axis=args.up_axis, robot_radius_m=args.robot_radius,
+                            resolution_m=args.resolution)
+        layout, scene, grid, lights = None, ext.mesh, ext.free, ()
+        double_sided, z0 = True, ext.floor_z_m
+    out.mkdir(parents=True, exist_ok=True)
+    if layout is not None:
+        (out / SCENE_JSON).write_text(layout.to_json(), encoding="utf-8")
+    (out / SCENE_GLB).write_bytes(export_glb(scene))
+    grid.save_npz(out / FREE_SPACE_NPZ)
+    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid).image)
+    n_views = 0
+    if args.views > 0:
+        from ..render.renderer import PointLight, Renderer
+
+        poses = view_poses(grid, layout, args.views)
+        pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lights]
+        intr = CameraIntrinsics(320, 240, 90.0)
+        with Renderer(scene, intr, lights=pls, robot_body=None, double_sided=double_sided) as r:
+            imgs = [r.render(Pose(p.x_m, p.y_m, z0 + p.z_m, p.yaw_rad, 0.0), depth=False).rgb for p, _ in poses]
+        if imgs:
+            write_png(out / VIEWS_PNG, contact_sheet(imgs, [lab for _, lab in poses]))
+            n_views = len(imgs)
+    tris = sum(len(g.faces) for g in scene.geometry.values())
+    what = f"{args.family} seed {args.seed}" if layout is not None else f"scan {args.mesh}"
+    rooms = f", {len(layout.rooms)} rooms" if layout is not None else ""
+    print(f"wrote {out} ({what}{rooms}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)")
+    return 0
