@@ -363,11 +363,11 @@ def furnish_room(room: Room, doors: list[Door], style: RoomStyle, shared: dict[s
 def _columns(ctx: RoomContext, spec, shared) -> None:
     x0, y0, x1, y1 = ctx.interior
     sp = spec.column_spacing_m
-    nx, ny = int((x1 - x0) // sp), int((y1 - y0) // sp)
-    if nx < 2 and ny < 2:
+    if min(x1 - x0, y1 - y0) < 1.2 * sp:
         return
-    xs = [x0 + (x1 - x0) * (i + 1) / max(nx, 1) for i in range(max(nx - 1, 0))]
-    ys = [y0 + (y1 - y0) * (j + 1) / max(ny, 1) for j in range(max(ny - 1, 0))]
+    nx, ny = max(1, round((x1 - x0) / sp)), max(1, round((y1 - y0) / sp))
+    xs = [x0 + (x1 - x0) * (i + 0.5) / nx for i in range(nx)]
+    ys = [y0 + (y1 - y0) * (j + 0.5) / ny for j in range(ny)]
     side = 0.5
     for x in xs:
         for y in ys:
