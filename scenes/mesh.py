@@ -26,6 +26,7 @@ from .materials import texture
 from .semantics import CLASS_IDS
 
 Z = np.array([0.0, 0.0, 1.0])
+SEAM_M = 0.01  # hidden overlap where surfaces meet
 
 
 class _AtlasMaterial(trimesh.visual.material.PBRMaterial):
@@ -207,11 +208,11 @@ def _room_nodes(layout: SceneLayout, atlas: Atlas, room) -> dict[str, trimesh.Tr
     out = {}
     b = Builder(atlas)
     e, tile = atlas.mat(room.floor_material)
-    b.quads((0, 0, 0), (1, 0, 0), (0, 1, 0), x0, x1, y0, y1, e, tile)
+    b.quads((0, 0, 0), (1, 0, 0), (0, 1, 0), x0 - SEAM_M, x1 + SEAM_M, y0 - SEAM_M, y1 + SEAM_M, e, tile)
     out["floor"] = b.mesh("floor")
     b = Builder(atlas)
     e, tile = atlas.mat(room.ceiling_material)
-    b.quads((0, 0, H), (1, 0, 0), (0, -1, 0), x0, x1, -y1, -y0, e, tile)
+    b.quads((0, 0, H), (1, 0, 0), (0, -1, 0), x0 - SEAM_M, x1 + SEAM_M, -y1 - SEAM_M, -y0 + SEAM_M, e, tile)
     out["ceiling"] = b.mesh("ceiling")
     b = Builder(atlas)
     e, tile = atlas.mat(room.wall_material)
@@ -233,14 +234,16 @@ def _room_nodes(layout: SceneLayout, atlas: Atlas, room) -> dict[str, trimesh.Tr
         phase = float(np.dot(o, u))
         ops = sorted((float(np.dot(np.array([*d.center_xy, 0.0]) - o, u)), d.width_m / 2, d.height_m)
                      for d in doors if on_side(d))
-        cuts, s = [], 0.0
+        # pieces overlap the floor, ceiling and neighbouring walls by SEAM_M (hidden), so no pixel-wide
+        # cracks open where faces of different planes meet; door seams are covered by the trim
+        cuts, s = [], -SEAM_M
         for sc, hw, dh in ops:
             cuts.append((s, sc - hw))
-            b.quads(o - u * phase, u, Z, phase + sc - hw, phase + sc + hw, dh, H, e, tile)
+            b.quads(o - u * phase, u, Z, phase + sc - hw, phase + sc + hw, dh, H + SEAM_M, e, tile)
             s = sc + hw
-        cuts.append((s, length))
+        cuts.append((s, length + SEAM_M))
         for a_, b_ in cuts:
-            b.quads(o - u * phase, u, Z, phase + a_, phase + b_, 0.0, H, e, tile)
+            b.quads(o - u * phase, u, Z, phase + a_, phase + b_, -SEAM_M, H + SEAM_M, e, tile)
     out["walls"] = b.mesh("wall")
     return out
 
@@ -260,16 +263,16 @@ def _door_node(layout: SceneLayout, atlas: Atlas, door) -> trimesh.Trimesh | Non
     else:
         R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     X, Y = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
-    b.quads((-hw, -t / 2, 0), X, -Z, 0, 0, 0, 0, fe, None)  # no-op keeps ordering explicit
-    b.quads((-hw, t / 2, 0), -Y, Z, 0.0, t, 0.0, dh, fe, None)  # left jamb faces +x
-    b.quads((hw, -t / 2, 0), Y, Z, 0.0, t, 0.0, dh, fe, None)  # right jamb faces -x
-    b.quads((-hw, t / 2, dh), X, -Y, 0.0, 2 * hw, 0.0, t, fe, None)  # lintel underside faces -z
-    b.quads((0, 0, 0.001), X, Y, -hw, hw, -t / 2, t / 2, floor_e, floor_tile)  # threshold
+    e = SEAM_M  # reveal faces reach under the floor and behind the trim, closing corner cracks
+    b.quads((-hw, t / 2, 0), -Y, Z, -e, t + e, -e, dh + e, fe, None)  # left jamb faces +x
+    b.quads((hw, -t / 2, 0), Y, Z, -e, t + e, -e, dh + e, fe, None)  # right jamb faces -x
+    b.quads((-hw, t / 2, dh), X, -Y, -e, 2 * hw + e, -e, t + e, fe, None)  # lintel underside faces -z
+    b.quads((0, 0, 0.001), X, Y, -hw - SEAM_M, hw + SEAM_M, -t / 2 - SEAM_M, t / 2 + SEAM_M, floor_e, floor_tile)
     cw, cd = 0.07, 0.02
     for side in (-1, 1):
         yy = side * (t / 2 + cd / 2)
         for sx in (-1, 1):
-            b.box((sx * (hw + cw / 2), yy, (dh + cw) / 2), (cw, cd, dh + cw), frame)
+            b.box((sx * (hw + cw / 2), yy, (dh + cw) / 2 - e), (cw, cd, dh + cw + e), frame, skip_bottom=False)
         b.box((0.0, yy, dh + cw / 2), (2 * hw + 2 * cw, cd, cw), frame)
     m = b.mesh("door_frame")
     if m is None:
