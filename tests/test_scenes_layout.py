@@ -10,8 +10,16 @@ import numpy as np
 import pytest
 
 from scenes import (
-    FAMILIES, OccupancyGrid, SceneLayout, SpecError, build_mesh, free_space, generate_layout, load_preset,
-    perturb_layout, render_topdown,
+    FAMILIES,
+    OccupancyGrid,
+    SceneLayout,
+    SpecError,
+    build_mesh,
+    free_space,
+    generate_layout,
+    load_preset,
+    perturb_layout,
+    render_topdown,
 )
 from scenes.geometry2d import inside_rect, obb_overlap, rect_corners
 from scenes.mesh import export_glb

@@ -1,0 +1,105 @@
+"""Scene build benchmark: per family, seconds to generate + mesh one scene (and GLB export), triangles,
+textures, free-space time, and render FPS at 200 x 200 versus a plain textured box room in the same run.
+
+Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60]
+Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_info, markdown_table, peak_rss_mib  # noqa: E402
+
+from scenes import FAMILIES, build_mesh, free_space, generate_layout, load_preset  # noqa: E402
+from scenes.mesh import export_glb  # noqa: E402
+
+
+def box_room() -> trimesh.Scene:
+    """A 6 x 4 x 2.6 m room seen from inside (inverted box), one checker texture."""
+    from PIL import Image
+
+    box = trimesh.creation.box([6.0, 4.0, 2.6])
+    box.invert()
+    box.apply_translation([0, 0, 1.3])
+    box = box.subdivide().subdivide()
+    uv = (box.vertices[:, :2] + box.vertices[:, 1:]) / 2.0
+    check = (np.indices((64, 64)).sum(0) % 2 * 150 + 60).astype(np.uint8)
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(np.stack([check] * 3, -1)))
+    s = trimesh.Scene()
+    s.add_geometry(box, node_name="box")
+    return s
+
+
+def fps(renderer, poses, frames: int) -> float:
+    renderer.render(poses[0])  # warm-up (uploads, shader compile)
+    t = time.perf_counter()
+    for k in range(frames):
+        renderer.render(poses[k % len(poses)])
+    return frames / (time.perf_counter() - t)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=60)
+    args = ap.parse_args()
+    from covpr_sim.records import CameraIntrinsics, Pose
+    from covpr_sim.render.renderer import PointLight, Renderer
+
+    intr = CameraIntrinsics(200, 200, 90.0)
+    rows = []
+    box = box_room()
+    # four ceiling lights, like any scene view (the renderer always uses the 4 nearest): same shader cost
+    box_lights = [PointLight((sx * 1.5, sy * 1.0, 2.3), (1, 1, 1), 4.0) for sx in (-1, 1) for sy in (-1, 1)]
+    with Renderer(box, intr, lights=box_lights, robot_body=None) as r:
+        box_fps = fps(r, [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)], args.frames)
+    rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%"])
+    for family in FAMILIES:
+        gen, mesh, glb, fs, tris, fpss = [], [], [], [], [], []
+        for seed in range(args.seeds):
+            t0 = time.perf_counter()
+            lay = generate_layout(load_preset(family), np.random.default_rng(seed))
+            t1 = time.perf_counter()
+            scene = build_mesh(lay)
+            t2 = time.perf_counter()
+            export_glb(scene)
+            t3 = time.perf_counter()
+            grid = free_space(lay, 0.25)
+            t4 = time.perf_counter()
+            gen.append(t1 - t0)
+            mesh.append(t2 - t1)
+            glb.append(t3 - t2)
+            fs.append(t4 - t3)
+            tris.append(sum(len(g.faces) for g in scene.geometry.values()))
+            if seed == 0:  # one GL context per process: render the first seed only
+                xy = grid.free_xy()
+                pick = xy[np.linspace(0, len(xy) - 1, 16).astype(int)]
+                poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
+                pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lay.lights]
+                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
+                    fpss.append(fps(r, poses, args.frames))
+        rows.append([
+            family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
+            f"{np.mean(glb):.2f}", int(np.mean(tris)), int(scene.metadata["texture_count"]),
+            "x".join(str(v) for v in scene.metadata["atlas_size_px"]), f"{np.mean(fs):.2f}", fpss[0],
+            f"{100 * fpss[0] / box_fps:.0f}%",
+        ])
+    headers = ["scene", "generate+mesh s", "glb export s", "triangles", "textures", "atlas px", "free space s",
+               "FPS 200x200", "vs box"]
+    print(f"machine: {machine_info()}")
+    print(f"seeds per family: {args.seeds}; frames: {args.frames}; peak RSS {peak_rss_mib():.0f} MiB")
+    print(markdown_table(headers, rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
