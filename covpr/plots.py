@@ -1,0 +1,243 @@
+"""The benchmark's figures, written as PNG files with matplotlib's Agg backend (no display needed).
+
+Every function takes plain arrays and a path, draws one figure and closes it. Series come as
+``name -> (mean, std)`` where ``mean`` is (G, len_K) over G groups (distance bins, team sizes, ...) or
+(len_K,) and ``std`` has the same shape or is None (one seed); recall and gain are fractions in [0, 1].
+
+- :func:`error_bars`          error rate (1 - recall@K) per method, bars with the spread over seeds.
+- :func:`gain_heatmap`        gain of each fused method over single-agent, distance bin x K (the paper's
+                              distance figure).
+- :func:`recall_vs_distance`  recall@K against inter-robot distance, one line per method.
+- :func:`recall_vs_team`      recall@K against the number of collaborators.
+- :func:`conditions_bars`     recall with and without each query-time condition.
+- :func:`retrieval_grid`      rows of query agents' images followed by top retrievals, framed green if
+                              correct and red if wrong (also used for the failure-case page).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+Series = Mapping[str, tuple[np.ndarray, np.ndarray | None]]
+GREEN = (0.10, 0.70, 0.20)
+RED = (0.85, 0.10, 0.10)
+GREY = (0.55, 0.55, 0.55)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | os.PathLike) -> None:
+    """Write to a temporary name and rename, so a killed run never leaves a truncated PNG behind."""
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    _plt().close(fig)
+
+
+def _label(v) -> str:
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+def error_bars(series: Series, ks: Sequence[int], path: str | os.PathLike, title: str = "") -> None:
+    """series: method -> (recall mean (len_K,), std (len_K,) or None); draws the error rate 1 - recall."""
+    plt = _plt()
+    names = list(series)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(names) + 2), 3.6))
+    width = 0.8 / max(1, len(ks))
+    x = np.arange(len(names))
+    for j, k in enumerate(ks):
+        err = np.array([1.0 - np.asarray(series[m][0], float)[j] for m in names])
+        sd = np.array([0.0 if series[m][1] is None else np.asarray(series[m][1], float)[j] for m in names])
+        bars = ax.bar(x + (j - (len(ks) - 1) / 2) * width, err, width, yerr=sd, capsize=3, label=f"error@{k}")
+        for b, e in zip(bars, err, strict=True):
+            ax.text(b.get_x() + b.get_width() / 2, e + 0.01, f"{e:.2f}", ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("error rate (1 - recall@K)")
+    ax.set_ylim(0, min(1.05, max(0.1, ax.get_ylim()[1] * 1.1)))
+    ax.legend(fontsize=8)
+    ax.set_title(title or "error rate per method (lower is better)")
+    ax.grid(axis="y", alpha=0.3)
+    _save(fig, path)
+
+
+def gain_heatmap(gains: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
+                 title: str = "", xlabel: str = "inter-robot distance (m)") -> None:
+    """gains: method -> (gain mean (G, len_K), std or None); one panel per method, rows K, columns groups."""
+    plt = _plt()
+    names = list(gains)
+    fig, axes = plt.subplots(len(names), 1, squeeze=False,
+                             figsize=(max(5.0, 0.55 * len(values) + 2), len(names) * (0.45 * len(ks) + 1.1) + 0.4))
+    lim = max([float(np.nanmax(np.abs(np.asarray(gains[m][0], float)))) for m in names if np.size(gains[m][0])]
+              + [0.05])
+    for ax, m in zip(axes[:, 0], names, strict=True):
+        g = np.asarray(gains[m][0], float).T  # (len_K, G)
+        im = ax.imshow(g, cmap="RdBu", vmin=-lim, vmax=lim, aspect="auto")
+        sd = gains[m][1]
+        for j in range(g.shape[0]):
+            for i in range(g.shape[1]):
+                if np.isfinite(g[j, i]):
+                    txt = f"{100 * g[j, i]:+.0f}"
+                    if sd is not None and np.isfinite(np.asarray(sd, float).T[j, i]):
+                        txt += f"\n±{100 * np.asarray(sd, float).T[j, i]:.0f}"
+                    ax.text(i, j, txt, ha="center", va="center", fontsize=6.5,
+                            color="white" if abs(g[j, i]) > 0.6 * lim else "black")
+        ax.set_yticks(range(len(ks)), [f"R@{k}" for k in ks])
+        ax.set_xticks(range(len(values)), [_label(v) for v in values])
+        ax.set_title(f"{m} - single (recall points)", fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02)
+    axes[-1, 0].set_xlabel(xlabel)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _lines(ax, series: Series, values: Sequence, j: int) -> None:
+    x = np.arange(len(values)) if any(isinstance(v, str) for v in values) else np.asarray(values, float)
+    for m, (mean, sd) in series.items():
+        y = np.asarray(mean, float)[:, j]
+        ax.plot(x, y, marker="o", ms=3.5, label=m)
+        if sd is not None:
+            s = np.asarray(sd, float)[:, j]
+            ax.fill_between(x, y - s, y + s, alpha=0.15)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+
+
+def recall_vs_distance(series: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
+                       title: str = "") -> None:
+    """series: method -> (recall mean (G, len_K), std or None) over distance bins ``values`` (metres)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(ks), figsize=(3.6 * len(ks), 3.2), squeeze=False)
+    for j, (ax, k) in enumerate(zip(axes[0], ks, strict=True)):
+        _lines(ax, series, values, j)
+        ax.set_xlabel("inter-robot distance (m)")
+        ax.set_ylabel(f"recall@{k}")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title or "recall against inter-robot distance", fontsize=10)
+    _save(fig, path)
+
+
+def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
+                   nested: Series | None = None, nested_values: Sequence | None = None, title: str = "") -> None:
+    """Recall@K against collaborators (team size - 1). ``nested``: the same queries with only the first n
+    collaborators used (dashed)."""
+    plt = _plt()
+    panels = 2 if nested else 1
+    fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.4), squeeze=False)
+    _lines(axes[0, 0], series, values, 0)
+    axes[0, 0].set_xlabel("collaborators in the group (team size - 1)")
+    axes[0, 0].set_ylabel(f"recall@{ks[0]}")
+    axes[0, 0].set_title("groups of each team size", fontsize=9)
+    axes[0, 0].legend(fontsize=7)
+    if nested:
+        _lines(axes[0, 1], nested, nested_values or [], 0)
+        axes[0, 1].set_xlabel("collaborators used (same queries)")
+        axes[0, 1].set_ylabel(f"recall@{ks[0]}")
+        axes[0, 1].set_title("largest teams, first n collaborators", fontsize=9)
+    fig.suptitle(title or "recall against team size", fontsize=10)
+    _save(fig, path)
+
+
+def conditions_bars(conditions: Mapping[str, Series], ks: Sequence[int], path: str | os.PathLike,
+                    title: str = "") -> None:
+    """conditions: name -> method -> (recall mean (2, len_K) for [without, with], std or None); R@1 bars."""
+    plt = _plt()
+    names = list(conditions)
+    fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.8 * max(1, len(names)), 3.2), squeeze=False)
+    for ax, c in zip(axes[0], names, strict=False):
+        series = conditions[c]
+        methods = list(series)
+        width = 0.8 / max(1, len(methods))
+        for i, m in enumerate(methods):
+            mean, sd = series[m]
+            y = np.asarray(mean, float)[:, 0]
+            e = None if sd is None else np.asarray(sd, float)[:, 0]
+            ax.bar(np.arange(len(y)) + (i - (len(methods) - 1) / 2) * width, y, width, yerr=e, capsize=2, label=m)
+        ax.set_xticks(range(2), [f"no {c}", c])
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel(f"recall@{ks[0]}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(title or "recall with and without query-time changes", fontsize=10)
+    _save(fig, path)
+
+
+@dataclass(frozen=True)
+class GridRow:
+    """One row of a retrieval grid.
+
+    agents     : query images, ego first, each (H, W, 3) uint8 RGB.
+    retrievals : (label, [(image (H, W, 3) uint8, correct)]) per method, best first.
+    caption    : text left of the row (query id, condition, ...).
+    extra      : optional (label, image) shown last, framed grey (e.g. the nearest true match).
+    """
+
+    agents: Sequence[np.ndarray]
+    retrievals: Sequence[tuple[str, Sequence[tuple[np.ndarray, bool]]]]
+    caption: str = ""
+    extra: tuple[str, np.ndarray] | None = None
+
+
+def _framed(img: np.ndarray, colour: tuple[float, float, float], px: int) -> np.ndarray:
+    out = np.asarray(img, np.float32) / 255.0
+    out = out.copy()
+    c = np.asarray(colour, np.float32)
+    out[:px], out[-px:], out[:, :px], out[:, -px:] = c, c, c, c
+    return out
+
+
+def retrieval_grid(rows: Sequence[GridRow], path: str | os.PathLike, title: str = "") -> None:
+    """Query agents (framed grey; "ego" / "c1".. above), then each method's top retrievals framed green
+    (within the threshold of the ego) or red (wrong)."""
+    plt = _plt()
+    if not rows:
+        fig, ax = plt.subplots(figsize=(4, 1))
+        ax.axis("off")
+        ax.text(0.5, 0.5, "no queries to show", ha="center", va="center")
+        _save(fig, path)
+        return
+    n_agents = max(len(r.agents) for r in rows)
+    n_ret = [max(len(r.retrievals[i][1]) for r in rows) for i in range(len(rows[0].retrievals))]
+    has_extra = any(r.extra is not None for r in rows)
+    cols = n_agents + sum(n_ret) + len(n_ret) + int(has_extra) * 2  # one blank column before each block
+    fig, axes = plt.subplots(len(rows), cols, figsize=(0.95 * cols, 1.15 * len(rows) + 0.4), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ri, row in enumerate(rows):
+        px = max(2, row.agents[0].shape[0] // 16)
+        for k, img in enumerate(row.agents):
+            axes[ri, k].imshow(_framed(img, GREY, px))
+            if ri == 0:
+                axes[ri, k].set_title("ego" if k == 0 else f"c{k}", fontsize=7)
+        if row.caption:
+            axes[ri, 0].text(-0.1, 0.5, row.caption, transform=axes[ri, 0].transAxes, ha="right", va="center",
+                             fontsize=6)
+        col = n_agents
+        for bi, (label, items) in enumerate(row.retrievals):
+            col += 1
+            for j, (img, ok) in enumerate(items):
+                axes[ri, col + j].imshow(_framed(img, GREEN if ok else RED, px))
+                if ri == 0:
+                    axes[ri, col + j].set_title(f"{label} #{j + 1}", fontsize=7)
+            col += n_ret[bi]
+        if row.extra is not None:
+            label, img = row.extra
+            axes[ri, col + 1].imshow(_framed(img, GREY, px))
+            axes[ri, col + 1].set_title(label, fontsize=6)
+    fig.suptitle(title or "retrievals (green = within the threshold of the ego, red = wrong)", fontsize=9)
+    fig.subplots_adjust(wspace=0.05, hspace=0.15, left=0.12)
+    _save(fig, path)
