@@ -1,8 +1,7 @@
 """Strict config loader: presets, unknown keys, --set overrides with type checks, TOML round trip."""
 
-import tomllib
-
 import pytest
+import tomllib
 
 from covpr.config import PRESETS, ConfigError, config_from_dict, dump_toml, load_config
 

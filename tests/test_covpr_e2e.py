@@ -95,6 +95,8 @@ def test_resume_continues_exactly(data, tmp_path):
     steps = lambda p: [ln for ln in (p / "log.jsonl").read_text().splitlines() if '"step"' in ln]  # noqa: E731
     strip = lambda ln: {k: v for k, v in json.loads(ln).items() if k != "seconds"}  # noqa: E731
     assert [strip(x) for x in steps(straight)] == [strip(x) for x in steps(split)]
+    epochs = [json.loads(x) for x in (split / "log.jsonl").read_text().splitlines() if '"event": "epoch"' in x]
+    assert [e["epoch"] for e in epochs] == [1, 2]
 
 
 def test_mismatched_checkpoint_is_exit_2(single_run, data, tmp_path, capsys):

@@ -178,7 +178,7 @@ class Trainer:
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
         self.epoch, self.best_recall, self.best_epoch, self.history = ck.epoch, ck.best_recall, ck.best_epoch, ck.history
         log = self.run_dir / LOG_JSONL
-        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) < self.epoch] \
+        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
             if log.is_file() else []
         log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
         write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
@@ -189,9 +189,10 @@ class Trainer:
                 "torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(self.rng.bit_generator.state),
                 "hardest": torch.from_numpy(self.hardest.copy())}
 
-    def _log(self, rec: dict[str, Any]) -> None:
+    def _log(self, rec: dict[str, Any], epoch: int | None = None) -> None:
+        """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training)."""
         with open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
-            f.write(json.dumps({"epoch": self.epoch, **rec}) + "\n")
+            f.write(json.dumps({"epoch": self.epoch if epoch is None else epoch, **rec}) + "\n")
 
     # --- one epoch ------------------------------------------------------------------------------------
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +276,7 @@ class Trainer:
             n_img += st["images"]
             losses.append(st["loss"])
             viol.append(st["violating_frac"])
-            self._log({"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
+            self._log(epoch=self.epoch + 1, rec={"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
             bar.set_postfix(loss=f"{st['loss']:.4f}", viol=f"{st['violating_frac']:.2f}")
         bar.close()
         self.scheduler.step()
