@@ -10,6 +10,7 @@ images to disk and return only records, so memory does not grow with the dataset
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -86,13 +87,23 @@ def render_units(spec: DatasetSpec, scene: Unit, num_db: int) -> list[Unit]:
 _CACHE: dict[str, Any] = {}
 
 
+def release_cache() -> None:
+    """Close the cached renderer (its GL context) before the process exits: PyOpenGL misbehaves when a
+    context is destroyed during interpreter shutdown."""
+    old = _CACHE.pop("renderer", None)
+    if old is not None:
+        old.close()
+    _CACHE.clear()
+
+
+atexit.register(release_cache)
+
+
 def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
     """(asset, renderer, placer) of the unit's scene, kept for the next unit of the same scene."""
-    if _CACHE.get("scene_id") != unit.scene_id:
-        old = _CACHE.pop("renderer", None)
-        if old is not None:
-            old.close()
-        _CACHE.clear()
+    key = (spec.sha256(), unit.scene_id, mesh_base_dir)
+    if _CACHE.get("key") != key:
+        release_cache()
         from .placement.queries import GroupPlacer
         from .render.renderer import PointLight, Renderer
         from .scene_asset import build_scene_asset, moved_variant
@@ -107,7 +118,7 @@ def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.
         if moved is not None:
             renderer.add_variant("moved", moved[0])
         placer = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer)
-        _CACHE.update(scene_id=unit.scene_id, asset=asset, renderer=renderer, placer=placer)
+        _CACHE.update(key=key, asset=asset, renderer=renderer, placer=placer)
     return _CACHE["asset"], _CACHE["renderer"], _CACHE["placer"]
 
 
@@ -246,6 +257,7 @@ def generate(
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+        release_cache()
 
     files: dict[str, str] = {}
     database: dict[str, list[Frame]] = {}

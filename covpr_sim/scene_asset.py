@@ -41,7 +41,9 @@ def build_scene_asset(spec: DatasetSpec, scene_id: str, index: int, mesh_base_di
         path = resolve_mesh(mesh_base_dir, spec.scenes.meshes[index])
         ext = scenes.load_external(path, up_axis=spec.scenes.up_axis, robot_radius_m=r,
                                    camera_height_m=spec.camera.height_m)
-        return SceneAsset(scene_id, ext.mesh, (), ext.free, None, True, os.path.basename(path))
+        mesh = ext.mesh.copy()
+        mesh.apply_translation([0.0, 0.0, -float(ext.floor_z_m)])  # our convention: the floor is z = 0
+        return SceneAsset(scene_id, mesh, (), ext.free, None, True, os.path.basename(path))
     sspec = scenes.load_preset(spec.scenes.family, spec.scenes.overrides)
     layout = scenes.generate_layout(sspec, np.random.default_rng(derive_seed(spec.seed, scene_id, "layout")))
     free = scenes.free_space(layout, r).largest_component()

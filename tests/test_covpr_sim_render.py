@@ -121,3 +121,25 @@ def _render_centre_depth(x: float) -> float:
 
     with Renderer(box_room(), CameraIntrinsics(16, 16, 60.0), robot_body=None) as r:
         return float(r.render(Pose(x, 0, 1.0, 0.0)).depth_m[7:9, 7:9].mean())
+
+
+def test_pixels_are_identical_across_processes():
+    """pyrender iterates sets of nodes; our OrderedScene makes light and draw order (so pixels) stable."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        a, b = pool.map(_render_hashes, [0, 1])
+    assert a == b
+
+
+def _render_hashes(_: int) -> list[str]:
+    import hashlib
+
+    from covpr_sim.render.renderer import PointLight, Renderer
+
+    lights = [PointLight((x, y, 2.8), (1.0, 0.9 + 0.03 * i, 0.8), 6.0)
+              for i, (x, y) in enumerate([(-3, -3), (3, -3), (-3, 3), (3, 3)])]
+    with Renderer(box_room(), CameraIntrinsics(48, 48, 90.0), lights=lights) as r:
+        return [hashlib.sha1(r.render(Pose(0.1 * k, -0.2 * k, 1.0, 0.7 * k), robots=[Pose(1.5, 0.5, 1.0, 0.0)]).rgb
+                             .tobytes()).hexdigest() for k in range(6)]

@@ -117,6 +117,34 @@ class RenderResult:
     instance_id: np.ndarray | None = None
 
 
+class OrderedScene(pyrender.Scene):
+    """A pyrender Scene that draws meshes and binds lights in insertion order.
+
+    pyrender keeps nodes in sets, so draw order and light slots follow object ids and change from run to
+    run; the shader then sums the lights in another order and a few pixels differ by one level. Datasets
+    must be byte-identical, so iteration here is made deterministic.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        self._order: dict = {}
+        super().__init__(*args, **kwargs)
+
+    def add_node(self, node, parent_node=None):
+        super().add_node(node, parent_node=parent_node)
+        self._order.setdefault(node, len(self._order))
+
+    def _ordered(self, nodes) -> list:
+        return sorted(nodes, key=lambda n: self._order.get(n, len(self._order)))
+
+    @property
+    def mesh_nodes(self):
+        return self._ordered(super().mesh_nodes)
+
+    @property
+    def light_nodes(self):
+        return self._ordered(super().light_nodes)
+
+
 def _gl_camera_pose(pose: Pose) -> np.ndarray:
     """(4, 4) world-from-camera in OpenGL's convention: camera -Z = forward, +X = right, +Y = up."""
     r = rotation_world_from_body(pose.yaw_rad, pose.pitch_rad)  # columns forward, left, up
@@ -142,26 +170,30 @@ def _robot_pose(pose: Pose) -> np.ndarray:
     return floor_pose(pose.x_m, pose.y_m, pose.yaw_rad)
 
 
-def scene_items(scene: trimesh.Scene | trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh]]:
-    """(node name, mesh in world coordinates) for every triangle mesh in the scene, in sorted node order."""
+def scene_items(scene: trimesh.Scene | trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh, np.ndarray]]:
+    """(node name, mesh, (4, 4) world-from-mesh) for every triangle mesh, in sorted node order.
+
+    Meshes are not copied: a texture atlas shared by many geometries stays one image object.
+    """
     if isinstance(scene, trimesh.Trimesh):
-        return [("mesh", scene)]
+        return [("mesh", scene, np.eye(4))]
     items = []
     for node in sorted(scene.graph.nodes_geometry):
         transform, geom_name = scene.graph[node]
         geom = scene.geometry[geom_name]
-        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
-            continue
-        g = geom.copy()
-        g.apply_transform(transform)
-        items.append((node, g))
+        if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+            items.append((node, geom, np.asarray(transform, dtype=np.float64)))
     return items
 
 
-def _image_of(material) -> np.ndarray | None:
+def _texture_of(material):
+    """The material's base-colour image (PIL image or array), or None."""
     img = getattr(material, "baseColorTexture", None)
-    if img is None:
-        img = getattr(material, "image", None)
+    return getattr(material, "image", None) if img is None else img
+
+
+def _image_of(material) -> np.ndarray | None:
+    img = _texture_of(material)
     if img is None:
         return None
     arr = np.asarray(img.convert("RGBA") if hasattr(img, "convert") else img)
@@ -180,12 +212,15 @@ def _color_factor(material) -> tuple[float, ...]:
     return tuple(np.r_[f, [1.0] * (4 - len(f))][:4].round(6))
 
 
-def _flat_arrays(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
-    """Non-indexed triangle soup with face normals (flat shading, crisp box edges)."""
+def _flat_arrays(mesh: trimesh.Trimesh, transform: np.ndarray) -> dict[str, np.ndarray]:
+    """Non-indexed triangle soup in world coordinates with face normals (flat shading, crisp box edges)."""
     faces = mesh.faces
+    lin, t = transform[:3, :3], transform[:3, 3]
+    normals = mesh.face_normals @ np.linalg.inv(lin)  # inverse-transpose, applied to row vectors
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     out = {
-        "positions": mesh.vertices[faces].reshape(-1, 3).astype(np.float32),
-        "normals": np.repeat(mesh.face_normals, 3, axis=0).astype(np.float32),
+        "positions": (mesh.vertices @ lin.T + t)[faces].reshape(-1, 3).astype(np.float32),
+        "normals": np.repeat(normals, 3, axis=0).astype(np.float32),
     }
     vis = mesh.visual
     if vis.kind == "texture" and getattr(vis, "uv", None) is not None and len(vis.uv) == len(mesh.vertices):
@@ -198,14 +233,18 @@ def _flat_arrays(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
 
 
 def _material_key(mesh: trimesh.Trimesh, cache: dict[int, str]) -> tuple:
+    """Meshes with equal keys share one primitive. Textures are keyed by content, hashed once per image
+    object (a texture atlas shared by many materials is hashed once)."""
     vis = mesh.visual
     if vis.kind == "texture" and getattr(vis, "uv", None) is not None and len(vis.uv) == len(mesh.vertices):
         mat = vis.material
-        if id(mat) not in cache:
-            img = _image_of(mat)
-            cache[id(mat)] = "" if img is None else hashlib.sha1(img.tobytes()).hexdigest()
-        if cache[id(mat)]:
-            return ("tex", cache[id(mat)], _color_factor(mat))
+        tex = _texture_of(mat)
+        if tex is not None:
+            if id(tex) not in cache:
+                img = _image_of(mat)
+                cache[id(tex)] = "" if img is None else hashlib.sha1(img.tobytes()).hexdigest()
+            if cache[id(tex)]:
+                return ("tex", cache[id(tex)], _color_factor(mat))
         return ("factor", _color_factor(mat))
     if vis.kind in ("face", "vertex"):
         return ("color",)
@@ -213,15 +252,15 @@ def _material_key(mesh: trimesh.Trimesh, cache: dict[int, str]) -> tuple:
 
 
 def merge_by_material(
-    items: Sequence[tuple[str, trimesh.Trimesh]], double_sided: bool = False
+    items: Sequence[tuple[str, trimesh.Trimesh, np.ndarray]], double_sided: bool = False
 ) -> list[pyrender.Primitive]:
     """One pyrender primitive per distinct material, in a deterministic order."""
     groups: dict[tuple, list[dict[str, np.ndarray]]] = {}
     materials: dict[tuple, object] = {}
     cache: dict[int, str] = {}
-    for _, mesh in items:
+    for _, mesh, transform in items:
         key = _material_key(mesh, cache)
-        groups.setdefault(key, []).append(_flat_arrays(mesh))
+        groups.setdefault(key, []).append(_flat_arrays(mesh, transform))
         materials.setdefault(key, getattr(mesh.visual, "material", None))
     prims = []
     for key in sorted(groups, key=repr):
@@ -275,7 +314,7 @@ class Renderer:
         self._items = scene_items(scene)
         if not self._items:
             raise ValueError("scene: no triangle geometry to render")
-        self.instance_names = tuple(name for name, _ in self._items)
+        self.instance_names = tuple(item[0] for item in self._items)
         self._lights = tuple(lights)
         self._light_xyz = np.array([lt.position_m for lt in self._lights], dtype=np.float64).reshape(-1, 3)
         self._ambient = float(ambient)
@@ -283,7 +322,7 @@ class Renderer:
         self._double_sided = double_sided
         self._flags = pyrender.RenderFlags.SKIP_CULL_FACES if double_sided else pyrender.RenderFlags.NONE
 
-        self._scene = pyrender.Scene(bg_color=(*background, 1.0), ambient_light=(ambient,) * 3)
+        self._scene = OrderedScene(bg_color=(*background, 1.0), ambient_light=(ambient,) * 3)
         self._variants = {"default": self._scene.add(pyrender.Mesh(merge_by_material(self._items, double_sided)))}
         self._variant = "default"
         yfov = math.radians(intrinsics.vfov_deg)
@@ -304,10 +343,10 @@ class Renderer:
         if robot_body is not None:
             self.robot_mesh = robot_body.mesh(camera_height_m)
             for _ in range(max_robots):  # a primitive binds to one mesh: build one per robot
-                prims = merge_by_material([("robot", self.robot_mesh)])
+                prims = merge_by_material([("robot", self.robot_mesh, np.eye(4))])
                 self._robot_nodes.append(self._scene.add(pyrender.Mesh(prims), pose=_PARKED.copy()))
         self._occluder_nodes = [
-            self._scene.add(pyrender.Mesh(merge_by_material([("person", person_body.mesh(k))])), pose=_PARKED.copy())
+            self._scene.add(pyrender.Mesh(merge_by_material([("person", person_body.mesh(k), np.eye(4))])), pose=_PARKED.copy())
             for k in range(max_occluders)
         ]
         self._id_scene = None
@@ -354,10 +393,15 @@ class Renderer:
             raise ValueError(f"robots: at most {len(self._robot_nodes)} bodies can be drawn, got {len(robots)}")
         if len(occluders) > len(self._occluder_nodes):
             raise ValueError(f"occluders: at most {len(self._occluder_nodes)} (max_occluders), got {len(occluders)}")
+        # unused slots are hidden, not just moved away: pyrender would still draw (and light) them
         for k, node in enumerate(self._robot_nodes):
-            self._scene.set_pose(node, _robot_pose(robots[k]) if k < len(robots) else _PARKED)
+            node.mesh.is_visible = k < len(robots)
+            if k < len(robots):
+                self._scene.set_pose(node, _robot_pose(robots[k]))
         for k, node in enumerate(self._occluder_nodes):
-            self._scene.set_pose(node, floor_pose(*occluders[k]) if k < len(occluders) else _PARKED)
+            node.mesh.is_visible = k < len(occluders)
+            if k < len(occluders):
+                self._scene.set_pose(node, floor_pose(*occluders[k]))
 
     # -- rendering ---------------------------------------------------------------------------------------
     def render(
@@ -402,14 +446,14 @@ class Renderer:
     def _render_ids(self, pose: Pose, robots: Sequence[Pose]) -> np.ndarray:
         """Instance ids by a segmentation pass over an un-merged copy of the scene (built on first use)."""
         if self._id_scene is None:
-            s = pyrender.Scene(bg_color=(0, 0, 0, 1))
+            s = OrderedScene(bg_color=(0, 0, 0, 1))
             seg: dict = {}
-            for i, (_, mesh) in enumerate(self._items, start=1):
-                seg[s.add(pyrender.Mesh(merge_by_material([("m", mesh)], self._double_sided)))] = _id_color(i)
+            for i, item in enumerate(self._items, start=1):
+                seg[s.add(pyrender.Mesh(merge_by_material([item], self._double_sided)))] = _id_color(i)
             robot_nodes = []
             if self.robot_mesh is not None:
                 for k in range(len(self._robot_nodes)):
-                    prims = merge_by_material([("robot", self.robot_mesh)])
+                    prims = merge_by_material([("robot", self.robot_mesh, np.eye(4))])
                     node = s.add(pyrender.Mesh(prims), pose=_PARKED.copy())
                     seg[node] = _id_color(ROBOT_INSTANCE_BASE + k)
                     robot_nodes.append(node)
@@ -418,7 +462,9 @@ class Renderer:
         s, seg, cam, robot_nodes = self._id_scene
         s.set_pose(cam, _gl_camera_pose(pose))
         for k, node in enumerate(robot_nodes):
-            s.set_pose(node, _robot_pose(robots[k]) if k < len(robots) else _PARKED)
+            node.mesh.is_visible = k < len(robots)
+            if k < len(robots):
+                s.set_pose(node, _robot_pose(robots[k]))
         color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG, seg_node_map=seg)
         c = color[..., :3].astype(np.int32)
         return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]

@@ -1,0 +1,27 @@
+"""``covpr-sim preview DIR --out montage.png``."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("preview", help="montage of query groups: each agent's view and a top-down map")
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.add_argument("--split", default="test")
+    p.add_argument("--groups", type=int, default=6, help="query groups to show")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import UsageError
+    from ..preview import preview
+
+    if not str(args.out).lower().endswith(".png"):
+        raise UsageError(f"--out: expected a .png path, got {args.out!r}")
+    if args.groups < 1:
+        raise UsageError(f"--groups: expected >= 1, got {args.groups}")
+    n = preview(args.dir, args.out, split=args.split, groups=args.groups)
+    print(f"wrote {args.out} ({n} query groups)")
+    return 0
