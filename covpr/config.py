@@ -11,15 +11,13 @@ about an hour), ``paper`` (the paper's settings, for a GPU); ``load_config("cpu"
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
+from covpr_sim import records
 
 from .errors import ConfigError
 
@@ -146,9 +144,6 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-SECTIONS: dict[str, type] = {"model": ModelConfig, "data": DataConfig, "train": TrainConfig, "eval": EvalConfig}
-
-
 def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
     if value not in allowed:
         raise ConfigError(f"{name}: expected one of {', '.join(allowed)}, got {value!r}")
@@ -159,81 +154,24 @@ def _positive(name: str, value: Any) -> None:
         raise ConfigError(f"{name}: must be > 0, got {value!r}")
 
 
-def _coerce(name: str, value: Any, typ: Any) -> Any:
-    """Check ``value`` against the field type (int, float, str, bool, tuple[int|str, ...])."""
-    if typing.get_origin(typ) is tuple:
-        inner = typing.get_args(typ)[0]
-        if isinstance(value, str) and inner is str:
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{name}: expected a list of {inner.__name__}, got {value!r}")
-        return tuple(_coerce(f"{name}[{i}]", v, inner) for i, v in enumerate(value))
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{name}: expected true or false, got {value!r}")
-        return value
-    if typ is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{name}: expected an integer, got {value!r}")
-        return value
-    if typ is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{name}: expected a number, got {value!r}")
-        return float(value)
-    if typ is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{name}: expected a string, got {value!r}")
-        return value
-    raise TypeError(typ)
-
-
-def _build_section(section: str, data: Mapping[str, Any]) -> Any:
-    cls = SECTIONS[section]
-    hints = typing.get_type_hints(cls)
-    valid = [f.name for f in dataclasses.fields(cls)]
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"[{section}]: expected a table of keys, got {data!r}")
-    unknown = sorted(set(data) - set(valid))
-    if unknown:
-        raise ConfigError(f"{section}.{unknown[0]}: unknown key; valid keys: {', '.join(valid)}")
-    return cls(**{k: _coerce(f"{section}.{k}", v, hints[k]) for k, v in data.items()})
-
-
 def config_from_dict(data: Mapping[str, Any]) -> RunConfig:
     """Build a :class:`RunConfig` from nested plain data (a parsed TOML file or a checkpoint's copy)."""
-    unknown = sorted(set(data) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(f"[{unknown[0]}]: unknown section; valid sections: {', '.join(SECTIONS)}")
-    return RunConfig(**{s: _build_section(s, data.get(s, {})) for s in SECTIONS})
+    try:
+        return records.from_mapping(RunConfig, data)
+    except records.ConfigError as e:
+        raise ConfigError(str(e)) from None
 
 
 def config_to_dict(cfg: RunConfig) -> dict[str, dict[str, Any]]:
-    return {s: {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(getattr(cfg, s)).items()}
-            for s in SECTIONS}
-
-
-def _parse_value(text: str) -> Any:
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text  # bare words are strings: --set train.fusion=srf
+    return records.to_mapping(cfg)
 
 
 def apply_overrides(data: dict[str, dict[str, Any]], overrides: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Apply ``section.key=value`` strings to nested plain data (validated when the config is built)."""
-    out = {s: dict(v) for s, v in data.items()}
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not sep or not dot:
-            raise ConfigError(f"--set: expected section.key=value, got {item!r}")
-        if section not in SECTIONS:
-            raise ConfigError(f"--set {key}: unknown section {section!r}; valid sections: {', '.join(SECTIONS)}")
-        valid = [f.name for f in dataclasses.fields(SECTIONS[section])]
-        if name not in valid:
-            raise ConfigError(f"--set {key}: unknown key; valid keys of [{section}]: {', '.join(valid)}")
-        out.setdefault(section, {})[name] = _parse_value(value.strip())
-    return out
+    try:
+        return records.apply_overrides(data, overrides)
+    except records.ConfigError as e:
+        raise ConfigError(str(e)) from None
 
 
 def preset_path(name: str) -> Path:
@@ -248,32 +186,15 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
     if not path.is_file():
         raise ConfigError(f"{source}: no such config file (or preset: {', '.join(PRESETS)})")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: not a valid TOML file ({e})") from None
+        data = records.load_toml(path)
+    except records.ConfigError as e:
+        raise ConfigError(str(e)) from None
     try:
         return config_from_dict(apply_overrides(data, overrides))
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(type(v))
-
-
 def dump_toml(cfg: RunConfig) -> str:
     """The resolved config as TOML text that :func:`load_config` reads back to an equal config."""
-    lines: list[str] = []
-    for section, values in config_to_dict(cfg).items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
-        lines.append("")
-    return "\n".join(lines)
+    return records.dumps_toml(config_to_dict(cfg))

@@ -512,7 +512,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         return value
     if origin is tuple:
         args = _typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
+        if isinstance(value, str) and args[0] is str:
+            value = [v.strip() for v in value.split(",") if v.strip()]  # --set eval.methods=single,srf
+        elif not isinstance(value, (list, tuple)):
             value = [value]  # a scalar where a list is expected: a one-element list
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
@@ -630,8 +632,7 @@ def dumps_toml(data: Mapping[str, Any]) -> str:
 
     def table(prefix: str, d: Mapping[str, Any]) -> None:
         scalars = [(k, v) for k, v in d.items() if not isinstance(v, Mapping) and v is not None]
-        subs = [(k, v) for k, v in d.items() if isinstance(v, Mapping) and v and all(
-            isinstance(x, Mapping) or True for x in v.values())]
+        subs = [(k, v) for k, v in d.items() if isinstance(v, Mapping) and v]
         if prefix and scalars:
             lines.append(f"[{prefix}]")
         lines.extend(f"{k} = {value(v)}" for k, v in scalars)

@@ -29,19 +29,19 @@ def test_overrides_are_type_checked():
         load_config("smoke", ["train.epochs=1.5"])
     with pytest.raises(ConfigError, match="train.fusion: expected one of"):
         load_config("smoke", ["train.fusion=max"])
-    with pytest.raises(ConfigError, match="valid keys of \\[train\\]: fusion"):
+    with pytest.raises(ConfigError, match="valid keys in train: fusion"):
         load_config("smoke", ["train.bogus=1"])
-    with pytest.raises(ConfigError, match="section.key=value"):
+    with pytest.raises(ConfigError, match="key=value"):
         load_config("smoke", ["nonsense"])
 
 
 def test_unknown_key_in_file_lists_valid_keys(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text("[model]\nlayers = 'layer3'\n")
-    with pytest.raises(ConfigError, match="model.layers: unknown key; valid keys: layer, num_clusters, weights"):
+    with pytest.raises(ConfigError, match="model.layers: unknown key; valid keys in model: layer, num_clusters, weights"):
         load_config(p)
     p.write_text("[modle]\n")
-    with pytest.raises(ConfigError, match="unknown section"):
+    with pytest.raises(ConfigError, match="modle: unknown key; valid keys: model, data, train, eval"):
         load_config(p)
     with pytest.raises(ConfigError, match="no such config"):
         load_config(tmp_path / "missing.toml")
