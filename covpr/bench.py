@@ -329,6 +329,7 @@ class Bench:
     def _generate(self, role: str) -> dict[str, Any]:
         from covpr_sim.errors import UsageError as SimUsageError
         from covpr_sim.generate import generate
+        from covpr_sim.placement.queries import PlacementError
         from covpr_sim.spec import load_spec
 
         entry = getattr(self.preset.datasets, role)
@@ -337,9 +338,7 @@ class Bench:
             spec = load_spec(path, _flatten(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
                                 mesh_base_dir=str(path.parent), progress=self.progress)
-        except (RecordsConfigError, SimUsageError, ValueError) as e:
-            if isinstance(e, UsageError):
-                raise
+        except (RecordsConfigError, SimUsageError, PlacementError) as e:
             raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else e!r}") from None
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}
 

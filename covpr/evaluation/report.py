@@ -225,7 +225,8 @@ def render_report(results: Mapping[str, Any]) -> str:
                      for i, v in enumerate(t["values"])]) + [""]
         nest = t.get("nested")
         if nest and nest.get("values"):
-            L += [f"Collaborators used, on the {nest['counts'][0]} largest groups:", ""]
+            L += [f"Collaborators used, on the {nest['counts'][0]} largest groups (0 = each method's model "
+                  "alone):", ""]
             L += _table(["collaborators used"] + [f"{m} R@{ks[0]}" for m in nest["recall"]],
                         [[str(v)] + [_pm(nest["recall"][m][f"@{ks[0]}"], (i,)) for m in nest["recall"]]
                          for i, v in enumerate(nest["values"])]) + [""]
