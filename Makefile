@@ -17,11 +17,17 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check scenes covpr_sim covpr tests benchmarks
 
+# The smoke benchmark: generate tiny datasets, train, evaluate every method, sweeps, report (minutes on
+# 2 cores). Rerunning skips the stages already done; `make demo DEMO_OUT=...` writes elsewhere.
 demo: $(STAMP)
-	$(PY) -m covpr.demo --out $(DEMO_OUT)
+	$(VENV)/bin/covpr bench --preset smoke --out $(DEMO_OUT)
 
+# Speed benchmarks (minutes each); they print Markdown tables with the machine they ran on.
 bench: $(STAMP)
 	$(PY) benchmarks/render_fps.py
+	$(PY) benchmarks/scene_build.py
+	$(PY) benchmarks/generate_throughput.py
+	$(PY) benchmarks/train_throughput.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

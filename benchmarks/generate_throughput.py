@@ -1,0 +1,116 @@
+"""Dataset generation throughput: wall time, images per second and peak memory of ``covpr-sim generate``
+with 1 and 2 workers, against the bare renderer on the same scenes and poses in the same run.
+
+The bare rate renders every pose of the finished dataset (database frames, then every agent of every
+query group) with one Renderer per scene and nothing else: no placement, no appearance change, no PNG
+encoding, no checksums. "generator / bare" is the fraction of the bare rate the whole generator keeps.
+Peak memory is the largest resident set of any one process (the main process or a worker).
+
+    python benchmarks/generate_throughput.py [--spec datasets/gibson_like.toml] [--workers 1,2] [--set k=v]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_info, markdown_table  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_generate(spec: str, out: Path, workers: int, overrides: list[str]) -> tuple[float, float]:
+    """(wall seconds, peak RSS MiB of the largest process) of one generate run in a fresh process."""
+    cmd = [sys.executable, "-c", _CHILD, spec, str(out), str(workers), *overrides]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        sys.exit(proc.stderr)
+    return wall, float(proc.stdout.strip().splitlines()[-1])
+
+
+# The child reports the largest RSS of itself and its (waited-for) workers.
+_CHILD = """
+import resource, sys
+from covpr_sim.generate import generate
+from covpr_sim.spec import load_spec
+spec, out, workers, *sets = sys.argv[1:]
+generate(load_spec(spec, sets), out, workers=int(workers), progress=False)
+rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+print(rss / 1024.0)
+"""
+
+
+def bare_rate(root: Path) -> tuple[int, float]:
+    """(frames, frames per second) rendering every pose of the dataset with bare Renderers."""
+    from covpr_sim.generate import _robot_body
+    from covpr_sim.records import read_manifest, read_split
+    from covpr_sim.render.renderer import PointLight, Renderer
+    from covpr_sim.scene_asset import build_scene_asset
+    from covpr_sim.spec import spec_from_data
+
+    m = read_manifest(root)
+    spec = spec_from_data(dict(m.spec))
+    frames, seconds, index = 0, 0.0, 0
+    for split, scene_ids in m.splits.items():
+        db, qs = read_split(root, split)
+        for sid in scene_ids:
+            asset = build_scene_asset(spec, sid, index)
+            index += 1
+            poses = [f.pose for f in db if f.scene_id == sid] + [a.pose for g in qs if g.scene_id == sid for a in g.agents]
+            lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in asset.lights]
+            with Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, robot_body=_robot_body(spec),
+                          camera_height_m=spec.camera.height_m) as r:
+                r.render(poses[0])
+                t = time.perf_counter()
+                for p in poses:
+                    r.render(p, depth=spec.depth)
+                seconds += time.perf_counter() - t
+            frames += len(poses)
+    return frames, frames / seconds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spec", default=str(REPO / "datasets" / "gibson_like.toml"))
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="spec override (repeatable)")
+    ap.add_argument("--half", action="store_true", help="also run half the queries, to show memory does not grow")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        bare = None
+        sizes = [("full", [])]
+        if args.half:
+            from covpr_sim.spec import load_spec
+
+            s = load_spec(args.spec, args.set)
+            sizes.append(("half", [f"queries.train={s.queries.train // 2}", f"queries.test={s.queries.test // 2}"]))
+        for label, extra in sizes:
+            for w in [int(x) for x in args.workers.split(",")]:
+                out = Path(tmp) / f"{label}_w{w}"
+                wall, rss = run_generate(args.spec, out, w, args.set + extra)
+                from covpr_sim.records import read_manifest
+
+                images = sum(c["images"] for c in read_manifest(out).counts.values())
+                if bare is None:
+                    bare = bare_rate(out)
+                rows.append([label, w, images, wall, images / wall, rss])
+    frames, fps = bare
+    print(f"\nspec: {args.spec} {' '.join(args.set)}; machine: {machine_info()}")
+    print(f"bare renderer on the same scenes and poses: {frames} frames at {fps:.1f} frames/s (one process)\n")
+    print(markdown_table(["size", "workers", "images", "wall s", "images/s", "peak RSS MiB"],
+                         [r[:5] + [r[5]] for r in rows]))
+    w1 = [r for r in rows if r[1] == 1 and r[0] == "full"]
+    if w1:
+        print(f"\ngenerator (1 worker) / bare renderer: {w1[0][4] / fps:.2f}")
+
+
+if __name__ == "__main__":
+    main()
