@@ -202,7 +202,9 @@ def _framed(img: np.ndarray, colour: tuple[float, float, float], px: int) -> np.
 
 def retrieval_grid(rows: Sequence[GridRow], path: str | os.PathLike, title: str = "") -> None:
     """Query agents (framed grey; "ego" / "c1".. above), then each method's top retrievals framed green
-    (within the threshold of the ego) or red (wrong)."""
+    (within the threshold of the ego) or red (wrong). Drawn as one mosaic image (fast for many cells)."""
+    import cv2
+
     plt = _plt()
     if not rows:
         fig, ax = plt.subplots(figsize=(4, 1))
@@ -210,34 +212,58 @@ def retrieval_grid(rows: Sequence[GridRow], path: str | os.PathLike, title: str 
         ax.text(0.5, 0.5, "no queries to show", ha="center", va="center")
         _save(fig, path)
         return
+    cell = max(48, min(128, max(r.agents[0].shape[0] for r in rows)))
+    gap = cell // 3
     n_agents = max(len(r.agents) for r in rows)
     n_ret = [max(len(r.retrievals[i][1]) for r in rows) for i in range(len(rows[0].retrievals))]
     has_extra = any(r.extra is not None for r in rows)
-    cols = n_agents + sum(n_ret) + len(n_ret) + int(has_extra) * 2  # one blank column before each block
-    fig, axes = plt.subplots(len(rows), cols, figsize=(0.95 * cols, 1.15 * len(rows) + 0.4), squeeze=False)
-    for ax in axes.flat:
-        ax.axis("off")
+    # column x offsets: agents, gap, block per method (gap between), gap, extra
+    xs, labels, x = [], [], 0
+    for k in range(n_agents):
+        xs.append(x)
+        labels.append("ego" if k == 0 else f"c{k}")
+        x += cell + 2
+    blocks = []
+    for bi, n in enumerate(n_ret):
+        x += gap
+        blocks.append(len(xs))
+        for j in range(n):
+            xs.append(x)
+            labels.append(f"{rows[0].retrievals[bi][0]} #{j + 1}")
+            x += cell + 2
+    extra_col = None
+    if has_extra:
+        x += gap
+        extra_col = len(xs)
+        xs.append(x)
+        labels.append("nearest true")
+        x += cell + 2
+    width, row_h = x, cell + 4
+    mosaic = np.ones((row_h * len(rows), width, 3), np.float32)
+    px = max(2, cell // 16)
+
+    def put(img: np.ndarray, r: int, c: int, colour) -> None:
+        im = cv2.resize(np.asarray(img), (cell, cell), interpolation=cv2.INTER_AREA)
+        mosaic[r * row_h: r * row_h + cell, xs[c]: xs[c] + cell] = _framed(im, colour, px)
+
     for ri, row in enumerate(rows):
-        px = max(2, row.agents[0].shape[0] // 16)
         for k, img in enumerate(row.agents):
-            axes[ri, k].imshow(_framed(img, GREY, px))
-            if ri == 0:
-                axes[ri, k].set_title("ego" if k == 0 else f"c{k}", fontsize=7)
-        if row.caption:
-            axes[ri, 0].text(-0.1, 0.5, row.caption, transform=axes[ri, 0].transAxes, ha="right", va="center",
-                             fontsize=6)
-        col = n_agents
-        for bi, (label, items) in enumerate(row.retrievals):
-            col += 1
+            put(img, ri, k, GREY)
+        for bi, (_, items) in enumerate(row.retrievals):
             for j, (img, ok) in enumerate(items):
-                axes[ri, col + j].imshow(_framed(img, GREEN if ok else RED, px))
-                if ri == 0:
-                    axes[ri, col + j].set_title(f"{label} #{j + 1}", fontsize=7)
-            col += n_ret[bi]
-        if row.extra is not None:
-            label, img = row.extra
-            axes[ri, col + 1].imshow(_framed(img, GREY, px))
-            axes[ri, col + 1].set_title(label, fontsize=6)
+                put(img, ri, blocks[bi] + j, GREEN if ok else RED)
+        if row.extra is not None and extra_col is not None:
+            put(row.extra[1], ri, extra_col, GREY)
+    scale = 1.0 / 80  # inches per pixel
+    fig = plt.figure(figsize=(width * scale + 1.6, mosaic.shape[0] * scale + 0.6))
+    ax = fig.add_axes((1.5 / (width * scale + 1.6), 0.0, width * scale / (width * scale + 1.6),
+                       mosaic.shape[0] * scale / (mosaic.shape[0] * scale + 0.6)))
+    ax.imshow(mosaic, interpolation="nearest")
+    ax.axis("off")
+    for c, lab in enumerate(labels):
+        ax.text(xs[c] + cell / 2, -4, lab, ha="center", va="bottom", fontsize=6.5)
+    for ri, row in enumerate(rows):
+        if row.caption:
+            ax.text(-6, ri * row_h + cell / 2, row.caption, ha="right", va="center", fontsize=6)
     fig.suptitle(title or "retrievals (green = within the threshold of the ego, red = wrong)", fontsize=9)
-    fig.subplots_adjust(wspace=0.05, hspace=0.15, left=0.12)
     _save(fig, path)

@@ -27,9 +27,9 @@ PLOTS = ("error_rates", "gain_heatmap", "recall_vs_distance", "team_size", "qual
 
 def _preset(tmp: Path) -> Path:
     """The smoke preset shrunk further: 32 px, tiny real main dataset, synthetic sweep / team sets."""
-    sweep = write_synthetic_dataset(tmp / "syn_sweep", scenes={"test": 1}, size=32, queries_per_scene=10,
+    sweep = write_synthetic_dataset(tmp / "syn_sweep", scenes={"test": 1}, size=32, queries_per_scene=10, grid_m=1.5,
                                     max_collaborators=1, max_distance_m=3.0)
-    team = write_synthetic_dataset(tmp / "syn_team", scenes={"test": 1}, size=32, queries_per_scene=10,
+    team = write_synthetic_dataset(tmp / "syn_team", scenes={"test": 1}, size=32, queries_per_scene=10, grid_m=1.5,
                                    max_collaborators=3, max_distance_m=2.0)
     text = f"""
 [bench]
@@ -55,7 +55,7 @@ batch_size = 64
 
 [datasets.gibson_like]
 spec = "{REPO / 'datasets' / 'tiny.toml'}"
-set = {{ depth = false, camera = {{ width = 32, height = 32 }}, queries = {{ train = 8, test = 6 }} }}
+set = {{ depth = false, camera = {{ width = 32, height = 32 }}, queries = {{ train = 8, test = 6 }}, database = {{ spacing_m = 2.0 }} }}
 [datasets.sweep]
 path = "{sweep}"
 [datasets.team]
