@@ -45,7 +45,7 @@ import numpy as np
 from covpr_sim.records import ConfigError as RecordsConfigError
 from covpr_sim.records import apply_overrides, dumps, from_mapping, load_toml, to_mapping, write_atomic
 
-from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, dump_toml, load_config
+from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from .errors import ConfigError, UsageError
 
 BENCH_PRESETS = ("smoke", "cpu", "paper")
@@ -527,7 +527,7 @@ class Bench:
                              if any(q.distance_m for q in split.queries) else None}}
         # training runs and stages
         doc["training"] = {}
-        for name, f, s in self.runs:
+        for name, _, _ in self.runs:
             st = json.loads(self.stamp(f"train-{name}").read_text())
             doc["training"][name] = {**st["info"], "wall_s": st["wall_s"]}
         doc["configs"] = {name: {"sha256": r["config_sha256"], "fusion": r["fusion"], "seed": r["seed"]}

@@ -199,8 +199,8 @@ def render_report(results: Mapping[str, Any]) -> str:
     d = results.get("distance_sweep")
     if d and d.get("values"):
         L += ["## Distance sweep", "",
-              f"Dataset `sweep`: the collaborator stands at each distance from the ego. Gain = recall of the "
-              f"method minus single-agent recall on the same queries, per seed, then mean ± std.", ""]
+              "Dataset `sweep`: the collaborator stands at each distance from the ego. Gain = recall of the "
+              "method minus single-agent recall on the same queries, per seed, then mean ± std.", ""]
         fused = list(d.get("gain", {}))
         head = ["bin (m)", "queries", f"single R@{ks[0]}"] + [f"{m} R@{ks[0]}" for m in fused] + \
             [f"gain {m} @{ks[0]}" for m in fused]
@@ -279,6 +279,6 @@ def render_report(results: Mapping[str, Any]) -> str:
     L += _table(["stage", "wall (s)", "this run"],
                 [[n, f"{s['wall_s']:.1f}", "skipped (done before)" if s.get("skipped") else "ran"]
                  for n, s in results["stages"].items()]) + [""]
-    L += [f"Dataset spec sha256: " + ", ".join(f"`{r}` {d['spec_sha256'][:12]}" for r, d in results["datasets"].items()),
+    L += ["Dataset spec sha256: " + ", ".join(f"`{r}` {d['spec_sha256'][:12]}" for r, d in results["datasets"].items()),
           ""]
     return "\n".join(L) + "\n"
