@@ -13,6 +13,7 @@ from __future__ import annotations
 import atexit
 import multiprocessing as mp
 import os
+import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,7 @@ import numpy as np
 from . import __version__
 from .errors import UsageError
 from .imageio import encode_depth_png, encode_rgb_png
+from .placement.queries import PlacementError
 from .records import (
     DATABASE_DEPTH,
     DATABASE_RGB,
@@ -131,9 +133,12 @@ def _robot_body(spec: DatasetSpec):
 def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str) -> dict[str, Any]:
     """Build the scene, write scene.json / scene.glb / free_space.npz, choose the database poses."""
     from .placement.database import grid_poses, trajectory_poses
+    from .placement.queries import check_distance_feasible, free_extent_m
     from .scene_asset import build_scene_asset, write_scene_files
 
     asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
+    if getattr(spec.queries, unit.split) > 0:
+        check_distance_feasible(spec, unit.scene_id, free_extent_m(asset.free))
     hashes: dict[str, str] = {}
     write_scene_files(asset, out, hashes)
     rng = np.random.default_rng(derive_seed(spec.seed, unit.scene_id, "database"))
@@ -206,6 +211,7 @@ def generate(
         raise UsageError(f"--workers: expected 1..64, got {workers}")
     out = Path(out)
     sha = spec.sha256()
+    fresh = not out.exists() or not any(out.iterdir())
     if prepare_output(out, sha, resume):
         from .records import read_manifest
 
@@ -254,6 +260,10 @@ def generate(
         db_of = {s.scene_id: scene_res[s.unit_id]["database"] for s in scenes}
         units = [u for s in scenes for u in render_units(spec, s, len(db_of[s.scene_id]))]
         render_res = run(units, {"desc": "images", "db": lambda u: db_of[u.scene_id]})
+    except PlacementError:
+        if fresh:  # the spec cannot be met: leave nothing behind that a --resume could continue
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

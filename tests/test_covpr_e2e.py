@@ -81,9 +81,10 @@ def test_multi_agent_from_single_and_cross_evaluation(single_run, data, tmp_path
 
 def test_resume_continues_exactly(data, tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
-    two = ["--set", "train.epochs=2", "--set", "train.kmeans_images=40", "--no-progress"]
+    small = ["--set", "train.kmeans_images=20", "--set", "train.max_queries_per_epoch=6", "--no-progress"]
+    two = ["--set", "train.epochs=2", *small]
     assert main(["train", "smoke", "--data", str(data), "--out", str(straight), *two]) == 0
-    one = ["--set", "train.epochs=1", "--set", "train.kmeans_images=40", "--no-progress"]
+    one = ["--set", "train.epochs=1", *small]
     assert main(["train", "smoke", "--data", str(data), "--out", str(split), *one]) == 0
     assert main(["train", str(split / "config.toml"), "--data", str(data), "--out", str(split), "--resume",
                  "--set", "train.epochs=2", "--no-progress"]) == 0

@@ -30,6 +30,28 @@ class PlacementError(ValueError):
     """The scene cannot host the requested query group (message names scene, keys and values)."""
 
 
+def free_extent_m(grid) -> float:
+    """Diagonal of the free space's bounding box, metres: no two free points are farther apart."""
+    xy = grid.free_xy()
+    return float(np.hypot(*np.ptp(xy, axis=0))) if len(xy) else 0.0
+
+
+def check_distance_feasible(spec: DatasetSpec, scene_id: str, extent_m: float, group: int | None = None) -> None:
+    """Fail fast when a straight-line distance range cannot fit in the scene at all (for one group, or for
+    every distance the spec asks for). Geodesic distances can exceed the extent, so they are not checked."""
+    qs = spec.queries
+    if qs.measure != "euclidean" or max(spec.robots.team_size) < 2:
+        return
+    groups = [group] if group is not None else range(max(len(qs.distance_bins_m), 1))
+    for g in groups:
+        (lo, hi), _ = qs.distance_range(g)
+        if lo > extent_m:
+            key = "queries.distance_bins_m" if qs.distance_bins_m else "queries.distance_m"
+            raise PlacementError(
+                f"{key}: scene {scene_id} cannot host robots {lo:g} to {hi:g} m apart: its free space spans "
+                f"only {extent_m:.1f} m (choose a larger scene family, e.g. office, or a smaller distance)")
+
+
 @dataclass(frozen=True)
 class RenderedGroup:
     """A placed and rendered query group (images in memory until the writer streams them out).
@@ -74,8 +96,7 @@ class GroupPlacer:
         if not self.ego_ok.any():
             raise PlacementError(f"scene {scene_id}: no free position within queries.positive_radius_m = "
                                  f"{spec.queries.positive_radius_m} m of a database image")
-        span = np.ptp(xy, axis=0) if len(xy) else np.zeros(2)
-        self.max_extent_m = float(np.hypot(*span))
+        self.max_extent_m = free_extent_m(grid)
 
     @staticmethod
     def _free_in(grid, xy: np.ndarray) -> np.ndarray:
@@ -87,10 +108,8 @@ class GroupPlacer:
         spec, qs = self.spec, self.spec.queries
         team = spec.robots.team_size[q % len(spec.robots.team_size)]
         (lo, hi), bin_m = qs.distance_range(q)
-        if team > 1 and lo > self.max_extent_m:
-            raise PlacementError(
-                f"scene {self.scene_id} cannot host queries.distance_m [{lo:g}, {hi:g}] m: its free space spans "
-                f"only {self.max_extent_m:.1f} m (choose a larger scene family or a smaller distance)")
+        if team > 1:
+            check_distance_feasible(spec, self.scene_id, self.max_extent_m, q)
         app = draw_appearance(spec.appearance, rng, team, can_move=self.moved_grid is not None)
         grid_q = self.moved_grid if app.moved else self.grid
         variant = "moved" if app.moved else "default"
