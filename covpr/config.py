@@ -24,6 +24,7 @@ from .errors import ConfigError
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster")
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
+DEVICES = ("cpu", "cuda", "auto")
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,8 @@ class TrainConfig:
     seed: int = 0
     num_threads: int = 0
     """torch intra-op threads; 0 = torch's default."""
+    device: str = "cpu"
+    """Where the network runs: "cpu" (bit-for-bit deterministic), "cuda", or "auto" (cuda when available)."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -106,6 +109,7 @@ class TrainConfig:
         _positive("train.lr", self.lr)
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
+        _choice("train.device", self.device, DEVICES)
         for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")

@@ -18,6 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold-m", type=float, default=None, help="correct within this distance of the ego (m); "
                    "default: the checkpoint's eval.threshold_m")
     p.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where the network runs")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)
 
@@ -28,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     methods = parse_methods(args.methods, EVAL_METHODS)
     out = prepare_out(args.out, args.force)
     res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
-                                    threshold_m=args.threshold_m, batch_size=args.batch_size)
+                                    threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device)
     best = ", ".join(f"{m} {r[1]:.3f}" for m, r in res.recall.items())
     print(f"recall@1 on {res.num_queries} {args.split} queries: {best}; wrote {path}")
     return 0

@@ -40,7 +40,7 @@ def embed(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 32) ->
     was_training = model.training
     model.eval()
     try:
-        parts = [model(images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
+        parts = [model(images[i:i + batch_size]).cpu() for i in range(0, len(images), batch_size)]
     finally:
         model.train(was_training)
     if not parts:

@@ -158,12 +158,12 @@ def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
                         out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
-                        batch_size: int | None = None) -> tuple[EvalResult, Path]:
+                        batch_size: int | None = None, device: str = "cpu") -> tuple[EvalResult, Path]:
     """Load a checkpoint (its stored config builds the model), evaluate ``methods`` on ``split`` and write
     the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded."""
     from ..data.reader import open_split
     from ..errors import UsageError
-    from ..models.placenet import PlaceNet
+    from ..models.placenet import PlaceNet, resolve_device
     from ..training.checkpoint import load_checkpoint, load_model_state
 
     if threshold_m is not None and not threshold_m > 0:
@@ -174,6 +174,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     cfg = ck.config
     model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
     load_model_state(model, ck)
+    model.to(resolve_device(device))
     data = open_split(data_root, split)
     e = cfg.eval
     thr = e.threshold_m if threshold_m is None else float(threshold_m)

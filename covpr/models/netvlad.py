@@ -37,10 +37,11 @@ class NetVLAD(nn.Module):
         local features used to pick alpha. Returns alpha."""
         c = torch.as_tensor(np.asarray(centroids, np.float32))
         f = torch.as_tensor(np.asarray(features, np.float32))
-        d2 = torch.cdist(f, c) ** 2  # (M, K)
+        d2 = torch.cdist(f, c) ** 2  # (M, K), on the CPU
         two = torch.topk(d2, 2, dim=1, largest=False).values
         gap = float((two[:, 1] - two[:, 0]).mean())
         alpha = float(-np.log(0.01) / max(gap, 1e-6))
+        c = c.to(self.centroids.device)
         with torch.no_grad():
             self.centroids.copy_(c)
             self.conv.weight.copy_((2.0 * alpha * c)[:, :, None, None])

@@ -30,8 +30,8 @@ class PlaceNet(nn.Module):
         return self.netvlad.output_dim
 
     def normalize_images(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 (B, 3, H, W) RGB in 0..255 -> float, ImageNet-normalised."""
-        return (images.float() / 255.0 - self.mean) / self.std
+        """uint8 (B, 3, H, W) RGB in 0..255 (on any device) -> float on the model's device, ImageNet-normalised."""
+        return (images.to(self.mean.device, non_blocking=True).float() / 255.0 - self.mean) / self.std
 
     def local_features(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (B, 3, H, W) -> backbone maps (B, C, h, w)."""
@@ -46,6 +46,19 @@ class PlaceNet(nn.Module):
         """agents (B, N+1, D) descriptors (index 0 = ego), valid (B, N+1) bool -> (B, D) fused."""
         coll_valid = None if valid is None else valid[:, 1:]
         return fuse(agents[:, 0], agents[:, 1:], method or self.fusion, self.num_clusters, coll_valid)
+
+
+def resolve_device(name: str) -> torch.device:
+    """"cpu", "cuda" or "auto" (cuda when available) -> torch.device; cuda without a GPU is an error."""
+    from ..errors import ConfigError
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("train.device: 'cuda' was asked for but torch sees no GPU; use 'cpu' or 'auto'")
+    if name not in ("cpu", "cuda"):
+        raise ConfigError(f"device: expected cpu, cuda or auto, got {name!r}")
+    return torch.device(name)
 
 
 def build_placenet(layer: str, num_clusters: int, fusion: str, weights: str = "none") -> PlaceNet:

@@ -44,7 +44,7 @@ from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
 from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
-from ..models.placenet import PlaceNet, build_placenet
+from ..models.placenet import PlaceNet, build_placenet, resolve_device
 from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
 from .loss import triplet_loss
 from .mining import mine_query
@@ -88,7 +88,7 @@ def init_centroids(model: PlaceNet, images: torch.Tensor, cfg: RunConfig, rng: n
     model.eval()
     feats = []
     for i in range(0, n, 32):
-        f = model.local_features(images[torch.from_numpy(pick[i:i + 32])])  # (b, C, h, w)
+        f = model.local_features(images[torch.from_numpy(pick[i:i + 32])]).cpu()  # (b, C, h, w)
         f = torch.nn.functional.normalize(f, dim=1).flatten(2).transpose(1, 2)  # (b, hw, C)
         per = min(t.kmeans_features_per_image, f.shape[1])
         for row in f:
@@ -128,8 +128,9 @@ class Trainer:
         self.images: SplitImages = load_split_images(self.train_split, size)
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
+        self.device = resolve_device(t.device)
         self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
-                                    "none" if (resume or t.init_from) else cfg.model.weights)
+                                    "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
         self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
                                           lr=t.lr, weight_decay=t.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
@@ -234,6 +235,7 @@ class Trainer:
         imgs = torch.cat([self.images.agents[qrows[valid]], self.images.database[db_rows.flatten()]])
         desc = self.model(imgs)  # one batched forward of agents + positives + negatives
         na = int(valid.sum())
+        valid = valid.to(desc.device)
         agents = desc.new_zeros(*valid.shape, desc.shape[1])
         agents[valid] = desc[:na]
         query = self.model.fuse_agents(agents, valid) if self.multi else agents[:, 0]
