@@ -458,6 +458,10 @@ class Bench:
                                  for k in ks},
                               **{f"error@{k}": mean_std([1 - rec(model_for(m), s, "gibson_like", m, k) for s in seeds])
                                  for k in ks}} for m in methods}
+        for m in methods:  # collaboration at query time alone: the method's model fused minus the same model alone
+            doc["methods"][m]["gain_vs_same_model_alone"] = {
+                f"@{k}": mean_std([rec(model_for(m), s, "gibson_like", m, k)
+                                   - rec(model_for(m), s, "gibson_like", "single", k) for s in seeds]) for k in ks}
         doc["cross_evaluation"] = {f: {m: {f"recall@{k}": mean_std([rec(f, s, "gibson_like", m, k) for s in seeds])
                                            for k in ks} for m in methods} for f in fusions}
         doc["per_dataset"] = {role: {f: {m: {f"recall@{k}": mean_std([rec(f, s, role, m, k) for s in seeds])

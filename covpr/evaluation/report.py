@@ -80,7 +80,8 @@ def _m(results: Mapping[str, Any], method: str, k: int) -> float | None:
 
 def paper_claims(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The four claims of the paper (DESIGN.md section 7), each with what our numbers show and whether
-    they reproduce it (None when the needed numbers are missing)."""
+    they reproduce it (None when the needed numbers are missing). The distance claim needs a negative
+    slope of the recall@1 gain over distance and at least 2 points more gain in the near half of the bins."""
     ks = results.get("ks", [1, 5, 10])
     k = ks[0]
     out = []
@@ -116,7 +117,7 @@ def paper_claims(results: Mapping[str, Any]) -> list[dict[str, Any]]:
             out.append({"claim": "the gain of collaboration shrinks with inter-robot distance",
                         "measured": f"srf - single recall@{k}: {near:+.3f} at {x[0]:g}-{x[half - 1]:g} m, "
                                     f"{far:+.3f} at {x[half]:g}-{x[-1]:g} m; slope {100 * slope:+.2f} points/m",
-                        "value": slope, "reproduced": bool(slope < 0 and far < near)})
+                        "value": slope, "reproduced": bool(slope < 0 and near - far >= 0.02)})
     return out
 
 
@@ -181,9 +182,15 @@ def render_report(results: Mapping[str, Any]) -> str:
     for m, r in results["methods"].items():
         e1 = 1 - r[f"recall@{ks[0]}"]["mean"] if r[f"recall@{ks[0]}"]["mean"] is not None else None
         red = "" if s1 is None or e1 is None or s1 >= 1 else f"{100 * ((1 - s1) - e1) / (1 - s1):+.0f}%"
-        rows.append([f"`{m}`", r["trained_with"]] + [_pm(r[f"recall@{k}"]) for k in ks] + [red])
-    L += _table(["method", "trained_with"] + [f"R@{k}" for k in ks] + [f"err@{ks[0]} reduction vs single"], rows)
-    L += [""] + _img(results, "error_rates", "error rate per method")
+        same = r.get("gain_vs_same_model_alone", {}).get(f"@{ks[0]}")
+        rows.append([f"`{m}`", r["trained_with"]] + [_pm(r[f"recall@{k}"]) for k in ks] + [red]
+                    + [_pm(same, signed=True) if same else "n/a"])
+    L += _table(["method", "trained_with"] + [f"R@{k}" for k in ks]
+                + [f"err@{ks[0]} reduction vs single", f"R@{ks[0]} gain vs its model alone"], rows)
+    L += ["", "Multi-agent models are trained further, starting from the single-agent model, so part of their "
+              "gain can come from the extra training: the cross-evaluation table below separates it (the fusion "
+              "model evaluated `single`) from collaboration at query time.", ""]
+    L += _img(results, "error_rates", "error rate per method")
 
     cx = results.get("cross_evaluation") or {}
     if cx:
