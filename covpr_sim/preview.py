@@ -72,16 +72,20 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
             color = EGO if a.agent == 0 else COLLAB
             cv2.circle(m, (int(c[0]), int(c[1])), 5, color, -1)
             cv2.line(m, (int(c[0]), int(c[1])), (int(tip[0]), int(tip[1])), color, 2)
-        h = 2 * tile_px
-        scale = h / m.shape[0]
-        m = cv2.resize(m, (max(1, int(m.shape[1] * scale)), h), interpolation=cv2.INTER_AREA)
-        m = m[:, : 2 * tile_px] if m.shape[1] > 2 * tile_px else np.pad(m, ((0, 0), (0, 2 * tile_px - m.shape[1]), (0, 0)), constant_values=255)
+        h, w = 2 * tile_px, 3 * tile_px
+        scale = min(h / m.shape[0], w / m.shape[1])  # fit the whole map, keep its aspect ratio
+        m = cv2.resize(m, (max(1, int(m.shape[1] * scale)), max(1, int(m.shape[0] * scale))),
+                       interpolation=cv2.INTER_AREA)
+        m = np.pad(m, ((0, h - m.shape[0]), (0, w - m.shape[1]), (0, 0)), constant_values=255)
         views = np.full((h, (width_tiles - 2) * tile_px, 3), 255, np.uint8)
         for k, t in enumerate(tiles):
             views[:tile_px, k * tile_px:(k + 1) * tile_px] = t
-        label = f"{g.query_id}  d={','.join(f'{d:.1f}' for d in g.distance_m)} m  " + \
-            " ".join(f"{k}={v}" for k, v in g.condition.items() if k in ("distance_bin_m", "occluders", "moved"))
-        cv2.putText(views, label, (6, tile_px + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        lines = [g.query_id, "d = " + ", ".join(f"{d:.1f}" for d in g.distance_m) + " m"]
+        lines += [f"{k} = {v}" for k, v in g.condition.items() if k in ("distance_bin_m", "occluders", "moved",
+                                                                         "light_scale")]
+        for i, text in enumerate(lines):
+            cv2.putText(views, text, (6, tile_px + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                        cv2.LINE_AA)
         rows.append(np.concatenate([views, m], axis=1))
     montage = np.concatenate(rows, axis=0)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
