@@ -113,6 +113,8 @@ def _lines(ax, series: Series, values: Sequence, j: int) -> None:
         if sd is not None:
             s = np.asarray(sd, float)[:, j]
             ax.fill_between(x, y - s, y + s, alpha=0.15)
+    if len(values) and all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        ax.set_xticks(x)  # bins and team sizes are whole numbers
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
 
