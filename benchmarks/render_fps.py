@@ -10,6 +10,7 @@ poses and the same lights in the same run; the ratio column is ours / bare.
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import multiprocessing as mp
 import sys
@@ -87,9 +88,10 @@ def _worker(mode, size, scene_kind, frames, offset, barrier, out):
         r.close()
     else:
         import numpy as np
-        import pyrender
 
         from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
+
+        pyrender = importlib.import_module("pyrender")  # only after covpr_sim.render has chosen the GL platform
 
         ps_scene = pyrender.Scene(ambient_light=(0.45,) * 3)
         ps_scene.add(pyrender.Mesh(merge_by_material(scene_items(scene))))
