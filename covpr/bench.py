@@ -366,7 +366,7 @@ class Bench:
         from .evaluation.evaluate import evaluate_model, write_results
         from .evaluation.retrieval import rank_method
         from .evaluation.sweep import collaborator_subsets
-        from .models.placenet import PlaceNet
+        from .models.placenet import PlaceNet, resolve_device
         from .training.checkpoint import load_checkpoint, load_model_state
         from .training.trainer import CKPT_DIR
 
@@ -375,6 +375,7 @@ class Bench:
         cfg = ck.config
         model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
         load_model_state(model, ck)
+        model.to(resolve_device(cfg.train.device))  # the device the preset trains on (paper: auto)
         split = open_split(self.data_dir(role), "test")
         e = cfg.eval
         methods = self.preset.methods

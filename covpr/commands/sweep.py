@@ -20,6 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", help="split to evaluate (default test)")
     p.add_argument("--threshold-m", type=float, default=None, help="correct within this distance of the ego (m)")
     p.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where the network runs")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)
 
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     methods = parse_methods(args.methods, EVAL_METHODS)
     out = prepare_out(args.out, args.force)
     s, path = sweep_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
-                               threshold_m=args.threshold_m, batch_size=args.batch_size)
+                               threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device)
     g = s.distance
     gains = g.gain(s.baseline)
     best = max(gains, key=lambda m: float(gains[m][:, 0].mean())) if gains else None
