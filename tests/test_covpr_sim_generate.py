@@ -184,3 +184,20 @@ def test_manifest_is_canonical_json(tiny):
     data = json.loads((tiny / MANIFEST_FILE).read_text())
     assert data["format_version"] == 1 and "spec_sha256" in data
     assert all(not os.path.isabs(p) and ".." not in p for p in data["files"])
+
+
+def test_geodesic_distance_shared_heading_and_trajectory_database(tmp_path):
+    from covpr_sim.generate import generate
+    from covpr_sim.spec import load_spec
+
+    sets = SMALL[1::2] + ['queries.measure="geodesic"', 'queries.heading="shared"', "queries.distance_m=[1.0, 3.0]",
+                          'database.mode="trajectory"', "database.trajectories=2", "database.trajectory_length_m=8.0"]
+    generate(load_spec(TINY, sets), tmp_path / "ds", progress=False)
+    db, qs = read_split(tmp_path / "ds", "test")
+    assert 2 <= len(db) <= 2 * (8 // 2 + 2)  # poses every 2 m along two 8 m paths
+    steps = [math.hypot(b.pose.x_m - a.pose.x_m, b.pose.y_m - a.pose.y_m) for a, b in zip(db, db[1:], strict=False)]
+    assert min(steps) > 0.5  # spaced along the path, not stacked
+    for g in qs:
+        assert 1.0 - 1e-6 <= g.geodesic_m[0] <= 3.0 + 1e-6
+        assert g.distance_m[0] <= g.geodesic_m[0] + 0.08
+

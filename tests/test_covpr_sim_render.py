@@ -2,6 +2,8 @@
 
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +145,15 @@ def _render_hashes(_: int) -> list[str]:
     with Renderer(box_room(), CameraIntrinsics(48, 48, 90.0), lights=lights) as r:
         return [hashlib.sha1(r.render(Pose(0.1 * k, -0.2 * k, 1.0, 0.7 * k), robots=[Pose(1.5, 0.5, 1.0, 0.0)]).rgb
                              .tobytes()).hexdigest() for k in range(6)]
+
+
+def test_osmesa_fallback_renders(tmp_path):
+    """The OSMesa platform (libosmesa6, installed by `make`) renders the same analytic depth as EGL."""
+    code = ("from covpr_sim.render.renderer import Renderer; from covpr_sim.records import CameraIntrinsics, Pose;"
+            "import trimesh; b = trimesh.creation.box([10, 10, 3]); b.invert(); b.apply_translation([0, 0, 1.5]);"
+            "r = Renderer(b, CameraIntrinsics(16, 16, 60.0), robot_body=None);"
+            "print(float(r.render(Pose(1, 0, 1, 0)).depth_m[7:9, 7:9].mean())); r.close()")
+    env = {**os.environ, "COVPR_GL_PLATFORM": "osmesa"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert abs(float(r.stdout.strip().splitlines()[-1]) - 4.0) < 0.01
