@@ -2,7 +2,8 @@
 
 Frames per second for RGB and RGB+depth at several resolutions, with 1 and 2 worker processes (spawn,
 one GL context each), in the style of Habitat-sim's FPS table. Both loops render the same scene, the same
-poses and the same lights in the same run; the ratio column is ours / bare.
+poses and the same lights in the same run; the ratio column is ours / bare, the median over rounds that
+alternate the two loops (robust to a busy machine).
 
     python benchmarks/render_fps.py [--frames 200] [--sizes 128,200,256,512] [--workers 1,2] [--scene office]
 """
@@ -13,6 +14,8 @@ import argparse
 import importlib
 import math
 import multiprocessing as mp
+import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -134,6 +137,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200, help="frames per measurement (split across workers)")
     ap.add_argument("--sizes", default="128,200,256,512")
     ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per cell (median reported)")
     ap.add_argument("--scene", default="office", help="a scenes family (office, apartment, hall) or 'box'")
     args = ap.parse_args()
     rows = []
@@ -141,13 +145,21 @@ def main() -> None:
         for size in [int(x) for x in args.sizes.split(",")]:
             row = [w, f"{size}x{size}"]
             for ours, bare in (("ours", "bare"), ("ours+depth", "bare+depth")):
-                a = measure(ours, size, args.scene, args.frames, w)
-                b = measure(bare, size, args.scene, args.frames, w)
-                row += [a, b, f"{a / b:.2f}"]
+                # alternate the two loops over several rounds; the median ratio resists a noisy machine
+                a_s, b_s = [], []
+                for k in range(args.rounds):
+                    first, second = (ours, bare) if k % 2 == 0 else (bare, ours)
+                    x = measure(first, size, args.scene, args.frames, w)
+                    y = measure(second, size, args.scene, args.frames, w)
+                    a_s.append(x if first == ours else y)
+                    b_s.append(y if first == ours else x)
+                ratio = statistics.median(a / b for a, b in zip(a_s, b_s, strict=True))
+                row += [statistics.median(a_s), statistics.median(b_s), f"{ratio:.2f}"]
             rows.append(row)
             print(markdown_table(["workers", "size", "RGB ours", "RGB bare", "ratio",
                                   "RGB+D ours", "RGB+D bare", "ratio"], [row]).splitlines()[-1], flush=True)
-    print(f"\nscene: {args.scene}; frames per cell: {args.frames}; machine: {machine_info()}\n")
+    print(f"\nscene: {args.scene}; {args.frames} frames per measurement, median of {args.rounds} alternating rounds; "
+          f"machine: {machine_info()}; load average at the end: {os.getloadavg()[0]:.1f}\n")
     print(markdown_table(["workers", "size", "RGB ours (fps)", "RGB bare (fps)", "ratio",
                           "RGB+D ours (fps)", "RGB+D bare (fps)", "ratio"], rows))
 
