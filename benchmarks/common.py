@@ -1,39 +1,10 @@
-"""Shared by the benchmark scripts: a description of the machine and a Markdown table printer."""
+"""Shared by the benchmark scripts: the machine line (``covpr.machine``), peak memory, a Markdown table."""
 
 from __future__ import annotations
 
-import os
-import platform
 import resource
-import subprocess
 
-
-def machine_info() -> str:
-    """One line naming CPU model, core count, RAM, OS and Python (no host names, no paths)."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        mem_gib = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    except (ValueError, OSError):
-        mem_gib = float("nan")
-    gl = ""
-    try:
-        out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=5)
-        if out.returncode == 0 and out.stdout.strip():
-            gl = ", GPU " + out.stdout.strip().splitlines()[0]
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return (
-        f"{cpu}, {os.cpu_count()} cores, {mem_gib:.0f} GiB RAM{gl}, "
-        f"{platform.system()} {platform.release().split('-')[0]}, Python {platform.python_version()}"
-    )
+from covpr.machine import machine_info  # noqa: F401  (re-exported for the scripts)
 
 
 def peak_rss_mib(children: bool = False) -> float:

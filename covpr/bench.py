@@ -31,7 +31,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import sys
 import time
@@ -47,6 +46,7 @@ from covpr_sim.records import apply_overrides, dumps, from_mapping, load_toml, t
 
 from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from .errors import ConfigError, UsageError
+from .machine import machine_info as _machine_info
 
 BENCH_PRESETS = ("smoke", "cpu", "paper")
 ROLES = ("gibson_like", "sweep", "team")
@@ -208,26 +208,7 @@ def spec_file(entry: DatasetEntry, specs_dir: Path) -> Path:
 
 # --- machine ------------------------------------------------------------------------------------------
 def machine_info() -> str:
-    """One line naming CPU model, core count, RAM, GPU if any, OS, Python and torch (no host names, no
-    paths); the same first fields as ``benchmarks/common.py: machine_info()``."""
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        mem = f"{os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2**30:.0f} GiB RAM"
-    except (ValueError, OSError):
-        mem = "? GiB RAM"
-    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
-    return (f"{cpu}, {os.cpu_count()} cores, {mem}{gpu}, {platform.system()} {platform.release().split('-')[0]}, "
-            f"Python {platform.python_version()}, torch {torch.__version__} ({torch.get_num_threads()} threads)")
+    return _machine_info(with_torch=True)
 
 
 # --- stages -------------------------------------------------------------------------------------------
