@@ -40,15 +40,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from scenes.external import read_scene
+
     from ..imageio import write_depth_png, write_rgb_png
-    from ..meshio import load_mesh
 
     pose = parse_pose(args.pose)
     intr = CameraIntrinsics(args.width, args.height, args.hfov_deg)
     for flag, path in (("--out", args.out), ("--depth", args.depth)):
         if path is not None and Path(path).suffix.lower() != ".png":
             raise UsageError(f"{flag}: expected a .png path, got {path!r}")
-    scene = load_mesh(args.mesh, up_axis=args.up_axis)
+    scene = read_scene(args.mesh, up_axis=args.up_axis)
 
     from ..render.renderer import Renderer
 
