@@ -6,7 +6,6 @@ for the robot radius, and (for procedural scenes) the layout that rebuilds the m
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,17 +63,13 @@ def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object]
 def write_scene_files(asset: SceneAsset, root: str | os.PathLike, hashes: dict[str, str]) -> None:
     """Write scene.json, scene.glb and free_space.npz (deterministic bytes) and record their sha256."""
     from .records import sha256_file
+    from .writer import write_bytes
 
     sid = asset.scene_id
     scene_json = asset.layout.to_json() if asset.layout is not None else dumps(
         {"kind": "external", "source": asset.source})
-    paths = {SCENE_JSON: scene_json.encode("utf-8"), SCENE_GLB: asset.mesh.export(file_type="glb")}
-    for template, data in paths.items():
-        rel = template.format(scene_id=sid)
-        p = Path(root) / rel
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(data)
-        hashes[rel] = hashlib.sha256(data).hexdigest()
+    write_bytes(Path(root), SCENE_JSON.format(scene_id=sid), scene_json.encode("utf-8"), hashes)
+    write_bytes(Path(root), SCENE_GLB.format(scene_id=sid), asset.mesh.export(file_type="glb"), hashes)
     rel = FREE_SPACE_NPZ.format(scene_id=sid)
     asset.free.save_npz(Path(root) / rel)
     hashes[rel] = sha256_file(Path(root) / rel)

@@ -201,3 +201,35 @@ def test_geodesic_distance_shared_heading_and_trajectory_database(tmp_path):
         assert 1.0 - 1e-6 <= g.geodesic_m[0] <= 3.0 + 1e-6
         assert g.distance_m[0] <= g.geodesic_m[0] + 0.08
 
+
+
+def test_dataset_from_an_external_scan(tmp_path):
+    """A Y-up GLB written here (a room with a pillar, floor at y = 0.5) becomes a scene like a generated one."""
+    import trimesh
+
+    from covpr_sim.generate import generate
+    from covpr_sim.spec import load_spec
+
+    room = trimesh.creation.box([8.0, 6.0, 3.0])
+    room.invert()
+    room.apply_translation([0, 0, 1.5])
+    pillar = trimesh.creation.box([1.0, 1.0, 3.0])
+    pillar.apply_translation([1.5, 0.0, 1.5])
+    mesh = trimesh.util.concatenate([room, pillar])
+    mesh.visual.face_colors = [180, 160, 140, 255]
+    mesh.apply_translation([0, 0, 0.5])  # the scan's floor is not at 0
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))  # Z-up -> Y-up
+    mesh.export(tmp_path / "scan.glb")
+    spec_file = tmp_path / "scan.toml"
+    spec_file.write_text('[scenes]\nfamily = "mesh"\ntrain = 0\ntest = 1\nmeshes = ["scan.glb"]\nup_axis = "y"\n'
+                         "[camera]\nwidth = 32\nheight = 32\n[queries]\ntrain = 0\ntest = 3\n"
+                         "[database]\nspacing_m = 1.5\nheadings = 2\n")
+    generate(load_spec(spec_file), tmp_path / "ds", mesh_base_dir=str(tmp_path), progress=False)
+    db, qs = read_split(tmp_path / "ds", "test")
+    assert len(qs) == 3 and len(db) > 4
+    xy = np.array([[f.pose.x_m, f.pose.y_m] for f in db])
+    assert not ((np.abs(xy[:, 0] - 1.5) < 0.5 + 0.25) & (np.abs(xy[:, 1]) < 0.5 + 0.25)).any()  # not in the pillar
+    assert (np.abs(xy) < [4.0 - 0.25 + 0.06, 3.0 - 0.25 + 0.06]).all()  # inside the walls
+    from covpr_sim.validate import validate
+
+    assert validate(tmp_path / "ds") == []
