@@ -221,45 +221,30 @@ def generate(
 
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
 
-    def run(units: list[Unit], extra) -> dict[str, dict]:
-        """Run units not finished yet (in parallel when a pool exists); return unit_id -> result."""
-        results, todo = {}, []
-        for u in units:
-            r = load_unit(out, u.unit_id)
-            if r is None:
-                todo.append(u)
-            else:
-                results[u.unit_id] = r
-        bar = tqdm(total=len(units), initial=len(units) - len(todo), desc=extra["desc"], disable=not progress,
-                   unit="unit", leave=False)
+    def run(units: list[Unit], desc: str, db_for) -> dict[str, dict]:
+        """Run the units not finished yet (in parallel when a pool exists); return unit_id -> result.
+        On an error, pending units are cancelled by the pool shutdown below."""
+        results = {u.unit_id: r for u in units if (r := load_unit(out, u.unit_id)) is not None}
+        todo = [u for u in units if u.unit_id not in results]
+        bar = tqdm(total=len(units), initial=len(results), desc=desc, disable=not progress, unit="unit", leave=False)
         if pool is None:
-            for u in todo:
-                r = _worker_entry(data, u, str(out), mesh_base_dir, extra["db"](u))
-                save_unit(out, u.unit_id, r)
-                results[u.unit_id] = r
-                bar.update()
+            done = ((u, _worker_entry(data, u, str(out), mesh_base_dir, db_for(u))) for u in todo)
         else:
-            futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, extra["db"](u)): u for u in todo}
-            try:
-                for fut in as_completed(futures):
-                    u = futures[fut]
-                    r = fut.result()
-                    save_unit(out, u.unit_id, r)
-                    results[u.unit_id] = r
-                    bar.update()
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
+            futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, db_for(u)): u for u in todo}
+            done = ((futures[f], f.result()) for f in as_completed(futures))
+        for u, r in done:
+            save_unit(out, u.unit_id, r)
+            results[u.unit_id] = r
+            bar.update()
         bar.close()
         return results
 
     try:
         scenes = scene_units(spec)
-        scene_res = run(scenes, {"desc": "scenes", "db": lambda u: None})
+        scene_res = run(scenes, "scenes", lambda u: None)
         db_of = {s.scene_id: scene_res[s.unit_id]["database"] for s in scenes}
         units = [u for s in scenes for u in render_units(spec, s, len(db_of[s.scene_id]))]
-        render_res = run(units, {"desc": "images", "db": lambda u: db_of[u.scene_id]})
+        render_res = run(units, "images", lambda u: db_of[u.scene_id])
     except PlacementError:
         if fresh:  # the spec cannot be met: leave nothing behind that a --resume could continue
             shutil.rmtree(out, ignore_errors=True)

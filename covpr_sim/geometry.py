@@ -91,9 +91,3 @@ def yaw_towards(src_xy: np.ndarray, dst_xy: np.ndarray) -> float:
     """Yaw (rad, in (-pi, pi]) that makes a camera at ``src_xy`` look at ``dst_xy``."""
     d = np.asarray(dst_xy, dtype=float) - np.asarray(src_xy, dtype=float)
     return float(math.atan2(d[1], d[0]))
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    w = math.remainder(a, 2.0 * math.pi)
-    return math.pi if w == -math.pi else w

@@ -474,11 +474,6 @@ def read_split(root: str | os.PathLike, split: str) -> tuple[list[Frame], list[Q
     return db, qs
 
 
-def frames_of(groups: Sequence[QueryGroup]) -> Iterator[Frame]:
-    for g in groups:
-        yield from g.agents
-
-
 # --- strict loading of TOML configs into frozen dataclasses (dataset specs and training configs) -------
 #
 # One loader for every config file: unknown keys are errors that list the valid keys, values are checked

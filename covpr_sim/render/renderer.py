@@ -43,7 +43,7 @@ import trimesh  # noqa: E402
 MAX_POINT_LIGHTS = 4
 ROBOT_INSTANCE_BASE = 1 << 16
 _PARKED = np.diag([1.0, 1.0, 1.0, 1.0])
-_PARKED[2, 3] = -1.0e4  # robots not in use wait far below the floor
+_PARKED[2, 3] = -1.0e4  # initial pose of dynamic nodes; unused ones are also hidden (is_visible)
 
 
 @dataclass(frozen=True)
