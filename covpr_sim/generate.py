@@ -4,17 +4,17 @@ Work is cut into units that depend only on the spec: one *scene unit* per scene 
 files, choose its database poses), then *render units* of up to ``DB_CHUNK`` database frames or
 ``QUERY_CHUNK`` query groups. Every unit seeds its own generators from the spec seed and its ids
 (:func:`covpr_sim.records.derive_seed`), so the bytes written never depend on the number of workers or the
-order in which units finish. Units run in worker processes (spawn; one GL context each), stream their
-images to disk and return only records, so memory does not grow with the dataset.
+order in which units finish. Units run in worker processes (spawn; one GL context each) or as Ray tasks
+(:mod:`covpr_sim.executors`), stream their images to disk and return only records, so memory does not grow
+with the dataset.
 """
 
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +23,7 @@ import numpy as np
 
 from . import __version__
 from .errors import UsageError
+from .executors import check_executor, open_pool
 from .imageio import encode_depth_png, encode_rgb_png
 from .placement.queries import PlacementError
 from .records import (
@@ -201,14 +202,18 @@ def generate(
     resume: bool = False,
     mesh_base_dir: str = ".",
     progress: bool = True,
+    executor: str = "local",
+    address: str | None = None,
 ) -> Manifest:
     """Build the dataset described by ``spec`` into ``out``; return its manifest.
 
     workers : worker processes (1 = in this process). resume : continue an interrupted run.
     mesh_base_dir : folder that relative ``scenes.meshes`` paths are relative to (the spec's folder).
+    executor : "local" or "ray" (units as Ray tasks, see :mod:`covpr_sim.executors`); address : Ray cluster.
     """
     if workers < 1 or workers > 64:
         raise UsageError(f"--workers: expected 1..64, got {workers}")
+    check_executor(executor, address)
     out = Path(out)
     sha = spec.sha256()
     fresh = not out.exists() or not any(out.iterdir())
@@ -219,7 +224,7 @@ def generate(
     data = spec.to_data()
     from tqdm import tqdm
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+    pool = open_pool(executor, workers, out, address)
 
     def run(units: list[Unit], desc: str, db_for) -> dict[str, dict]:
         """Run the units not finished yet (in parallel when a pool exists); return unit_id -> result.

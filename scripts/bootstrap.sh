@@ -25,6 +25,7 @@ PIP="$VENV/bin/python -m pip"
 $PIP install -q --upgrade pip 2>/dev/null || true
 # The CPU build first: an unpinned torch would pull a multi-GB CUDA build.
 "$VENV/bin/python" -c "import torch" 2>/dev/null || $PIP install -q "torch==2.13.0"
-$PIP install -q -e ".[dev]"
+# ray: the Ray executor of generation and of the benchmark (its tests run in CI, not skipped).
+$PIP install -q -e ".[dev,ray]"
 touch "$VENV/.installed"
 echo "bootstrap: ready ($VENV)"
