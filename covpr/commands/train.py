@@ -1,4 +1,5 @@
-"""``covpr train CONFIG.toml --data DIR --out RUN [--set k=v] [--resume | --force]``."""
+"""``covpr train CONFIG.toml --data DIR --out RUN [--set k=v] [--resume | --force]``; data-parallel under
+``torchrun --nproc-per-node N -m covpr train ...`` (:mod:`covpr.training.distributed`)."""
 
 from __future__ import annotations
 
@@ -21,23 +22,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..config import load_config
-    from ..training.trainer import CKPT_DIR, train
+def _check_out(args: argparse.Namespace) -> None:
+    from ..training.trainer import CKPT_DIR
 
-    if args.resume and args.force:
-        raise UsageError("--resume and --force exclude each other")
     if args.resume:
         last = Path(args.out) / CKPT_DIR / "last.pt"
         if not last.is_file():
             raise UsageError(f"--resume: no {last} to continue from")
-        source = args.config
-        cfg = load_config(source, args.set)
     else:
-        cfg = load_config(args.config, args.set)
         prepare_out(args.out, args.force)
-    s = train(cfg, args.data, args.out, resume=args.resume, progress=False if args.no_progress else None)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import load_config
+    from ..models.placenet import resolve_device
+    from ..training.distributed import init_from_env
+    from ..training.trainer import train
+
+    if args.resume and args.force:
+        raise UsageError("--resume and --force exclude each other")
+    cfg = load_config(args.config, args.set)
+    dist = init_from_env(resolve_device(cfg.train.device))  # one process unless started by torchrun
+    try:
+        dist.on_main(_check_out, args)  # only rank 0 touches the run folder
+        s = train(cfg, args.data, args.out, resume=args.resume, progress=False if args.no_progress else None,
+                  dist=dist)
+    except BaseException:
+        dist.close(wait=False)  # torchrun then stops the other ranks
+        raise
+    dist.close()
+    if not dist.is_main:
+        return 0
     r1 = "n/a" if s.best_recall_at_1 < 0 else f"{s.best_recall_at_1:.3f}"
-    print(f"trained {s.epochs} epoch(s) on {s.train_queries} queries ({s.images_per_s:.1f} img/s); "
+    ranks = f", {dist.world_size} ranks ({dist.backend}), global batch {cfg.train.batch_size}, lr {cfg.train.lr:g}" \
+        if dist.active else ""
+    print(f"trained {s.epochs} epoch(s) on {s.train_queries} queries ({s.images_per_s:.1f} img/s{ranks}); "
           f"best val recall@1 {r1} at epoch {s.best_epoch}; run in {args.out}")
     return 0

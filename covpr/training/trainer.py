@@ -18,6 +18,10 @@ split there is no validation and the last epoch is "best". The validation method
 Determinism: everything random draws from one ``numpy.random.Generator`` seeded by ``train.seed`` and from
 torch's seeded generator; both states are checkpointed. The descriptor cache is recomputed at the start of
 every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly.
+
+Data-parallel (``torchrun --nproc-per-node N -m covpr train ...``): the same loop on every rank with small
+hooks (``self.dist``) that shard the cache embedding and each step's queries, sum gradients, and let rank 0
+alone write; see :mod:`covpr.training.distributed`. In one process the hooks are identities.
 """
 
 from __future__ import annotations
@@ -42,10 +46,10 @@ from ..data.ground_truth import TrainingTargets, training_targets
 from ..data.reader import DatasetSplit, available_splits, open_split
 from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
-from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
 from ..models.placenet import PlaceNet, build_placenet, resolve_device
 from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
+from .distributed import SINGLE, DistContext
 from .loss import triplet_loss
 from .mining import mine_query
 
@@ -107,11 +111,12 @@ class Trainer:
     """Holds the model, optimiser, data and mining state of one run; :meth:`run` trains to the last epoch."""
 
     def __init__(self, cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike,
-                 resume: bool = False, progress: bool | None = None) -> None:
+                 resume: bool = False, progress: bool | None = None, dist: DistContext = SINGLE) -> None:
         self.cfg = cfg
+        self.dist = dist  # data-parallel hooks (training/distributed.py); identities in one process
         self.root = Path(data_root)
         self.run_dir = Path(run_dir)
-        self.progress = progress
+        self.progress = progress if dist.is_main else False
         t = cfg.train
         torch.manual_seed(t.seed)
         torch.use_deterministic_algorithms(True, warn_only=True)
@@ -128,7 +133,7 @@ class Trainer:
         self.images: SplitImages = load_split_images(self.train_split, size)
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
-        self.device = resolve_device(t.device)
+        self.device = dist.device_for(resolve_device(t.device))
         self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
                                     "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
         self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
@@ -143,22 +148,26 @@ class Trainer:
         if resume:
             self._resume()
         else:
-            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-            write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
-            (self.run_dir / LOG_JSONL).write_text("")
+            if dist.is_main:
+                self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+                write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
+                (self.run_dir / LOG_JSONL).write_text("")
             if t.init_from:
-                ck = load_checkpoint(t.init_from)
+                ck = dist.on_main(load_checkpoint, t.init_from)
                 check_model_matches(ck, cfg)
                 load_model_state(self.model, ck)
                 self._log({"event": "init_from", "checkpoint": str(t.init_from), "source_fusion": ck.config.train.fusion})
             else:
                 alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
+        if dist.active:
+            dist.broadcast_model(self.model)
+            self._log(dist.describe(t.batch_size, t.lr))
 
     # --- state ----------------------------------------------------------------------------------------
     def _resume(self) -> None:
         path = self.ckpt_dir / "last.pt"
-        ck = load_checkpoint(path)
+        ck = self.dist.on_main(load_checkpoint, path)
         a, b = dict(ck.config.__dict__), dict(self.cfg.__dict__)
         for section in ("model", "data", "train", "eval"):
             sa, sb = a[section].__dict__, b[section].__dict__
@@ -179,10 +188,11 @@ class Trainer:
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
         self.epoch, self.best_recall, self.best_epoch, self.history = ck.epoch, ck.best_recall, ck.best_epoch, ck.history
         log = self.run_dir / LOG_JSONL
-        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
-            if log.is_file() else []
-        log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
-        write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
+        if self.dist.is_main:
+            keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
+                if log.is_file() else []
+            log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
+            write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
         self._log({"event": "resume", "epoch": self.epoch})
 
     def _train_state(self) -> dict[str, Any]:
@@ -192,6 +202,8 @@ class Trainer:
 
     def _log(self, rec: dict[str, Any], epoch: int | None = None) -> None:
         """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training)."""
+        if not self.dist.is_main:
+            return
         with open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
             f.write(json.dumps({"epoch": self.epoch if epoch is None else epoch, **rec}) + "\n")
 
@@ -199,13 +211,13 @@ class Trainer:
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ndb, D) database and (Qt, D) training-query descriptors (fused with the training fusion)."""
         bs = self.cfg.eval.batch_size
-        db = embed(self.model, self.images.database, bs)
+        db = self.dist.embed(self.model, self.images.database, bs)
         qidx = self.images.agent_index[torch.from_numpy(self.targets.query_index)]  # (Qt, N_max+1)
         if not self.multi:
-            q = embed(self.model, self.images.agents[qidx[:, 0]], bs)
+            q = self.dist.embed(self.model, self.images.agents[qidx[:, 0]], bs)
         else:
             valid = qidx >= 0
-            flat = embed(self.model, self.images.agents[qidx[valid]], bs)
+            flat = self.dist.embed(self.model, self.images.agents[qidx[valid]], bs)
             agents = torch.zeros(*qidx.shape, db.shape[1])
             agents[valid] = flat
             with torch.no_grad():
@@ -226,6 +238,7 @@ class Trainer:
         use = [(i, m) for i, m in mined if m.any_violating]  # NetVLAD: queries without a violation are skipped
         if not use:
             return {**stats, "loss": 0.0, "images": 0}
+        use, weight = self.dist.share(use)  # this rank's slice and its share of the global batch
         b = len(use)
         qrows = self.images.agent_index[torch.from_numpy(self.targets.query_index[[i for i, _ in use]])]
         if not self.multi:
@@ -240,11 +253,12 @@ class Trainer:
         agents[valid] = desc[:na]
         query = self.model.fuse_agents(agents, valid) if self.multi else agents[:, 0]
         rest = desc[na:].reshape(b, 1 + t.num_negatives, -1)
-        loss = triplet_loss(query, rest[:, 0], rest[:, 1:], t.margin)
+        loss = self.dist.scale(triplet_loss(query, rest[:, 0], rest[:, 1:], t.margin), weight)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        loss_sum, n_img = self.dist.reduce_step(self.model, weight, float(loss.detach()), len(imgs) * (weight > 0))
         self.optimizer.step()
-        return {**stats, "loss": float(loss.detach()), "images": len(imgs)}
+        return {**stats, "loss": loss_sum, "images": int(n_img)}
 
     def validate(self) -> float:
         if self.val_split is None:
@@ -284,7 +298,7 @@ class Trainer:
         self.scheduler.step()
         elapsed = time.perf_counter() - start
         self.epoch += 1
-        r1 = self.validate()
+        r1 = self.dist.on_main(self.validate)
         improved = math.isnan(r1) or r1 > self.best_recall
         if improved:
             self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
@@ -293,6 +307,8 @@ class Trainer:
                "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9)}
         self.history.append(rec)
         self._log(rec)
+        if not self.dist.is_main:
+            return rec
         save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
                         self.best_recall, self.best_epoch, self.history)
         if improved:
@@ -317,6 +333,7 @@ class Trainer:
 
 
 def train(cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike, resume: bool = False,
-          progress: bool | None = None) -> TrainSummary:
-    """Train ``cfg`` on ``data_root`` into ``run_dir`` (see the module docstring for the folder layout)."""
-    return Trainer(cfg, data_root, run_dir, resume=resume, progress=progress).run()
+          progress: bool | None = None, dist: DistContext = SINGLE) -> TrainSummary:
+    """Train ``cfg`` on ``data_root`` into ``run_dir`` (see the module docstring for the folder layout);
+    ``dist``: this process's rank in a torchrun data-parallel run (:mod:`covpr.training.distributed`)."""
+    return Trainer(cfg, data_root, run_dir, resume=resume, progress=progress, dist=dist).run()
