@@ -158,6 +158,18 @@ class QueriesSpec:
     """Collaborator heading: the ego's plus jitter, uniform, or facing the point the ego looks at."""
     heading_jitter_deg: float = 15.0
     """Uniform jitter, +- degrees, for heading = "same" and "shared"."""
+    heading_bins_deg: tuple[float, ...] = ()
+    """Relative-heading study: groups cycle through these yaw differences (degrees in 0..180, e.g.
+    ``[0, 45, 90, 135, 180]``); each collaborator looks ``bin +- heading_bin_halfwidth_deg`` away from the
+    ego's heading (turned left or right at random), ``heading`` and ``heading_jitter_deg`` are then unused,
+    and the group's condition records ``heading_bin_deg``. With ``distance_bins_m`` too, the heading bin
+    cycles once per full cycle of distance bins."""
+    heading_bin_halfwidth_deg: float = 10.0
+    """Half-width of a heading bin, degrees."""
+    min_view_depth_m: float = 0.0
+    """Front views: the ego view's median depth (over pixels that hit a surface) must be at least this,
+    metres; placement retries otherwise (0 = no requirement). Every group records the value it got as
+    ``condition.ego_view_depth_m``, so blank-wall views can be analysed either way."""
     max_tries: int = 200
     """Placement attempts per query group before the scene is declared unable to host the request."""
 
@@ -172,6 +184,12 @@ class QueriesSpec:
         _check(0 < self.bin_halfwidth_m <= 2, "queries.bin_halfwidth_m", "metres in (0, 2]", self.bin_halfwidth_m)
         _check(0 <= self.heading_jitter_deg <= 180, "queries.heading_jitter_deg", "degrees in 0..180",
                self.heading_jitter_deg)
+        _check(all(0 <= b <= 180 for b in self.heading_bins_deg), "queries.heading_bins_deg",
+               "yaw differences in degrees, 0..180", list(self.heading_bins_deg))
+        _check(0 <= self.heading_bin_halfwidth_deg <= 45, "queries.heading_bin_halfwidth_deg", "degrees in 0..45",
+               self.heading_bin_halfwidth_deg)
+        _check(0 <= self.min_view_depth_m <= 20, "queries.min_view_depth_m", "metres in 0..20",
+               self.min_view_depth_m)
         _check(1 <= self.max_tries <= 100_000, "queries.max_tries", "an integer in 1..100000", self.max_tries)
 
     def distance_range(self, group_index: int) -> tuple[tuple[float, float], float | None]:
@@ -180,6 +198,13 @@ class QueriesSpec:
             b = self.distance_bins_m[group_index % len(self.distance_bins_m)]
             return (max(b - self.bin_halfwidth_m, 0.0), b + self.bin_halfwidth_m), b
         return self.distance_m, None
+
+    def heading_bin(self, group_index: int) -> float | None:
+        """The relative-heading bin (degrees) of the group with this index, or None without heading bins."""
+        if not self.heading_bins_deg:
+            return None
+        step = max(len(self.distance_bins_m), 1)
+        return self.heading_bins_deg[(group_index // step) % len(self.heading_bins_deg)]
 
 
 @dataclass(frozen=True)

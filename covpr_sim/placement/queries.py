@@ -5,7 +5,11 @@ Placement honours the spec exactly or fails loudly:
 - robots keep 2 x radius + 5 cm between their centres (bodies never overlap);
 - each collaborator's distance to the ego (Euclidean or geodesic) lies in the group's range;
 - ``visible`` / ``occluded``: the ego sees all / none of the collaborators' bodies in the final images;
-- the ego has a database image within the positive radius.
+- the ego has a database image within the positive radius;
+- ``min_view_depth_m``: the ego view's median depth is at least this (front views, not a blank wall).
+Every group's condition also records ``ego_view_depth_m`` (that median), ``same_room`` (every collaborator
+stands in the ego's room; procedural scenes only, absent where a robot stands in a doorway or on a scan) and,
+with heading bins, ``heading_bin_deg``.
 After ``queries.max_tries`` failed attempts a :class:`PlacementError` names the scene and the request.
 """
 
@@ -78,10 +82,12 @@ class GroupPlacer:
     renderer   : a covpr_sim Renderer of the scene (variant "moved" present when moved_grid is not None).
     """
 
-    def __init__(self, spec: DatasetSpec, scene_id: str, grid, moved_grid, db_xy: np.ndarray, renderer) -> None:
+    def __init__(self, spec: DatasetSpec, scene_id: str, grid, moved_grid, db_xy: np.ndarray, renderer,
+                 layout=None) -> None:
         from scipy.spatial import cKDTree
 
         self.spec, self.scene_id, self.grid, self.moved_grid = spec, scene_id, grid, moved_grid
+        self.layout = layout
         self.renderer = renderer
         self.intr = spec.camera.intrinsics
         self.body_points = _body_points(renderer)
@@ -108,6 +114,7 @@ class GroupPlacer:
         spec, qs = self.spec, self.spec.queries
         team = spec.robots.team_size[q % len(spec.robots.team_size)]
         (lo, hi), bin_m = qs.distance_range(q)
+        heading_bin = qs.heading_bin(q)
         if team > 1:
             check_distance_feasible(spec, self.scene_id, self.max_extent_m, q)
         app = draw_appearance(spec.appearance, rng, team, can_move=self.moved_grid is not None)
@@ -120,11 +127,15 @@ class GroupPlacer:
             ego = Pose(round(float(exy[0]), 4), round(float(exy[1]), 4), spec.camera.height_m,
                        round(float(rng.uniform(-math.pi, math.pi)), 6), pitch)
             geo = self.grid.geodesic_from(exy[None])  if team > 1 else None
-            poses = [ego] if team == 1 else self._collaborators(ego, team - 1, lo, hi, geo, grid_q, variant, rng)
+            poses = [ego] if team == 1 else self._collaborators(ego, team - 1, lo, hi, geo, grid_q, variant, rng,
+                                                                 heading_bin)
             if poses is None:
                 continue
             group = self._render(poses, app, variant, grid_q, rng)
             if group is None:
+                continue
+            view_depth = median_view_depth(group[1][0])
+            if view_depth < qs.min_view_depth_m:
                 continue
             dist = tuple(round(math.hypot(p.x_m - ego.x_m, p.y_m - ego.y_m), 6) for p in poses[1:])
             geod = tuple(self._geodesic_at(geo, p) for p in poses[1:])
@@ -132,19 +143,36 @@ class GroupPlacer:
                     "moved": app.moved, "occluders": group[2], "occluder": group[2] > 0}
             if bin_m is not None:
                 cond["distance_bin_m"] = bin_m
+            if heading_bin is not None:
+                cond["heading_bin_deg"] = heading_bin
+            cond["ego_view_depth_m"] = round(view_depth, 3)
+            same_room = self._same_room(poses)
+            if same_room is not None:
+                cond["same_room"] = same_room
             rgb, depth, _, sees, overlap = group
             return RenderedGroup(tuple(poses), dist, geod, sees, overlap, cond, rgb, depth)
         raise PlacementError(
             f"scene {self.scene_id} cannot host query group {q}: no placement with queries.distance_m "
-            f"[{lo:g}, {hi:g}] m ({qs.measure}), visibility {qs.visibility!r} and team size {team} after "
+            f"[{lo:g}, {hi:g}] m ({qs.measure}), visibility {qs.visibility!r}, team size {team}"
+            + (f" and queries.min_view_depth_m = {qs.min_view_depth_m:g}" if qs.min_view_depth_m else "") + " after "
             f"queries.max_tries = {qs.max_tries} attempts")
+
+    def _same_room(self, poses: list[Pose]) -> bool | None:
+        """Every collaborator in the ego's room (None: no layout, a single robot, or a robot in a doorway)."""
+        if self.layout is None or len(poses) < 2:
+            return None
+        rooms = self.layout.rooms_at(np.array([[p.x_m, p.y_m] for p in poses]))
+        if (rooms < 0).any():
+            return None
+        return bool((rooms[1:] == rooms[0]).all())
 
     def _geodesic_at(self, geo, p: Pose) -> float:
         rc = self.grid.world_to_cell(np.array([[p.x_m, p.y_m]]))[0]
         v = float(geo[rc[0], rc[1]])
         return round(v, 6) if math.isfinite(v) else math.inf
 
-    def _collaborators(self, ego: Pose, n: int, lo: float, hi: float, geo, grid_q, variant: str, rng):
+    def _collaborators(self, ego: Pose, n: int, lo: float, hi: float, geo, grid_q, variant: str, rng,
+                       heading_bin: float | None = None):
         """Collaborator poses satisfying distance, clearance and the visibility requirement, or None."""
         spec, qs = self.spec, self.spec.queries
         exy = np.array([ego.x_m, ego.y_m])
@@ -169,7 +197,11 @@ class GroupPlacer:
                 xy = self.cell_xy[idx]
                 if any(math.hypot(xy[0] - p.x_m, xy[1] - p.y_m) < min_sep for p in poses):
                     continue
-                if qs.heading == "same":
+                if heading_bin is not None:
+                    side = 1.0 if rng.random() < 0.5 else -1.0
+                    half = math.radians(qs.heading_bin_halfwidth_deg)
+                    yaw = ego.yaw_rad + side * math.radians(heading_bin) + rng.uniform(-half, half)
+                elif qs.heading == "same":
                     yaw = ego.yaw_rad + rng.uniform(-jitter, jitter)
                 elif qs.heading == "random":
                     yaw = rng.uniform(-math.pi, math.pi)
@@ -225,6 +257,12 @@ class GroupPlacer:
         overlap = tuple(overlap_fraction(poses[0], depths[0], poses[n], depths[n], self.intr)
                         for n in range(1, len(poses)))
         return tuple(rgbs), tuple(depths), len(occluders), sees, overlap
+
+
+def median_view_depth(depth_m: np.ndarray) -> float:
+    """Median depth, metres, over the pixels of a (H, W) depth image that hit a surface (0 if none)."""
+    hit = depth_m[depth_m > 0]
+    return float(np.median(hit)) if hit.size else 0.0
 
 
 def _body_points(renderer) -> np.ndarray:
