@@ -4,25 +4,35 @@ Stages, in order (each one's finish is marked by an atomically written stamp ``O
 holding its wall time; a rerun skips stamped stages, and a killed run resumes inside the stage it was in:
 generation with ``--resume``, training from ``last.pt``)::
 
-    data-<role>            generate the gibson_like (main), sweep and team datasets   OUT/data/<role>/
-    train-none_s<seed>     single-agent model, one per seed                           OUT/runs/<run>/
-    train-<fusion>_s<seed> multi-agent model (avg, srf, ...), init_from the single one
-    eval-<run>-<role>      every method on the role's test split                      OUT/evals/<run>/<role>/
-    report                 results.json, plots/*.png, report.md                       OUT/
+    data-<role>            generate each dataset role                          DATA/<role>/ (default OUT/data)
+    train-<run>            the models of each seed, see :meth:`Bench.runs`       OUT/runs/<run>/
+    eval-<run>-<role>      every method on the role's test split                OUT/evals/<run>/<role>/
+    report                 per_query/, results.json, plots/*.png, report.md     OUT/
+
+Dataset roles: ``gibson_like`` (trains the models, ranks the methods), ``sweep`` (collaborator at 1..15 m,
+``condition.distance_bin_m``), ``team`` (2..5 robots), ``heading`` (yaw difference bins,
+``condition.heading_bin_deg``), and ``gibson_far`` (train split only: collaborators 0.5 to 8 m away, for
+the training-distance control). Every role but ``gibson_like`` is optional (no spec and no path = off).
+
+Models per seed (``<label>_s<seed>``): ``none`` (single-agent), one per ``bench.fusions`` (started from
+``none``), and the controls: ``none-ft`` (``bench.equal_training``: the single-agent model trained on for
+the fusion models' epochs, no fusion, so gains can be read against equal training), ``srf-far``
+(``bench.far_training``: SRF trained on ``gibson_far``), ``gem-<fusion>`` (``bench.gem_fusions``: the
+GeM aggregator instead of NetVLAD). :data:`EVAL_ROLES` says which model is evaluated on which dataset.
 
 Output folder::
 
-    OUT/bench.json      the resolved preset (a rerun with another preset is refused: use --force or a new OUT)
-    OUT/results.json    every number (mean and std over seeds), spec / config / preset sha256, machine, wall times
-    OUT/report.md       the report, embedding OUT/plots/*.png
+    OUT/bench.json        the resolved preset (a rerun with another preset is refused: --force or a new OUT)
+    OUT/per_query/        groups_<role>.jsonl.gz and hits_s<seed>.jsonl.gz: every reported number's source
+    OUT/study.json        what the report needs besides the per-query files (hashes, counts, training runs)
+    OUT/results.json      every number with its interval (see covpr/evaluation/study.py)
+    OUT/report.md         the report, embedding OUT/plots/*.png
 
-Presets (``covpr/configs/bench_<name>.toml``, or a path): ``smoke`` (minutes, what ``make demo`` runs),
-``cpu`` (a meaningful result on 2 cores in about 1.5 hours), ``paper`` (the paper's settings, for a GPU).
-A preset names a training config (``covpr/configs``) plus overrides, the seeds, the multi-agent fusions to
-train, and per dataset role a spec from ``datasets/`` with overrides (or an existing dataset ``path``).
+``covpr bench merge RUN... --out DIR`` builds the same report from the runs of several seeds (any
+machines), refusing runs whose preset, dataset specs or training recipes differ, or that repeat a seed.
 
 This is the one module of :mod:`covpr` that imports the simulator beyond its records: the generator is
-imported lazily, only when a dataset has to be generated (DESIGN.md section 2).
+imported lazily, only when a dataset has to be generated (docs/architecture.md, dependency direction).
 """
 
 from __future__ import annotations
@@ -35,7 +45,7 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -49,19 +59,27 @@ from .errors import ConfigError, UsageError
 from .machine import machine_info as _machine_info
 
 BENCH_PRESETS = ("smoke", "cpu", "paper")
-ROLES = ("gibson_like", "sweep", "team")
-"""Dataset roles: ``gibson_like`` trains every model and ranks the methods; ``sweep`` (collaborators at
-1..15 m, labelled ``condition.distance_bin_m``) and ``team`` (2..5 robots, ``condition.team_size``) are
-test-only and evaluated with the models trained on ``gibson_like``."""
+ROLES = ("gibson_like", "sweep", "team", "heading", "gibson_far")
+TEST_ROLES = ("gibson_like", "sweep", "team", "heading")
+"""Roles with a test split that the models are evaluated on (``gibson_far`` only trains)."""
 BENCH_JSON = "bench.json"
+STUDY_JSON = "study.json"
 RESULTS_JSON = "results.json"
 REPORT_MD = "report.md"
 STAGES_DIR = "stages"
 PLOTS_DIR = "plots"
+PER_QUERY_DIR = "per_query"
 RANKED_NPZ = "ranked.npz"
-SUBSETS_JSON = "subsets.json"
+EXTRA_HITS = "extra_hits.jsonl.gz"
 FORMAT = "covpr-bench"
-VERSION = 1
+VERSION = 2
+
+EVAL_ROLES = {"none": TEST_ROLES, "avg": TEST_ROLES, "srf": TEST_ROLES,
+              "none-ft": ("gibson_like",), "srf-far": ("gibson_like", "sweep")}
+"""Datasets each model is evaluated on; other fusion models: gibson_like, sweep and heading; GeM models:
+gibson_like. Disabled roles are skipped."""
+COMPRESSED = ("avg", "srf", "srf-learned")
+"""Models whose own fusion method gets the recall-versus-bytes curve (``bench.share``)."""
 
 
 # --- preset ------------------------------------------------------------------------------------------
@@ -70,11 +88,15 @@ class DatasetEntry:
     """One dataset role of the benchmark."""
 
     spec: str = ""
-    """A spec in ``datasets/`` by name (e.g. "gibson_like"), or a path to a spec TOML file."""
+    """A spec in ``datasets/`` by name (e.g. "gibson_like"), or a path to a spec TOML file; "" = role off."""
     set: dict = field(default_factory=dict)
     """Nested overrides of the spec, e.g. ``{camera = {width = 64, height = 64}, queries = {test = 40}}``."""
     path: str = ""
     """Use this existing dataset folder instead of generating one (then ``spec`` and ``set`` are ignored)."""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.spec or self.path)
 
 
 @dataclass(frozen=True)
@@ -82,6 +104,8 @@ class BenchDatasets:
     gibson_like: DatasetEntry = field(default_factory=lambda: DatasetEntry("gibson_like"))
     sweep: DatasetEntry = field(default_factory=lambda: DatasetEntry("sweep"))
     team: DatasetEntry = field(default_factory=lambda: DatasetEntry("team"))
+    heading: DatasetEntry = field(default_factory=DatasetEntry)
+    gibson_far: DatasetEntry = field(default_factory=DatasetEntry)
 
 
 @dataclass(frozen=True)
@@ -91,11 +115,25 @@ class BenchSettings:
     train_config: str = "cpu"
     """Training config for every run: a preset of ``covpr/configs`` (smoke, cpu, paper) or a TOML path."""
     seeds: tuple[int, ...] = (0,)
-    """Training seeds: every model is trained once per seed and every number is averaged over them."""
+    """Training seeds: every model is trained once per seed; intervals combine groups and seeds."""
     fusions: tuple[str, ...] = ("avg", "srf")
     """Multi-agent models trained per seed (each init_from that seed's single-agent model)."""
     methods: tuple[str, ...] = EVAL_METHODS
     """Evaluation methods (``single`` is always included: it is the baseline of every gain)."""
+    equal_training: bool = False
+    """Control: also train ``none-ft``, the single-agent model trained on with the fusion schedule."""
+    far_training: bool = False
+    """Control: also train ``srf-far``, SRF on the ``gibson_far`` dataset (collaborators far apart)."""
+    gem_fusions: tuple[str, ...] = ()
+    """Second aggregator: GeM models, ``"none"`` (trained from scratch) then these fusions from it."""
+    share: tuple[str, ...] = ()
+    """Compression codes of what collaborators share (e.g. "pca256-int8"): the recall-versus-bytes curve."""
+    link_bit_s: float = 1e6
+    """The shared link of the message-budget table, bit/s."""
+    rate_hz: float = 10.0
+    """The query rate of the message-budget table, Hz per robot."""
+    bootstrap: int = 2000
+    """Bootstrap replicates of every interval (at least 2,000 for a report)."""
     qualitative: int = 6
     """Queries in the qualitative retrieval grid."""
     failures: int = 10
@@ -110,12 +148,18 @@ class BenchSettings:
     def __post_init__(self) -> None:
         if not self.seeds:
             raise ConfigError("bench.seeds: expected at least one seed")
-        for f in self.fusions:
+        if len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
+            raise ConfigError(f"bench.seeds: expected distinct seeds >= 0, got {list(self.seeds)}")
+        for f in (*self.fusions, *[g for g in self.gem_fusions if g != "none"]):
             if f not in FUSIONS or f == "none":
                 raise ConfigError(f"bench.fusions: expected some of {', '.join(FUSIONS[1:])}, got {f!r}")
         for m in self.methods:
             if m not in EVAL_METHODS:
                 raise ConfigError(f"bench.methods: expected some of {', '.join(EVAL_METHODS)}, got {m!r}")
+        if not 100 <= self.bootstrap <= 100_000:
+            raise ConfigError(f"bench.bootstrap: expected 100..100000 replicates, got {self.bootstrap}")
+        if not (self.link_bit_s > 0 and self.rate_hz > 0):
+            raise ConfigError("bench.link_bit_s, bench.rate_hz: expected positive numbers")
         for name in ("qualitative", "failures", "shown", "workers"):
             if getattr(self, name) < (1 if name in ("shown", "workers") else 0):
                 raise ConfigError(f"bench.{name}: out of range, got {getattr(self, name)}")
@@ -124,8 +168,8 @@ class BenchSettings:
 @dataclass(frozen=True)
 class BenchPreset:
     """A whole benchmark: ``[bench]``, ``[training]`` / ``[fusion_training]`` (nested overrides of the
-    training config's sections, e.g. ``[training.train] epochs = 2``; the second only for multi-agent runs)
-    and ``[datasets.<role>]``."""
+    training config's sections, e.g. ``[training.train] epochs = 2``; the second for every model that starts
+    from another: fusion models and the controls) and ``[datasets.<role>]``."""
 
     name: str = "custom"
     bench: BenchSettings = field(default_factory=BenchSettings)
@@ -136,6 +180,54 @@ class BenchPreset:
     @property
     def methods(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(("single", *self.bench.methods)))
+
+    def roles(self, test_only: bool = False) -> tuple[str, ...]:
+        return tuple(r for r in (TEST_ROLES if test_only else ROLES) if getattr(self.datasets, r).enabled)
+
+    def study_sha256(self) -> str:
+        """sha256 of the preset without its seeds, workers and informational fields: runs of different seeds
+        of the same study share it (``bench merge`` checks it)."""
+        d = to_mapping(self)
+        for k in ("seeds", "workers", "expected_minutes"):
+            d["bench"].pop(k, None)
+        return hashlib.sha256(dumps(d).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One model of a seed: ``label`` (its name in the study), train ``fusion``, the ``init`` label it starts
+    from ("" = scratch), the training dataset ``role``, extra ``--set`` overrides, and whether the
+    ``[fusion_training]`` overrides apply."""
+
+    label: str
+    fusion: str
+    init: str = ""
+    role: str = "gibson_like"
+    sets: tuple[str, ...] = ()
+    fine_tune: bool = False
+
+    def name(self, seed: int) -> str:
+        return f"{self.label}_s{seed}"
+
+    def eval_roles(self, preset: BenchPreset) -> tuple[str, ...]:
+        default = ("gibson_like",) if self.label.startswith("gem-") else ("gibson_like", "sweep", "heading")
+        return tuple(r for r in EVAL_ROLES.get(self.label, default) if getattr(preset.datasets, r).enabled)
+
+
+def run_specs(preset: BenchPreset) -> list[RunSpec]:
+    """The models of every seed, in training order (each after the one it starts from)."""
+    b = preset.bench
+    out = [RunSpec("none", "none")]
+    out += [RunSpec(f, f, "none", fine_tune=True) for f in b.fusions]
+    if b.equal_training:
+        out.append(RunSpec("none-ft", "none", "none", fine_tune=True))
+    if b.far_training:
+        out.append(RunSpec("srf-far", "srf", "none", role="gibson_far", fine_tune=True))
+    if b.gem_fusions:
+        gem = ("model.aggregator=gem",)
+        out.append(RunSpec("gem-none", "none", sets=gem))
+        out += [RunSpec(f"gem-{f}", f, "gem-none", sets=gem, fine_tune=True) for f in b.gem_fusions if f != "none"]
+    return out
 
 
 def preset_path(name: str) -> Path:
@@ -156,14 +248,13 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
         preset = from_mapping(BenchPreset, data)
     except RecordsConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    for role in ROLES:
-        entry = getattr(preset.datasets, role)
-        if not entry.spec and not entry.path:
-            raise ConfigError(f"{path}: datasets.{role}: give a spec or a path")
-    # the training config and its overrides must be valid before anything runs
-    _training_config(preset, "none", preset.bench.seeds[0], "")
-    if preset.bench.fusions:
-        _training_config(preset, preset.bench.fusions[0], preset.bench.seeds[0], "x.pt")
+    if not preset.datasets.gibson_like.enabled:
+        raise ConfigError(f"{path}: datasets.gibson_like: give a spec or a path")
+    if preset.bench.far_training and not preset.datasets.gibson_far.enabled:
+        raise ConfigError(f"{path}: bench.far_training needs datasets.gibson_far (a spec or a path)")
+    # every training config and its overrides must be valid before anything runs
+    for spec in run_specs(preset):
+        _training_config(preset, spec, preset.bench.seeds[0], "x.pt" if spec.init else "")
     return preset
 
 
@@ -179,15 +270,16 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[str]:
     return out
 
 
-def _training_config(preset: BenchPreset, fusion: str, seed: int, init_from: str) -> RunConfig:
+def _training_config(preset: BenchPreset, spec: RunSpec, seed: int, init_from: str) -> RunConfig:
     sets = _flatten(preset.training)
-    if fusion != "none":
+    if spec.fine_tune:
         sets += _flatten(preset.fusion_training)
-    sets += [f"train.fusion={fusion}", f"train.seed={seed}", f"train.init_from={json.dumps(init_from)}"]
+    sets += list(spec.sets)
+    sets += [f"train.fusion={spec.fusion}", f"train.seed={seed}", f"train.init_from={json.dumps(init_from)}"]
     try:
         return load_config(preset.bench.train_config, sets)
     except ConfigError as e:
-        raise ConfigError(f"bench preset {preset.name!r}, training: {e}") from None
+        raise ConfigError(f"bench preset {preset.name!r}, training {spec.label}: {e}") from None
 
 
 def default_specs_dir() -> Path:
@@ -221,12 +313,15 @@ class Stage:
 
 
 class Bench:
-    """The benchmark in ``out`` for ``preset``; :meth:`run` executes the stages not finished yet."""
+    """The benchmark in ``out`` for ``preset``; :meth:`run` executes the stages not finished yet.
+    ``data_root`` holds the generated datasets (default ``out/data``; several runs of one study may share it)."""
 
     def __init__(self, preset: BenchPreset, out: str | os.PathLike, *, specs_dir: str | os.PathLike | None = None,
-                 workers: int | None = None, progress: bool = True, log: Callable[[str], None] | None = None) -> None:
+                 workers: int | None = None, progress: bool = True, log: Callable[[str], None] | None = None,
+                 data_root: str | os.PathLike | None = None) -> None:
         self.preset = preset
         self.out = Path(out)
+        self.data_root = Path(data_root) if data_root else self.out / "data"
         self.specs_dir = Path(specs_dir) if specs_dir else default_specs_dir()
         self.workers = workers or preset.bench.workers
         self.progress = progress
@@ -236,7 +331,7 @@ class Bench:
     # paths
     def data_dir(self, role: str) -> Path:
         entry = getattr(self.preset.datasets, role)
-        return Path(entry.path) if entry.path else self.out / "data" / role
+        return Path(entry.path) if entry.path else self.data_root / role
 
     def run_dir(self, run: str) -> Path:
         return self.out / "runs" / run
@@ -248,13 +343,10 @@ class Bench:
         return self.out / STAGES_DIR / f"{stage}.json"
 
     @property
-    def runs(self) -> list[tuple[str, str, int]]:
-        """(run name, fusion, seed) in training order: each seed's single-agent model first."""
-        out = []
-        for s in self.preset.bench.seeds:
-            out.append((f"none_s{s}", "none", s))
-            out += [(f"{f}_s{s}", f, s) for f in self.preset.bench.fusions]
-        return out
+    def runs(self) -> list[tuple[RunSpec, int]]:
+        """(model, seed) in training order: each seed's models after the ones they start from."""
+        specs = run_specs(self.preset)
+        return [(r, s) for s in self.preset.bench.seeds for r in specs]
 
     # output folder
     def prepare(self, force: bool) -> None:
@@ -279,10 +371,11 @@ class Bench:
         write_atomic(self.out / BENCH_JSON, text)
 
     def stages(self) -> list[Stage]:
-        st = [Stage(f"data-{r}", lambda r=r: self._generate(r)) for r in ROLES if not getattr(self.preset.datasets, r).path]
-        st += [Stage(f"train-{name}", lambda n=name, f=f, s=s: self._train(n, f, s)) for name, f, s in self.runs]
-        st += [Stage(f"eval-{name}-{r}", lambda n=name, r=r: self._evaluate(n, r)) for name, _, _ in self.runs
-               for r in ROLES]
+        p = self.preset
+        st = [Stage(f"data-{r}", lambda r=r: self._generate(r)) for r in p.roles() if not getattr(p.datasets, r).path]
+        st += [Stage(f"train-{spec.name(s)}", lambda spec=spec, s=s: self._train(spec, s)) for spec, s in self.runs]
+        st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r))
+               for spec, s in self.runs for r in spec.eval_roles(p)]
         st.append(Stage("report", self._report))
         return st
 
@@ -324,267 +417,180 @@ class Bench:
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}
 
     # --- training -----------------------------------------------------------------------------------
-    def _train(self, name: str, fusion: str, seed: int) -> dict[str, Any]:
+    def _train(self, spec: RunSpec, seed: int) -> dict[str, Any]:
         from .training.trainer import CKPT_DIR, train
 
-        init = "" if fusion == "none" else str(self.run_dir(f"none_s{seed}") / CKPT_DIR / "best.pt")
-        cfg = _training_config(self.preset, fusion, seed, init)
-        run = self.run_dir(name)
+        init = str(self.run_dir(f"{spec.init}_s{seed}") / CKPT_DIR / "best.pt") if spec.init else ""
+        cfg = _training_config(self.preset, spec, seed, init)
+        run = self.run_dir(spec.name(seed))
         resume = (run / CKPT_DIR / "last.pt").is_file()
         if not resume and run.exists():
             shutil.rmtree(run)  # killed before its first epoch finished: nothing to keep
         run.mkdir(parents=True, exist_ok=True)
         if resume:
-            self.log(f"  resuming {name} from {CKPT_DIR}/last.pt")
-        s = train(cfg, self.data_dir("gibson_like"), run, resume=resume, progress=self.progress)
-        return {"fusion": fusion, "seed": seed, "epochs": s.epochs, "best_epoch": s.best_epoch,
-                "best_val_recall@1": s.best_recall_at_1, "train_queries": s.train_queries,
-                "images_per_s": s.images_per_s, "config_sha256": config_sha256(cfg, init and f"none_s{seed}")}
+            self.log(f"  resuming {spec.name(seed)} from {CKPT_DIR}/last.pt")
+        s = train(cfg, self.data_dir(spec.role), run, resume=resume, progress=self.progress)
+        init_run = f"{spec.init}_s{seed}" if spec.init else ""
+        return {"label": spec.label, "fusion": spec.fusion, "seed": seed, "data": spec.role, "init": spec.init,
+                "epochs": s.epochs, "best_epoch": s.best_epoch, "best_val_recall@1": s.best_recall_at_1,
+                "train_queries": s.train_queries, "images_per_s": s.images_per_s,
+                "config_sha256": config_sha256(cfg, init_run), "recipe_sha256": config_sha256(cfg, init_run, seed=False)}
 
     # --- evaluation ---------------------------------------------------------------------------------
-    def _evaluate(self, name: str, role: str) -> dict[str, Any]:
+    def _load_model(self, run: str):
+        from .models.placenet import resolve_device
+        from .training.checkpoint import load_checkpoint
+        from .training.trainer import CKPT_DIR
+
+        ck = load_checkpoint(self.run_dir(run) / CKPT_DIR / "best.pt")
+        model = _model_from_checkpoint(ck)
+        model.to(resolve_device(ck.config.train.device))  # the device the preset trains on (paper: auto)
+        return model, ck.config
+
+    def _methods_for(self, spec: RunSpec) -> tuple[str, ...]:
+        methods = self.preset.methods
+        if spec.label.startswith("gem-"):
+            methods = tuple(m for m in methods if m != "srf-cluster")  # no cluster blocks in a GeM descriptor
+        return methods
+
+    def _evaluate(self, spec: RunSpec, seed: int, role: str) -> dict[str, Any]:
         from .data.reader import open_split
         from .evaluation.evaluate import evaluate_model, write_results
         from .evaluation.retrieval import rank_method
-        from .evaluation.sweep import collaborator_subsets
-        from .models.placenet import PlaceNet, resolve_device
-        from .training.checkpoint import load_checkpoint, load_model_state
-        from .training.trainer import CKPT_DIR
+        from .evaluation.study import write_jsonl_gz
 
-        ckpt = self.run_dir(name) / CKPT_DIR / "best.pt"
-        ck = load_checkpoint(ckpt)
-        cfg = ck.config
-        model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
-        load_model_state(model, ck)
-        model.to(resolve_device(cfg.train.device))  # the device the preset trains on (paper: auto)
+        name = spec.name(seed)
+        model, cfg = self._load_model(name)
         split = open_split(self.data_dir(role), "test")
         e = cfg.eval
-        methods = self.preset.methods
+        methods = self._methods_for(spec)
+        nc = model.num_clusters
         res, desc = evaluate_model(model, split, methods, cfg.data.image_size, e.ks, e.threshold_m, e.batch_size,
                                    e.reorder_depth)
         out = self.eval_dir(name, role)
         out.mkdir(parents=True, exist_ok=True)
-        shown = max(self.preset.bench.shown, 1)
-        ranked = {m: rank_method(desc, m, shown, cfg.model.num_clusters, e.reorder_depth) for m in methods}
-        tmp = out / (RANKED_NPZ + ".tmp.npz")
-        np.savez(tmp, **{m.replace("-", "_"): r for m, r in ranked.items()})
-        os.replace(tmp, out / RANKED_NPZ)
+        extra: list[dict[str, Any]] = []
         if role == "team" and desc.valid.shape[1] > 1:
-            sub = collaborator_subsets(desc, split.query_position, split.db_position, split.query_scene,
-                                       split.db_scene, methods, e.ks, e.threshold_m, cfg.model.num_clusters,
-                                       e.reorder_depth)
-            write_atomic(out / SUBSETS_JSON, json.dumps(sub.to_dict(), indent=2) + "\n")
+            extra += _subset_hits(desc, split, methods, e, nc, role, seed, spec.label)
+        if role == "gibson_like" and self.preset.bench.share and spec.label in COMPRESSED and spec.fusion in methods:
+            extra += self._compressed_hits(model, cfg, desc, split, spec, seed)
+        write_jsonl_gz(out / EXTRA_HITS, extra)
+        if role == "gibson_like":
+            shown = max(self.preset.bench.shown, 1)
+            ranked = {m: rank_method(desc, m, shown, nc, e.reorder_depth) for m in methods}
+            tmp = out / (RANKED_NPZ + ".tmp.npz")
+            np.savez(tmp, **{m.replace("-", "_"): r for m, r in ranked.items()})
+            os.replace(tmp, out / RANKED_NPZ)
         write_results(out, res, {"split": "test", "train_fusion": cfg.train.fusion, "run": name, "role": role,
                                  "dataset": split.manifest.name},
                       title=f"{role}: test split, model {name}")
-        return {"num_queries": res.num_queries,
-                "recall@1": {m: r[e.ks[0]] for m, r in res.recall.items()}}
+        return {"num_queries": res.num_queries, "recall@1": {m: r[e.ks[0]] for m, r in res.recall.items()}}
+
+    def _compressed_hits(self, model, cfg, desc, split, spec: RunSpec, seed: int) -> list[dict[str, Any]]:
+        """Hits of the model's own fusion method when collaborators send compressed descriptors (PCA fit on
+        the training database of the main dataset, embedded with the same model)."""
+        from .data.reader import open_split
+        from .evaluation import compression
+        from .evaluation.descriptors import compute_descriptors
+        from .evaluation.recall import hits_at_k
+        from .evaluation.retrieval import rank_method
+        from .evaluation.study import hit_rows
+
+        e = cfg.eval
+        train = open_split(self.data_dir("gibson_like"), "train")
+        train_db = compute_descriptors(model, train, cfg.data.image_size, e.batch_size, ego_only=True).database
+        ids = [q.query_id for q in split.queries]
+        rows: list[dict[str, Any]] = []
+        for code in self.preset.bench.share:
+            shared = compression.compress_collaborators(desc, compression.parse_share(code), train_db)
+            ranked = rank_method(shared, spec.fusion, max(e.ks), model.num_clusters, e.reorder_depth)
+            hits = hits_at_k(ranked, split.query_position, split.db_position, e.ks, e.threshold_m,
+                             split.query_scene, split.db_scene)
+            rows += hit_rows("gibson_like", seed, spec.label, f"{spec.fusion}|{code}", ids, hits, e.ks)
+        return rows
 
     # --- report -------------------------------------------------------------------------------------
     def _report(self) -> dict[str, Any]:
-        results = self.collect()
-        from . import plots
-        from .evaluation.report import render_report
-
-        self._plots(results, plots)
-        write_atomic(self.out / RESULTS_JSON, json.dumps(results, indent=2) + "\n")
-        write_atomic(self.out / REPORT_MD, render_report(results))
+        self.write_per_query()
+        write_atomic(self.out / STUDY_JSON, json.dumps(self.study_meta(), indent=2, sort_keys=True) + "\n")
+        finish_report(self.out, [self.out], grids=self)
         return {"results": RESULTS_JSON, "report": REPORT_MD}
 
-    def collect(self) -> dict[str, Any]:
-        """Aggregate every finished stage's outputs into the results.json document."""
+    def write_per_query(self) -> None:
+        """``OUT/per_query/``: the groups of every evaluated dataset and each seed's hits (every evaluation's
+        ``per_query.jsonl`` plus its extra hits), in the portable form of :mod:`covpr.evaluation.study`."""
         from .data.reader import open_split
         from .evaluation.evaluate import read_per_query
-        from .evaluation.report import hardness_label, mean_std, paper_claims
-        from .evaluation.sweep import (
-            condition_sweeps,
-            distance_sweep,
-            result_from_per_query,
-            team_sweep,
-        )
+        from .evaluation.study import groups_of_split, read_jsonl_gz, write_jsonl_gz
+
+        pq = self.out / PER_QUERY_DIR
+        pq.mkdir(exist_ok=True)
+        ks = self._ks()
+        for role in self.preset.roles(test_only=True):
+            write_jsonl_gz(pq / f"groups_{role}.jsonl.gz", groups_of_split(open_split(self.data_dir(role), "test")))
+        for seed in self.preset.bench.seeds:
+            rows: list[dict[str, Any]] = []
+            for spec, s in self.runs:
+                if s != seed:
+                    continue
+                for role in spec.eval_roles(self.preset):
+                    d = self.eval_dir(spec.name(s), role)
+                    for r in read_per_query(d / "per_query.jsonl"):
+                        rows.append({"dataset": role, "seed": s, "trained": spec.label, "method": r["method"],
+                                     "group": r["query_id"], **{f"hit@{k}": int(bool(r["hits"][f"@{k}"])) for k in ks}})
+                    if (d / EXTRA_HITS).is_file():
+                        rows += read_jsonl_gz(d / EXTRA_HITS)
+            rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
+            write_jsonl_gz(pq / f"hits_s{seed}.jsonl.gz", rows)
+
+    def _ks(self) -> tuple[int, ...]:
+        return tuple(_training_config(self.preset, RunSpec("none", "none"), self.preset.bench.seeds[0], "").eval.ks)
+
+    def study_meta(self) -> dict[str, Any]:
+        """What the report needs besides the per-query files: preset, hashes, counts, training runs, stages."""
+        from .data.reader import open_split
+        from .evaluation.study import sha256_file
 
         p = self.preset
-        cfg0 = _training_config(p, "none", p.bench.seeds[0], "")
-        ks = tuple(cfg0.eval.ks)
+        cfg0 = _training_config(p, RunSpec("none", "none"), p.bench.seeds[0], "")
         thr = cfg0.eval.threshold_m
-        methods = p.methods
-        fusions = ("none", *p.bench.fusions)
-        results_of: dict[tuple[str, int, str], Any] = {}
-        for name, f, s in self.runs:
-            for role in ROLES:
-                lines = read_per_query(self.eval_dir(name, role) / "per_query.jsonl")
-                results_of[(f, s, role)] = result_from_per_query(lines, ks, thr)
-        seeds = p.bench.seeds
-
-        def model_for(method: str) -> str:
-            """The training fusion whose model represents ``method`` in the headline numbers."""
-            if method in ("single", "reorder"):
-                return "none"
-            if method in fusions:
-                return method
-            return "srf" if (method == "srf-cluster" and "srf" in fusions) else "none"
-
-        def rec(f: str, s: int, role: str, m: str, k: int) -> float:
-            return results_of[(f, s, role)].recall[m][k]
-
-        doc: dict[str, Any] = {"format": FORMAT, "version": VERSION, "preset": p.name,
-                               "preset_sha256": hashlib.sha256(dumps(to_mapping(p)).encode()).hexdigest(),
-                               "preset_resolved": to_mapping(p), "machine": machine_info(),
-                               "model": f"ResNet18 to {cfg0.model.layer} + NetVLAD K={cfg0.model.num_clusters}, "
-                                        f"{cfg0.data.image_size} px, weights {cfg0.model.weights}, "
-                                        f"{cfg0.train.epochs} epoch(s), lr {cfg0.train.lr:g}",
-                               "seeds": list(seeds), "ks": list(ks), "threshold_m": thr}
-        # headline: each method with its own model, on the main dataset
-        doc["methods"] = {m: {"trained_with": model_for(m),
-                              **{f"recall@{k}": mean_std([rec(model_for(m), s, "gibson_like", m, k) for s in seeds])
-                                 for k in ks},
-                              **{f"error@{k}": mean_std([1 - rec(model_for(m), s, "gibson_like", m, k) for s in seeds])
-                                 for k in ks}} for m in methods}
-        for m in methods:  # collaboration at query time alone: the method's model fused minus the same model alone
-            doc["methods"][m]["gain_vs_same_model_alone"] = {
-                f"@{k}": mean_std([rec(model_for(m), s, "gibson_like", m, k)
-                                   - rec(model_for(m), s, "gibson_like", "single", k) for s in seeds]) for k in ks}
-        doc["cross_evaluation"] = {f: {m: {f"recall@{k}": mean_std([rec(f, s, "gibson_like", m, k) for s in seeds])
-                                           for k in ks} for m in methods} for f in fusions}
-        doc["per_dataset"] = {role: {f: {m: {f"recall@{k}": mean_std([rec(f, s, role, m, k) for s in seeds])
-                                             for k in ks} for m in methods} for f in fusions} for role in ROLES}
-
-        def grouped(role: str, fn) -> dict[str, Any] | None:
-            """Group each seed's headline results with ``fn`` (EvalResult -> GroupedRecall), then mean / std."""
-            per_seed = []
-            for s in seeds:
-                per_seed.append({m: fn(results_of[(model_for(m), s, role)]) for m in methods})
-            g0 = per_seed[0]["single"]
-            if not g0.values:
-                return None
-            out = {"key": g0.key, "values": list(g0.values), "counts": list(g0.counts), "recall": {}, "gain": {}}
-            for m in methods:
-                gs = [ps[m] for ps in per_seed]
-                if any(g.values != g0.values for g in gs):
-                    raise UsageError(f"{role}: group values differ between models; results are inconsistent")
-                out["recall"][m] = {f"@{k}": mean_std([g.recall[m][:, j] for g in gs]) for j, k in enumerate(ks)}
-                if m != "single":
-                    out["gain"][m] = {f"@{k}": mean_std([g.recall[m][:, j] - ps["single"].recall["single"][:, j]
-                                                         for g, ps in zip(gs, per_seed, strict=True)])
-                                      for j, k in enumerate(ks)}
-            return out
-
-        doc["distance_sweep"] = grouped("sweep", distance_sweep)
-        doc["team_size"] = grouped("team", team_sweep)
-        if doc["team_size"] is not None:
-            nested = {}
-            for m in methods:
-                subs = []
-                for s in seeds:
-                    path = self.eval_dir(f"{model_for(m)}_s{s}", "team") / SUBSETS_JSON
-                    if path.is_file():
-                        subs.append(json.loads(path.read_text()))
-                if subs and m in subs[0]["recall"]:
-                    nested[m] = {f"@{k}": mean_std([sb["recall"][m][f"@{k}"] for sb in subs]) for k in ks}
-                    nvalues, ncounts = subs[0]["values"], subs[0]["counts"]
-            if nested:
-                doc["team_size"]["nested"] = {"values": nvalues, "counts": ncounts, "recall": nested}
-        conds: dict[str, Any] = {}
-        for key in ("occluder", "light_changed", "moved"):
-            g = grouped("gibson_like", lambda r, key=key: condition_sweeps(r, (key,)).get(key) or _empty(key, ks))
-            if g is not None:
-                conds[key] = g
-        doc["conditions"] = conds
-
-        # datasets and how hard they are
-        doc["datasets"] = {}
-        for role in ROLES:
-            split = open_split(self.data_dir(role), "test")
+        datasets = {}
+        for role in p.roles():
+            test = role in p.roles(test_only=True)
+            split = open_split(self.data_dir(role), "test" if test else "train")
             man = split.manifest
-            sr1 = mean_std([rec("none", s, role, "single", ks[0]) for s in seeds])
-            conds_ = [q.condition for q in split.queries]
-            ov = [o for q in split.queries for o in q.overlap]
-            doc["datasets"][role] = {
-                "name": man.name, "path": os.path.relpath(self.data_dir(role), self.out)
-                if not getattr(p.datasets, role).path else getattr(p.datasets, role).path,
-                "spec_sha256": man.spec_sha256, "counts": man.counts,
-                "hardness": {"single_recall@1": sr1, "label": hardness_label(sr1["mean"]),
-                             "chance_recall@1": chance_recall(split, thr),
-                             "occluder_frac": _frac(conds_, "occluder"),
-                             "light_changed_frac": _frac(conds_, "light_changed"),
-                             "moved_frac": _frac(conds_, "moved"),
-                             "mean_overlap": float(np.mean(ov)) if ov else None,
-                             "mean_distance_m": float(np.mean([d for q in split.queries for d in q.distance_m]))
-                             if any(q.distance_m for q in split.queries) else None}}
-        # training runs and stages
-        doc["training"] = {}
-        for name, _, _ in self.runs:
-            st = json.loads(self.stamp(f"train-{name}").read_text())
-            doc["training"][name] = {**st["info"], "wall_s": st["wall_s"]}
-        doc["configs"] = {name: {"sha256": r["config_sha256"], "fusion": r["fusion"], "seed": r["seed"]}
-                          for name, r in doc["training"].items()}
+            q = split.queries
+            datasets[role] = {"name": man.name, "spec_sha256": man.spec_sha256, "counts": man.counts,
+                              "test": test, "chance_recall@1": chance_recall(split, thr) if test else None,
+                              "mean_distance_m": float(np.mean([d for g in q for d in g.distance_m]))
+                              if any(g.distance_m for g in q) else None,
+                              "distance_range_m": [float(min(d for g in q for d in g.distance_m)),
+                                                   float(max(d for g in q for d in g.distance_m))]
+                              if any(g.distance_m for g in q) else None}
+            if test:
+                datasets[role]["groups_sha256"] = sha256_file(self.out / PER_QUERY_DIR / f"groups_{role}.jsonl.gz")
+        training = {}
+        for spec, s in self.runs:
+            st = json.loads(self.stamp(f"train-{spec.name(s)}").read_text())
+            training[spec.name(s)] = {**st["info"], "wall_s": st["wall_s"]}
         stages = {}
         for stage in self.stages():
             path = self.stamp(stage.name)
             if path.is_file():
                 stages[stage.name] = {"wall_s": json.loads(path.read_text())["wall_s"],
                                       "skipped": not self.ran.get(stage.name, False)}
-        doc["stages"] = stages
-        doc["wall_time_s"] = float(sum(s["wall_s"] for s in stages.values()))
-        doc["claims"] = paper_claims(doc)
-        doc["failures"] = []
-        doc["plots"] = {}
-        return doc
-
-    def _plots(self, results: dict[str, Any], plots) -> None:
-        from .evaluation.report import arr
-
-        ks = results["ks"]
-        pdir = self.out / PLOTS_DIR
-        pdir.mkdir(exist_ok=True)
-        P = results["plots"]
-
-        def ms(rec):  # mean_std -> (mean, std or None)
-            return arr(rec), (arr(rec, "std") if rec["n"] > 1 else None)
-
-        series = {m: (np.array([r[f"recall@{k}"]["mean"] for k in ks]),
-                      np.array([r[f"recall@{k}"]["std"] for k in ks]) if r[f"recall@{ks[0]}"]["n"] > 1 else None)
-                  for m, r in results["methods"].items()}
-        plots.error_bars(series, ks, pdir / "error_rates.png",
-                         title=f"error rate per method, {results['datasets']['gibson_like']['name']} test")
-        P["error_rates"] = f"{PLOTS_DIR}/error_rates.png"
-
-        def stack(d: Mapping[str, Any]) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
-            out = {}
-            for m, byk in d.items():
-                pairs = [ms(byk[f"@{k}"]) for k in ks]
-                mean = np.stack([p[0] for p in pairs], axis=1)
-                std = None if pairs[0][1] is None else np.stack([p[1] for p in pairs], axis=1)
-                out[m] = (mean, std)
-            return out
-
-        d = results.get("distance_sweep")
-        if d:
-            if d["gain"]:
-                plots.gain_heatmap(stack(d["gain"]), d["values"], ks, pdir / "gain_heatmap.png",
-                                   title="gain over single-agent recall (points), distance x K")
-                P["gain_heatmap"] = f"{PLOTS_DIR}/gain_heatmap.png"
-            plots.recall_vs_distance(stack(d["recall"]), d["values"], ks, pdir / "recall_vs_distance.png")
-            P["recall_vs_distance"] = f"{PLOTS_DIR}/recall_vs_distance.png"
-        t = results.get("team_size")
-        if t:
-            nest = t.get("nested")
-            plots.recall_vs_team(stack(t["recall"]), t["values"], ks, pdir / "team_size.png",
-                                 nested=stack(nest["recall"]) if nest else None,
-                                 nested_values=nest["values"] if nest else None)
-            P["team_size"] = f"{PLOTS_DIR}/team_size.png"
-        both = {name: {m: v for m, v in stack(g["recall"]).items() if m in ("single", "avg", "srf")}
-                for name, g in (results.get("conditions") or {}).items() if g["values"] == [False, True]}
-        if both:
-            plots.conditions_bars(both, ks, pdir / "conditions.png")
-            P["conditions"] = f"{PLOTS_DIR}/conditions.png"
-        qual, fails, fail_rows = self._grids(plots)
-        plots.retrieval_grid(qual, pdir / "qualitative.png")
-        P["qualitative"] = f"{PLOTS_DIR}/qualitative.png"
-        plots.retrieval_grid(fail_rows, pdir / "failures.png",
-                             title="failure cases: fusion wrong at R@1 (green = correct, red = wrong)")
-        P["failures"] = f"{PLOTS_DIR}/failures.png"
-        results["failures"] = fails
+        return {"format": FORMAT, "version": VERSION, "preset": p.name, "study_sha256": p.study_sha256(),
+                "preset_resolved": to_mapping(p), "seeds": list(p.bench.seeds), "methods": list(p.methods),
+                "ks": list(cfg0.eval.ks), "threshold_m": thr, "machine": machine_info(),
+                "descriptor_dim": cfg0.model.num_clusters * (256 if cfg0.model.layer == "layer3" else 512),
+                "model": f"ResNet18 to {cfg0.model.layer} + NetVLAD K={cfg0.model.num_clusters}, "
+                         f"{cfg0.data.image_size} px, weights {cfg0.model.weights}",
+                "training_schedule": {"single_epochs": cfg0.train.epochs,
+                                      "fine_tune_epochs": _training_config(
+                                          p, RunSpec("x", "none", "none", fine_tune=True), p.bench.seeds[0],
+                                          "x.pt").train.epochs, "lr": cfg0.train.lr},
+                "datasets": datasets, "training": training, "stages": stages,
+                "wall_time_s": float(sum(v["wall_s"] for v in stages.values()))}
 
     def _grids(self, plots) -> tuple[list, list[dict[str, Any]], list]:
         """Qualitative rows (evenly spaced test queries) and failure rows (fusion wrong at R@1, largest
@@ -597,7 +603,7 @@ class Bench:
         seed = p.bench.seeds[0]
         fused = "srf" if "srf" in p.bench.fusions and "srf" in p.methods else \
             next((f for f in p.bench.fusions if f in p.methods), None)
-        cfg = _training_config(p, "none", seed, "")
+        cfg = _training_config(p, RunSpec("none", "none"), seed, "")
         thr, size = cfg.eval.threshold_m, min(cfg.data.image_size, 96)
         split = open_split(self.data_dir("gibson_like"), "test")
         show = [("single", f"none_s{seed}")] + ([(fused, f"{fused}_s{seed}")] if fused else [])
@@ -653,14 +659,272 @@ class Bench:
         return qual, fails, [row(i, extra=True) for i in chosen]
 
 
-def _empty(key: str, ks: Sequence[int]):
-    from .evaluation.sweep import GroupedRecall
-
-    return GroupedRecall(key, tuple(ks), (), (), {})
 
 
-def _frac(conds: Sequence[Mapping[str, Any]], key: str) -> float:
-    return float(np.mean([bool(c.get(key, False)) for c in conds])) if conds else 0.0
+def _model_from_checkpoint(ck):
+    """The PlaceNet a checkpoint's stored config describes, with its weights."""
+    from .models.placenet import PlaceNet
+    from .training.checkpoint import load_model_state
+
+    cfg = ck.config
+    agg = getattr(cfg.model, "aggregator", "netvlad")
+    kwargs = {"aggregator": agg, "gem_dim": cfg.model.gem_dim} if agg != "netvlad" else {}
+    model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion, **kwargs)
+    load_model_state(model, ck)
+    return model
+
+
+def _subset_hits(desc, split, methods, e, num_clusters, role, seed, label) -> list[dict[str, Any]]:
+    """Per-query hits of the largest groups with only their first n collaborators used (n = 0..N_max):
+    method names ``<method>@first<n>``; only the full groups get rows."""
+    from .evaluation.recall import hits_at_k
+    from .evaluation.retrieval import rank_method
+    from .evaluation.study import hit_rows
+
+    n_max = desc.valid.shape[1] - 1
+    full = np.flatnonzero(desc.valid.all(axis=1))
+    sub = desc.take_queries(full)
+    ids = [split.queries[i].query_id for i in full]
+    rows: list[dict[str, Any]] = []
+    for n in range(n_max + 1):
+        valid = sub.valid.copy()
+        valid[:, n + 1:] = False
+        d = replace(sub, valid=valid)
+        for m in methods:
+            if m == "single":
+                continue
+            ranked = rank_method(d, m, max(e.ks), num_clusters, e.reorder_depth)
+            hits = hits_at_k(ranked, split.query_position[full], split.db_position, e.ks, e.threshold_m,
+                             split.query_scene[full], split.db_scene)
+            rows += hit_rows(role, seed, label, f"{m}@first{n}", ids, hits, e.ks)
+    return rows
+
+
+def assemble_results(metas: Sequence[Mapping[str, Any]], per_query_dir: Path) -> dict[str, Any]:
+    """results.json from the per-query files and the runs' study.json documents (one run or several)."""
+    from .evaluation.study import Study, build_results
+
+    m0 = metas[0]
+    study = Study.load(per_query_dir, m0["ks"])
+    want = sorted(s for m in metas for s in m["seeds"])
+    if list(study.seeds) != want:
+        raise UsageError(f"{per_query_dir}: hits for seeds {list(study.seeds)}, expected {want}")
+    bootstrap = int(m0["preset_resolved"]["bench"]["bootstrap"])
+    doc: dict[str, Any] = {"format": FORMAT, "version": VERSION, "preset": m0["preset"],
+                           "study_sha256": m0["study_sha256"], "preset_resolved": m0["preset_resolved"],
+                           "machines": sorted({m["machine"] for m in metas}), "model": m0["model"],
+                           "threshold_m": m0["threshold_m"], "training_schedule": m0["training_schedule"]}
+    doc.update(build_results(study, m0["methods"], bootstrap))
+    for role, d in doc.get("datasets", {}).items():
+        meta = {k: v for k, v in m0["datasets"][role].items() if k not in ("groups_sha256", "test")}
+        doc["datasets"][role] = {**meta, **d}
+    doc["training_data"] = {r: {k: v for k, v in d.items() if k not in ("groups_sha256", "test", "chance_recall@1")}
+                            for r, d in m0["datasets"].items() if not d["test"]}
+    doc["training"] = {k: v for m in metas for k, v in m["training"].items()}
+    doc["stages"] = {f"{st}" + (f" (run {i + 1})" if len(metas) > 1 else ""): v
+                     for i, m in enumerate(metas) for st, v in m["stages"].items()}
+    doc["wall_time_s"] = float(sum(m["wall_time_s"] for m in metas))
+    if doc.get("compression"):
+        _message_budget(doc, m0)
+    doc["plots"] = {}
+    doc["failures"] = []
+    return doc
+
+
+def _message_budget(doc: dict[str, Any], meta: Mapping[str, Any]) -> None:
+    """Bytes per message of every share code and the messages a team sustains on the preset's link."""
+    from .evaluation import compression
+
+    b = meta["preset_resolved"]["bench"]
+    dim = int(meta.get("descriptor_dim") or 0)
+    c = doc["compression"]
+    c["descriptor_dim"] = dim
+    c["bytes"] = {code: compression.message_bytes(code, dim) for code in c["codes"]}
+    c["bytes"]["none"] = compression.message_bytes("none", dim)
+    c["link"] = {"link_bit_s": b["link_bit_s"], "rate_hz": b["rate_hz"],
+                 "rows": compression.link_budget(c["bytes"], b["link_bit_s"], b["rate_hz"], team_sizes=(2, 3, 5))}
+
+
+def make_plots(out: Path, doc: dict[str, Any]) -> None:
+    """Every figure of the report from the results document (interval bounds from each record's ci95)."""
+    from . import plots
+
+    pdir = out / PLOTS_DIR
+    pdir.mkdir(exist_ok=True)
+    P = doc["plots"]
+    ks = doc["ks"]
+
+    def trio(recs: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def g(r, i=None):
+            v = r["mean"] if i is None else r["ci95"][i]
+            return np.nan if v is None else v
+        return (np.array([g(r) for r in recs], float), np.array([g(r, 0) for r in recs], float),
+                np.array([g(r, 1) for r in recs], float))
+
+    def stack(table: Mapping[str, Mapping[str, Sequence[Mapping[str, Any]]]], kk: Sequence[int]):
+        out_ = {}
+        for m, byk in table.items():
+            parts = [trio(byk[f"@{k}"]) for k in kk]
+            out_[m] = tuple(np.stack([p[i] for p in parts], axis=1) for i in range(3))
+        return out_
+
+    if doc.get("methods"):
+        series = {m: tuple(np.array(x) for x in zip(*[trio([r[f"recall@{k}"]]) for k in ks], strict=True))
+                  for m, r in doc["methods"].items()}
+        series = {m: (v[0][:, 0], v[1][:, 0], v[2][:, 0]) for m, v in series.items()}
+        plots.error_bars(series, ks, pdir / "error_rates.png",
+                         title=f"error rate per method, {doc['datasets']['gibson_like']['name']} test (95% intervals)")
+        P["error_rates"] = f"{PLOTS_DIR}/error_rates.png"
+    d = doc.get("distance_sweep")
+    if d:
+        if d["gain"]:
+            plots.gain_heatmap(stack(d["gain"], ks), d["values"], ks, pdir / "gain_heatmap.png",
+                               title="gain over single-agent recall (points), distance x K")
+            P["gain_heatmap"] = f"{PLOTS_DIR}/gain_heatmap.png"
+            plots.recall_vs_distance(stack(d["gain"], ks), d["values"], ks, pdir / "gain_vs_distance.png",
+                                     ylabel="gain", title="gain over single against distance (bands: 95% intervals)")
+            P["gain_vs_distance"] = f"{PLOTS_DIR}/gain_vs_distance.png"
+        plots.recall_vs_distance(stack(d["recall"], ks), d["values"], ks, pdir / "recall_vs_distance.png")
+        P["recall_vs_distance"] = f"{PLOTS_DIR}/recall_vs_distance.png"
+    h = doc.get("heading")
+    if h and h.get("gain"):
+        plots.recall_vs_distance(stack(h["gain"], ks[:1]), h["values"], ks[:1], pdir / "gain_vs_heading.png",
+                                 xlabel="yaw difference ego - collaborator (degrees)", ylabel="gain",
+                                 title="gain over single against relative heading (95% intervals)")
+        P["gain_vs_heading"] = f"{PLOTS_DIR}/gain_vs_heading.png"
+    t = doc.get("team_size")
+    if t and t.get("values"):
+        nest = t.get("nested") or {}
+        nested = {m: tuple(a[:, None] for a in trio(v["recall"][f"@{ks[0]}"])) for m, v in nest.items()}
+        nvalues = next(iter(nest.values()))["values"] if nest else None
+        plots.recall_vs_team(stack(t["recall"], ks[:1]), t["values"], ks, pdir / "team_size.png",
+                             nested=nested or None, nested_values=nvalues)
+        P["team_size"] = f"{PLOTS_DIR}/team_size.png"
+    both = {name: {m: v for m, v in stack(g["recall"], ks[:1]).items() if m in ("single", "avg", "srf")}
+            for name, g in (doc.get("conditions") or {}).items() if g["values"] == [False, True]}
+    if both:
+        plots.conditions_bars(both, ks, pdir / "conditions.png")
+        P["conditions"] = f"{PLOTS_DIR}/conditions.png"
+    c = doc.get("compression")
+    if c and c.get("recall"):
+        series = {}
+        for m, byc in c["recall"].items():
+            codes = list(byc)
+            y, lo, hi = trio([byc[x] for x in codes])
+            series[m] = (np.array([c["bytes"][x] for x in codes], float), y, lo, hi)
+        s1 = doc["methods"]["single"][f"recall@{ks[0]}"]
+        plots.recall_vs_bytes(series, pdir / "recall_vs_bytes.png", baseline=(s1["mean"], *s1["ci95"]), k=ks[0])
+        P["recall_vs_bytes"] = f"{PLOTS_DIR}/recall_vs_bytes.png"
+
+
+def _metas(run_dirs: Sequence[Path]) -> list[dict[str, Any]]:
+    return [json.loads((Path(r) / STUDY_JSON).read_text()) for r in run_dirs]
+
+
+def rebuild_report(folder: Path) -> Path:
+    """Recompute results.json, plots and report.md of a merged (or committed) folder from its per_query/ files
+    and the study.json of every run it merged (``folder/runs/study_<i>.json``)."""
+    metas = sorted((folder / "runs").glob("study_*.json"), key=lambda p: int(p.stem.split("_")[1]))
+    if not metas or not (folder / PER_QUERY_DIR).is_dir():
+        raise UsageError(f"bench rebuild: {folder} holds no runs/study_*.json and per_query/ (is it a merged folder?)")
+    finish_report(folder, [], metas=[json.loads(p.read_text()) for p in metas])
+    return folder / REPORT_MD
+
+
+def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = None,
+                  metas: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """results.json, plots and report.md of ``out`` from ``out/per_query`` and the runs' study.json."""
+    from .evaluation.report import render_report
+
+    metas = list(metas) if metas is not None else _metas(run_dirs)
+    doc = assemble_results(metas, out / PER_QUERY_DIR)
+    make_plots(out, doc)
+    if grids is not None:
+        from . import plots
+
+        qual, fails, fail_rows = grids._grids(plots)
+        plots.retrieval_grid(qual, out / PLOTS_DIR / "qualitative.png")
+        plots.retrieval_grid(fail_rows, out / PLOTS_DIR / "failures.png",
+                             title="failure cases: fusion wrong at R@1 (green = correct, red = wrong)")
+        doc["plots"].update(qualitative=f"{PLOTS_DIR}/qualitative.png", failures=f"{PLOTS_DIR}/failures.png")
+        doc["failures"] = fails
+    write_atomic(out / RESULTS_JSON, json.dumps(doc, indent=2) + "\n")
+    write_atomic(out / REPORT_MD, render_report(doc))
+    return doc
+
+
+def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, force: bool = False) -> Path:
+    """``covpr bench merge``: one report from finished runs of different seeds of the same study. Refuses
+    runs whose preset (seeds aside), dataset specs, test groups or training recipes differ, or that repeat
+    a seed. The qualitative grids come from the first run when its datasets and evaluations are still there."""
+    from .evaluation.study import sha256_file
+
+    runs = [Path(r) for r in run_dirs]
+    if len(runs) < 1:
+        raise UsageError("bench merge: give at least one run folder")
+    metas = []
+    for r in runs:
+        p = r / STUDY_JSON
+        if not p.is_file() or not (r / PER_QUERY_DIR).is_dir():
+            raise UsageError(f"bench merge: {r} is not a finished covpr bench run (no {STUDY_JSON} / {PER_QUERY_DIR}/)")
+        try:
+            metas.append(json.loads(p.read_text()))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise UsageError(f"bench merge: {p}: unreadable ({e})") from None
+    m0 = metas[0]
+    seen: dict[int, Path] = {}
+    for r, m in zip(runs, metas, strict=True):
+        if m.get("format") != FORMAT or m.get("version") != VERSION:
+            raise UsageError(f"bench merge: {r}: format {m.get('format')} v{m.get('version')}, expected {FORMAT} v{VERSION}")
+        if m["study_sha256"] != m0["study_sha256"]:
+            raise UsageError(f"bench merge: {r}: preset hash {m['study_sha256'][:12]} differs from {runs[0]}'s "
+                             f"{m0['study_sha256'][:12]} (another preset or other --set values)")
+        for role, d in m0["datasets"].items():
+            o = m["datasets"].get(role)
+            if o is None or o["spec_sha256"] != d["spec_sha256"] or o.get("groups_sha256") != d.get("groups_sha256"):
+                raise UsageError(f"bench merge: {r}: dataset {role} differs from {runs[0]}'s (spec or test groups hash)")
+        recipes0 = {v["label"]: v["recipe_sha256"] for v in m0["training"].values()}
+        for v in m["training"].values():
+            if recipes0.get(v["label"]) != v["recipe_sha256"]:
+                raise UsageError(f"bench merge: {r}: training config of {v['label']} differs from {runs[0]}'s "
+                                 f"(config hash {v['recipe_sha256'][:12]})")
+        for s in m["seeds"]:
+            if s in seen:
+                raise UsageError(f"bench merge: seed {s} is in both {seen[s]} and {r}")
+            seen[s] = r
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not force:
+            raise UsageError(f"--out: {out} is not empty; pass --force to overwrite")
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    pq = out / PER_QUERY_DIR
+    pq.mkdir(parents=True, exist_ok=True)
+    for f in sorted((runs[0] / PER_QUERY_DIR).glob("groups_*.jsonl.gz")):
+        shutil.copyfile(f, pq / f.name)
+    for r, m in zip(runs, metas, strict=True):
+        for s in m["seeds"]:
+            src = r / PER_QUERY_DIR / f"hits_s{s}.jsonl.gz"
+            if not src.is_file():
+                raise UsageError(f"bench merge: {r}: missing {PER_QUERY_DIR}/{src.name}")
+            shutil.copyfile(src, pq / src.name)
+    for role, d in m0["datasets"].items():
+        if d["test"] and sha256_file(pq / f"groups_{role}.jsonl.gz") != d["groups_sha256"]:
+            raise UsageError(f"bench merge: {runs[0]}: {PER_QUERY_DIR}/groups_{role}.jsonl.gz does not match its study.json")
+    metas_dir = out / "runs"
+    metas_dir.mkdir(exist_ok=True)
+    for i, m in enumerate(metas):
+        write_atomic(metas_dir / f"study_{i}.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+    grids = None
+    try:
+        preset = from_mapping(BenchPreset, m0["preset_resolved"])
+        b = Bench(preset, runs[0], progress=False)
+        b.data_root = runs[0] / "data"
+        if all(b.data_dir(r).is_dir() for r in ("gibson_like",)) and (b.eval_dir(f"none_s{metas[0]['seeds'][0]}", "gibson_like") / RANKED_NPZ).is_file():
+            grids = b
+    except Exception:  # the grids are optional: a merge of committed files has no datasets to show
+        grids = None
+    finish_report(out, runs, grids=grids, metas=metas)
+    return out / REPORT_MD
 
 
 def chance_recall(split, threshold_m: float) -> float:
@@ -668,28 +932,37 @@ def chance_recall(split, threshold_m: float) -> float:
     database within ``threshold_m`` of the ego in the same scene."""
     if not len(split.queries):
         return 0.0
-    same = split.query_scene[:, None] == split.db_scene[None, :]
-    d = np.linalg.norm(split.query_position[:, None, :] - split.db_position[None, :, :], axis=2)
-    return float(((d <= threshold_m) & same).mean(axis=1).mean())
+    fr = []
+    for i in range(0, len(split.queries), 256):
+        qp, qs = split.query_position[i:i + 256], split.query_scene[i:i + 256]
+        same = qs[:, None] == split.db_scene[None, :]
+        d = np.linalg.norm(qp[:, None, :] - split.db_position[None, :, :], axis=2)
+        fr.append(((d <= threshold_m) & same).mean(axis=1))
+    return float(np.concatenate(fr).mean())
 
 
-def config_sha256(cfg: RunConfig, init_run: str = "") -> str:
-    """sha256 of the resolved training config, with ``init_from`` named by run (no machine paths)."""
+def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
+    """sha256 of the resolved training config, with ``init_from`` named by run (no machine paths); with
+    ``seed=False`` the training seed and the init run's seed are left out (the recipe shared by seeds)."""
     d = config_to_dict(cfg)
     d["train"]["init_from"] = f"runs/{init_run}/checkpoints/best.pt" if init_run else ""
+    if not seed:
+        d["train"].pop("seed", None)
+        d["train"]["init_from"] = d["train"]["init_from"].rsplit("_s", 1)[0] if init_run else ""
     return hashlib.sha256(dumps(d).encode()).hexdigest()
 
 
 def run_bench(preset: str | os.PathLike, out: str | os.PathLike, overrides: Sequence[str] = (), *,
               force: bool = False, workers: int | None = None, specs_dir: str | None = None,
-              progress: bool = True) -> tuple[Path, dict[str, bool]]:
+              progress: bool = True, data_root: str | None = None) -> tuple[Path, dict[str, bool]]:
     """Load the preset and run the benchmark; returns (report.md, stage -> ran on this call)."""
     p = load_bench_preset(preset, overrides)
     if workers is not None and not 1 <= workers <= 64:
         raise UsageError(f"--workers: expected 1..64, got {workers}")
-    b = Bench(p, out, specs_dir=specs_dir, workers=workers, progress=progress)
+    b = Bench(p, out, specs_dir=specs_dir, workers=workers, progress=progress, data_root=data_root)
     report = b.run(force=force)
     return report, dict(b.ran)
 
 
-__all__ = ["BENCH_PRESETS", "Bench", "BenchPreset", "load_bench_preset", "machine_info", "run_bench"]
+__all__ = ["BENCH_PRESETS", "Bench", "BenchPreset", "RunSpec", "load_bench_preset", "machine_info", "merge_runs",
+           "rebuild_report", "run_bench", "run_specs"]

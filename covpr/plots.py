@@ -1,8 +1,9 @@
 """The benchmark's figures, written as PNG files with matplotlib's Agg backend (no display needed).
 
 Every function takes plain arrays and a path, draws one figure and closes it. Series come as
-``name -> (mean, std)`` where ``mean`` is (G, len_K) over G groups (distance bins, team sizes, ...) or
-(len_K,) and ``std`` has the same shape or is None (one seed); recall and gain are fractions in [0, 1].
+``name -> (mean, lo, hi)`` where ``mean`` is (G, len_K) over G groups (distance bins, team sizes, ...) or
+(len_K,) and ``lo`` / ``hi`` are its 95% interval bounds of the same shape (or None); recall and gain are
+fractions in [0, 1].
 
 - :func:`error_bars`          error rate (1 - recall@K) per method, bars with the spread over seeds.
 - :func:`gain_heatmap`        gain of each fused method over single-agent, distance bin x K (the paper's
@@ -10,6 +11,7 @@ Every function takes plain arrays and a path, draws one figure and closes it. Se
 - :func:`recall_vs_distance`  recall@K against inter-robot distance, one line per method.
 - :func:`recall_vs_team`      recall@K against the number of collaborators.
 - :func:`conditions_bars`     recall with and without each query-time condition.
+- :func:`recall_vs_bytes`     recall against bytes per shared message (descriptor compression).
 - :func:`retrieval_grid`      rows of query agents' images followed by top retrievals, framed green if
                               correct and red if wrong (also used for the failure-case page).
 """
@@ -22,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-Series = Mapping[str, tuple[np.ndarray, np.ndarray | None]]
+Series = Mapping[str, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
+"""name -> (mean, lo, hi): ``lo`` / ``hi`` the 95% interval bounds of the same shape (None: no interval)."""
 GREEN = (0.10, 0.70, 0.20)
 RED = (0.85, 0.10, 0.10)
 GREY = (0.55, 0.55, 0.55)
@@ -51,8 +54,16 @@ def _label(v) -> str:
     return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
 
 
+def _yerr(mean: np.ndarray, lo: np.ndarray | None, hi: np.ndarray | None) -> np.ndarray | None:
+    """Asymmetric error bars (2, ...) from interval bounds (NaN-safe)."""
+    if lo is None or hi is None:
+        return None
+    m = np.asarray(mean, float)
+    return np.nan_to_num(np.stack([m - np.asarray(lo, float), np.asarray(hi, float) - m]), nan=0.0).clip(0)
+
+
 def error_bars(series: Series, ks: Sequence[int], path: str | os.PathLike, title: str = "") -> None:
-    """series: method -> (recall mean (len_K,), std (len_K,) or None); draws the error rate 1 - recall."""
+    """series: method -> (recall (len_K,), lo, hi); draws the error rate 1 - recall with its 95% interval."""
     plt = _plt()
     names = list(series)
     fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(names) + 2), 3.6))
@@ -60,12 +71,14 @@ def error_bars(series: Series, ks: Sequence[int], path: str | os.PathLike, title
     x = np.arange(len(names))
     for j, k in enumerate(ks):
         err = np.array([1.0 - np.asarray(series[m][0], float)[j] for m in names])
-        sd = np.array([0.0 if series[m][1] is None else np.asarray(series[m][1], float)[j] for m in names])
-        bars = ax.bar(x + (j - (len(ks) - 1) / 2) * width, err, width, yerr=sd, capsize=3, label=f"error@{k}")
+        lo = np.array([np.nan if series[m][2] is None else 1.0 - np.asarray(series[m][2], float)[j] for m in names])
+        hi = np.array([np.nan if series[m][1] is None else 1.0 - np.asarray(series[m][1], float)[j] for m in names])
+        bars = ax.bar(x + (j - (len(ks) - 1) / 2) * width, err, width, yerr=_yerr(err, lo, hi), capsize=3,
+                      label=f"error@{k}")
         for b, e in zip(bars, err, strict=True):
             ax.text(b.get_x() + b.get_width() / 2, e + 0.01, f"{e:.2f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, names)
-    ax.set_ylabel("error rate (1 - recall@K)")
+    ax.set_ylabel("error rate (1 - recall@K), 95% interval")
     ax.set_ylim(0, min(1.05, max(0.1, ax.get_ylim()[1] * 1.1)))
     ax.legend(fontsize=8)
     ax.set_title(title or "error rate per method (lower is better)")
@@ -75,28 +88,31 @@ def error_bars(series: Series, ks: Sequence[int], path: str | os.PathLike, title
 
 def gain_heatmap(gains: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
                  title: str = "", xlabel: str = "inter-robot distance (m)") -> None:
-    """gains: method -> (gain mean (G, len_K), std or None); one panel per method, rows K, columns groups."""
+    """gains: method -> (gain (G, len_K), lo, hi); one panel per method, rows K, columns groups. A cell
+    whose 95% interval excludes 0 is outlined and starred."""
     plt = _plt()
     names = list(gains)
     fig, axes = plt.subplots(len(names), 1, squeeze=False,
                              figsize=(max(5.0, 0.55 * len(values) + 2), len(names) * (0.45 * len(ks) + 1.1) + 0.4))
-    lim = max([float(np.nanmax(np.abs(np.asarray(gains[m][0], float)))) for m in names if np.size(gains[m][0])]
-              + [0.05])
+    lim = max([float(np.nanmax(np.abs(np.asarray(gains[m][0], float)))) for m in names
+               if np.isfinite(np.asarray(gains[m][0], float)).any()] + [0.05])
     for ax, m in zip(axes[:, 0], names, strict=True):
         g = np.asarray(gains[m][0], float).T  # (len_K, G)
+        lo, hi = gains[m][1], gains[m][2]
         im = ax.imshow(g, cmap="RdBu", vmin=-lim, vmax=lim, aspect="auto")
-        sd = gains[m][1]
         for j in range(g.shape[0]):
             for i in range(g.shape[1]):
-                if np.isfinite(g[j, i]):
-                    txt = f"{100 * g[j, i]:+.0f}"
-                    if sd is not None and np.isfinite(np.asarray(sd, float).T[j, i]):
-                        txt += f"\n±{100 * np.asarray(sd, float).T[j, i]:.0f}"
-                    ax.text(i, j, txt, ha="center", va="center", fontsize=6.5,
-                            color="white" if abs(g[j, i]) > 0.6 * lim else "black")
+                if not np.isfinite(g[j, i]):
+                    continue
+                decided = lo is not None and (np.asarray(lo, float).T[j, i] > 0 or np.asarray(hi, float).T[j, i] < 0)
+                ax.text(i, j, f"{100 * g[j, i]:+.0f}" + ("*" if decided else ""), ha="center", va="center",
+                        fontsize=6.5, fontweight="bold" if decided else "normal",
+                        color="white" if abs(g[j, i]) > 0.6 * lim else "black")
+                if decided:
+                    ax.add_patch(plt.Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, lw=1.2, ec="black"))
         ax.set_yticks(range(len(ks)), [f"R@{k}" for k in ks])
         ax.set_xticks(range(len(values)), [_label(v) for v in values])
-        ax.set_title(f"{m} - single (recall points)", fontsize=9)
+        ax.set_title(f"{m} - single (recall points; * = 95% interval excludes 0)", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.03, pad=0.02)
     axes[-1, 0].set_xlabel(xlabel)
     if title:
@@ -105,38 +121,44 @@ def gain_heatmap(gains: Series, values: Sequence, ks: Sequence[int], path: str |
     _save(fig, path)
 
 
-def _lines(ax, series: Series, values: Sequence, j: int) -> None:
-    x = np.arange(len(values)) if any(isinstance(v, str) for v in values) else np.asarray(values, float)
-    for m, (mean, sd) in series.items():
+def _lines(ax, series: Series, values: Sequence, j: int, ylim: tuple[float, float] | None = (-0.02, 1.02)) -> None:
+    x = np.arange(len(values)) if any(isinstance(v, str) or isinstance(v, bool) for v in values) \
+        else np.asarray(values, float)
+    for m, (mean, lo, hi) in series.items():
         y = np.asarray(mean, float)[:, j]
         ax.plot(x, y, marker="o", ms=3.5, label=m)
-        if sd is not None:
-            s = np.asarray(sd, float)[:, j]
-            ax.fill_between(x, y - s, y + s, alpha=0.15)
-    if len(values) and all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        if lo is not None and hi is not None:
+            ax.fill_between(x, np.asarray(lo, float)[:, j], np.asarray(hi, float)[:, j], alpha=0.15)
+    if any(isinstance(v, str) or isinstance(v, bool) for v in values):
+        ax.set_xticks(x, [_label(v) for v in values])
+    elif len(values) and all(isinstance(v, int) for v in values):
         ax.set_xticks(x)  # bins and team sizes are whole numbers
-    ax.set_ylim(-0.02, 1.02)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.grid(alpha=0.3)
 
 
 def recall_vs_distance(series: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
-                       title: str = "") -> None:
-    """series: method -> (recall mean (G, len_K), std or None) over distance bins ``values`` (metres)."""
+                       title: str = "", xlabel: str = "inter-robot distance (m)", ylabel: str = "recall") -> None:
+    """series: method -> (recall (G, len_K), lo, hi) over groups ``values`` (e.g. distance bins, metres);
+    bands are the 95% intervals."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(ks), figsize=(3.6 * len(ks), 3.2), squeeze=False)
     for j, (ax, k) in enumerate(zip(axes[0], ks, strict=True)):
-        _lines(ax, series, values, j)
-        ax.set_xlabel("inter-robot distance (m)")
-        ax.set_ylabel(f"recall@{k}")
+        _lines(ax, series, values, j, ylim=(-0.02, 1.02) if ylabel == "recall" else None)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(f"{ylabel}@{k}")
+        if ylabel != "recall":
+            ax.axhline(0, color="black", lw=0.8)
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle(title or "recall against inter-robot distance", fontsize=10)
+    fig.suptitle(title or "recall against inter-robot distance (bands: 95% intervals)", fontsize=10)
     _save(fig, path)
 
 
 def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
                    nested: Series | None = None, nested_values: Sequence | None = None, title: str = "") -> None:
     """Recall@K against collaborators (team size - 1). ``nested``: the same queries with only the first n
-    collaborators used (dashed)."""
+    collaborators used."""
     plt = _plt()
     panels = 2 if nested else 1
     fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.4), squeeze=False)
@@ -150,13 +172,13 @@ def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: st
         axes[0, 1].set_xlabel("collaborators used (same queries)")
         axes[0, 1].set_ylabel(f"recall@{ks[0]}")
         axes[0, 1].set_title("largest teams, first n collaborators", fontsize=9)
-    fig.suptitle(title or "recall against team size", fontsize=10)
+    fig.suptitle(title or "recall against team size (bands: 95% intervals)", fontsize=10)
     _save(fig, path)
 
 
 def conditions_bars(conditions: Mapping[str, Series], ks: Sequence[int], path: str | os.PathLike,
                     title: str = "") -> None:
-    """conditions: name -> method -> (recall mean (2, len_K) for [without, with], std or None); R@1 bars."""
+    """conditions: name -> method -> (recall (2, len_K) for [without, with], lo, hi); R@1 bars."""
     plt = _plt()
     names = list(conditions)
     fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.8 * max(1, len(names)), 3.2), squeeze=False)
@@ -165,16 +187,39 @@ def conditions_bars(conditions: Mapping[str, Series], ks: Sequence[int], path: s
         methods = list(series)
         width = 0.8 / max(1, len(methods))
         for i, m in enumerate(methods):
-            mean, sd = series[m]
+            mean, lo, hi = series[m]
             y = np.asarray(mean, float)[:, 0]
-            e = None if sd is None else np.asarray(sd, float)[:, 0]
+            e = None if lo is None else _yerr(y, np.asarray(lo, float)[:, 0], np.asarray(hi, float)[:, 0])
             ax.bar(np.arange(len(y)) + (i - (len(methods) - 1) / 2) * width, y, width, yerr=e, capsize=2, label=m)
         ax.set_xticks(range(2), [f"no {c}", c])
         ax.set_ylim(0, 1.05)
         ax.set_ylabel(f"recall@{ks[0]}")
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle(title or "recall with and without query-time changes", fontsize=10)
+    fig.suptitle(title or "recall with and without query-time changes (95% intervals)", fontsize=10)
+    _save(fig, path)
+
+
+def recall_vs_bytes(series: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                    path: str | os.PathLike, baseline: tuple[float, float, float] | None = None,
+                    k: int = 1, title: str = "") -> None:
+    """series: method -> (bytes per message (P,), recall (P,), lo, hi); log-x. ``baseline``: single-agent
+    recall (value, lo, hi) drawn as a band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.6, 3.6))
+    for m, (b, y, lo, hi) in series.items():
+        order = np.argsort(b)
+        b, y, lo, hi = (np.asarray(a, float)[order] for a in (b, y, lo, hi))
+        ax.errorbar(b, y, yerr=_yerr(y, lo, hi), marker="o", ms=3.5, capsize=2, label=m)
+    if baseline is not None:
+        ax.axhline(baseline[0], color="black", lw=0.9, label="single (no message)")
+        ax.axhspan(baseline[1], baseline[2], color="black", alpha=0.08)
+    ax.set_xscale("log")
+    ax.set_xlabel("bytes per message (one collaborator descriptor)")
+    ax.set_ylabel(f"recall@{k}")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    ax.set_title(title or "recall against what a collaborator sends (95% intervals)", fontsize=10)
     _save(fig, path)
 
 

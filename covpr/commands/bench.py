@@ -1,5 +1,9 @@
-"""``covpr bench --preset smoke|cpu|paper --out DIR [--set k=v] [--force] [--workers N]``: the whole indoor
-benchmark (generate, train over seeds, evaluate, sweeps, report), resumable stage by stage."""
+"""``covpr bench --preset smoke|cpu|paper --out DIR [--set k=v] [--force] [--workers N] [--data DIR]``: the
+whole indoor benchmark (generate, train over seeds, evaluate, sweeps, report), resumable stage by stage.
+
+``covpr bench merge RUN_DIR... --out DIR``: one report from finished runs of different seeds (any machines);
+``covpr bench rebuild DIR``: rewrite a merged (or committed) folder's results.json, plots and report.md from
+its ``per_query/`` files."""
 
 from __future__ import annotations
 
@@ -9,31 +13,58 @@ import argparse
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from ..bench import BENCH_PRESETS
 
-    p = sub.add_parser("bench", help="the indoor benchmark: report.md, results.json, plots/ (resumable)")
+    p = sub.add_parser("bench", help="the indoor benchmark: report.md, results.json, plots/ (resumable); "
+                                     "'bench merge RUN... --out DIR' merges seeds")
+    p.add_argument("action", nargs="*", metavar="merge RUN_DIR... | rebuild DIR",
+                   help="merge: one report from runs of different seeds; rebuild: recompute a merged folder")
     p.add_argument("--preset", default="smoke",
                    help=f"{', '.join(BENCH_PRESETS)} (covpr/configs/bench_<name>.toml) or a preset TOML path")
-    p.add_argument("--out", required=True, help="bench folder; rerunning on it skips the finished stages")
+    p.add_argument("--out", default=None, help="bench folder; rerunning on it skips the finished stages")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset field, e.g. bench.seeds=[0,1] or datasets.sweep.set.queries.test=60")
     p.add_argument("--force", action="store_true", help="delete what --out holds and start over")
     p.add_argument("--workers", type=int, default=None, help="dataset generation processes (default: the preset's)")
+    p.add_argument("--data", default=None, help="folder of the generated datasets (default OUT/data); runs of "
+                                                "several seeds may share one")
     p.add_argument("--specs", default=None, help="folder of the dataset specs the preset names (default: datasets/)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(run=run)
 
 
+def _summary(results: dict) -> str:
+    parts = []
+    for m, r in results.get("methods", {}).items():
+        e = r["recall@1"]
+        parts.append(f"{m} {e['mean']:.3f} [{e['ci95'][0]:.2f}, {e['ci95'][1]:.2f}]")
+    return ", ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     import json
+    from pathlib import Path
 
-    from ..bench import RESULTS_JSON, run_bench
+    from ..bench import RESULTS_JSON, merge_runs, rebuild_report, run_bench
+    from ..errors import UsageError
 
-    report, ran = run_bench(args.preset, args.out, args.set, force=args.force, workers=args.workers,
-                            specs_dir=args.specs, progress=not args.no_progress)
+    action = list(args.action)
+    if action and action[0] == "merge":
+        if not args.out:
+            raise UsageError("bench merge: --out is required")
+        if len(action) < 2:
+            raise UsageError("bench merge: give the run folders to merge")
+        report = merge_runs(action[1:], args.out, force=args.force)
+    elif action and action[0] == "rebuild":
+        if len(action) != 2:
+            raise UsageError("bench rebuild: give one merged folder")
+        report = rebuild_report(Path(action[1]))
+    elif action:
+        raise UsageError(f"bench: unknown action {action[0]!r} (expected merge or rebuild, or none)")
+    else:
+        if not args.out:
+            raise UsageError("bench: --out is required")
+        report, ran = run_bench(args.preset, args.out, args.set, force=args.force, workers=args.workers,
+                                specs_dir=args.specs, progress=not args.no_progress, data_root=args.data)
     res = json.loads((report.parent / RESULTS_JSON).read_text())
-    s1 = res["methods"]["single"]["recall@1"]["mean"]
-    parts = [f"single {s1:.3f}"] + [f"{m} {r['recall@1']['mean']:.3f}" for m, r in res["methods"].items()
-                                    if m != "single"]
-    skipped = sum(1 for v in ran.values() if not v)
-    print(f"recall@1 ({res['datasets']['gibson_like']['name']} test): {', '.join(parts)}; "
-          f"{len(ran) - skipped} stage(s) run, {skipped} skipped; report: {report}")
+    name = res.get("datasets", {}).get("gibson_like", {}).get("name", "main")
+    print(f"recall@1 ({name} test, {len(res['seeds'])} seed(s), 95% intervals): {_summary(res)}; report: {report}")
     return 0
