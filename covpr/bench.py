@@ -22,7 +22,7 @@ A preset names a training config (``covpr/configs``) plus overrides, the seeds, 
 train, and per dataset role a spec from ``datasets/`` with overrides (or an existing dataset ``path``).
 
 This is the one module of :mod:`covpr` that imports the simulator beyond its records: the generator is
-imported lazily, only when a dataset has to be generated (DESIGN.md section 2).
+imported lazily, only when a dataset has to be generated (docs/architecture.md section 2).
 """
 
 from __future__ import annotations

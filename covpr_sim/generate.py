@@ -1,4 +1,4 @@
-"""``covpr-sim generate``: from a DatasetSpec to a complete dataset folder (DESIGN.md section 4).
+"""``covpr-sim generate``: from a DatasetSpec to a complete dataset folder (docs/architecture.md section 4).
 
 Work is cut into units that depend only on the spec: one *scene unit* per scene (build it, write its
 files, choose its database poses), then *render units* of up to ``DB_CHUNK`` database frames or

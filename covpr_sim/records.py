@@ -18,8 +18,8 @@ Conventions (stated once here and in the README; everything else points to this 
 - Randomness: every stochastic function takes a ``numpy.random.Generator``; seeds derive per scene and
   per item from the spec seed (:func:`derive_seed`), so output never depends on worker count or order.
 
-On-disk layout (DESIGN.md section 4)
-------------------------------------
+On-disk layout (docs/architecture.md section 4)
+----------------------------------------------
 ::
 
     <out>/manifest.json                                  written last, atomically: presence = complete

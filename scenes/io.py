@@ -1,4 +1,4 @@
-"""Scene folder files: scene.json, scene.glb, free_space.npz, topdown.png (names as in DESIGN section 4)."""
+"""Scene folder files: scene.json, scene.glb, free_space.npz, topdown.png (docs/architecture.md section 4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A tiny, fast, valid dataset (DESIGN.md section 4) whose images depend smoothly on the camera pose.
+"""A tiny, fast, valid dataset (docs/architecture.md section 4); images vary smoothly with the camera pose.
 
 Each scene is a rectangular room whose walls carry a procedural texture (coloured panels plus smooth
 sinusoids) and whose floor and ceiling are shaded by position; a pinhole camera (hfov 90 deg) is ray-cast

@@ -1,4 +1,4 @@
-"""fuse(): the formulas on hand-made vectors and the constraints of DESIGN.md section 7."""
+"""fuse(): the formulas on hand-made vectors and the constraints of docs/architecture.md section 7."""
 
 import math
 

@@ -8,7 +8,7 @@ from ..errors import UsageError
 
 
 def prepare_out(path: str, force: bool, flag: str = "--out") -> Path:
-    """Create ``path``; refuse a non-empty folder unless ``force`` (DESIGN.md section 5)."""
+    """Create ``path``; refuse a non-empty folder unless ``force`` (docs/architecture.md section 5)."""
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{flag}: {path!r} exists and is not a folder")

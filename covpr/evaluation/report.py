@@ -79,7 +79,7 @@ def _m(results: Mapping[str, Any], method: str, k: int) -> float | None:
 
 
 def paper_claims(results: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The four claims of the paper (DESIGN.md section 7), each with what our numbers show and whether
+    """The paper's four claims (docs/architecture.md section 7), each with what our numbers show and whether
     they reproduce it (None when the needed numbers are missing). The distance claim needs a negative
     slope of the recall@1 gain over distance and at least 2 points more gain in the near half of the bins."""
     ks = results.get("ks", [1, 5, 10])

@@ -6,7 +6,7 @@ Everything here works from :class:`~covpr.evaluation.evaluate.QueryResult` recor
 every analysis. The one exception is :func:`collaborator_subsets`, which re-ranks the same descriptors with
 only the first ``n`` collaborators of each group (a controlled team-size curve on identical queries).
 
-Grouping keys (DESIGN.md section 4, ``QueryGroup.condition``):
+Grouping keys (docs/architecture.md section 4, ``QueryGroup.condition``):
 
 - distance: ``condition["distance_bin_m"]`` (sweep datasets label every group); without it, the largest
   ego-to-collaborator distance rounded to the nearest metre.

@@ -1,4 +1,4 @@
-"""Descriptor-level fusion of an ego robot's descriptor with its collaborators' (DESIGN.md section 7).
+"""Descriptor-level fusion of the ego's descriptor with its collaborators' (docs/architecture.md section 7).
 
 With ``s(x) = x / ||x||_2`` and unit descriptors Y0 (ego) and Y1..YN (collaborators):
 
