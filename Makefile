@@ -14,8 +14,9 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# Lint the whole tree with the ruff version pinned in pyproject's dev extra (.ci/run runs it before the tests).
 lint: $(STAMP)
-	$(VENV)/bin/ruff check scenes covpr_sim covpr tests benchmarks
+	$(VENV)/bin/ruff check .
 
 # The smoke benchmark: generate tiny datasets, train, evaluate every method, sweeps, report (minutes on
 # 2 cores). Rerunning skips the stages already done; `make demo DEMO_OUT=...` writes elsewhere.

@@ -1,0 +1,69 @@
+"""The repository stands alone: docs it links exist, no reference to a design file outside it, one ruff
+version for CI and the pre-commit hook, and every committed dataset spec loads and is documented."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from covpr_sim.spec import load_spec
+
+REPO = Path(__file__).resolve().parent.parent
+SKIP_DIRS = {".git", ".venv", "out", "runs", "build", "__pycache__", ".pytest_cache", ".ruff_cache"}
+TEXT_SUFFIXES = {".py", ".md", ".toml", ".yaml", ".yml", ".sh", ".txt", ".cfg", ".ini", ""}
+# A design document kept outside the repository, as modules once cited it ("<name>.md section N").
+EXTERNAL_DESIGN = re.compile(r"\bDESIGN(?:\.md|\s+section)")
+
+
+def repo_text_files() -> list[Path]:
+    out = []
+    for p in REPO.rglob("*"):
+        rel = p.relative_to(REPO)
+        if any(part in SKIP_DIRS or part.endswith(".egg-info") for part in rel.parts):
+            continue
+        if p.is_file() and p.suffix in TEXT_SUFFIXES:
+            out.append(p)
+    return out
+
+
+def test_no_reference_to_a_design_file_outside_the_repository():
+    bad = []
+    for p in repo_text_files():
+        for n, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if EXTERNAL_DESIGN.search(line):
+                bad.append(f"{p.relative_to(REPO)}:{n}: {line.strip()}")
+    assert not bad, "point these at docs/architecture.md instead:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("doc", ["README.md", "CONTRIBUTING.md", "docs/architecture.md"])
+def test_relative_links_resolve(doc):
+    text = (REPO / doc).read_text(encoding="utf-8")
+    targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
+    missing = [t for t in targets if "://" not in t and not (REPO / doc).parent.joinpath(t).exists()]
+    assert not missing, f"{doc} links to missing files: {missing}"
+
+
+def test_readme_links_the_developer_docs():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert "(docs/architecture.md)" in readme and "(CONTRIBUTING.md)" in readme
+
+
+def test_pre_commit_runs_the_ruff_version_pinned_for_ci():
+    pyproject = (REPO / "pyproject.toml").read_text(encoding="utf-8")
+    dev = re.search(r"^dev\s*=\s*\[(.*?)\]", pyproject, re.M | re.S)
+    assert dev, "pyproject.toml: no dev extra"
+    pinned = re.findall(r'"ruff==([0-9][^"]*)"', dev.group(1))
+    hook = re.findall(r"ruff==([0-9][^\"'\s\]]*)", (REPO / ".pre-commit-config.yaml").read_text(encoding="utf-8"))
+    assert len(pinned) == 1, "pyproject.toml: pin ruff to one exact version (ruff==X.Y.Z) in the dev extra"
+    assert hook == pinned, f".pre-commit-config.yaml runs ruff {hook}, pyproject's dev extra pins {pinned}"
+
+
+def test_every_committed_spec_loads_and_has_expected_counts_documented():
+    specs = sorted((REPO / "datasets").glob("*.toml"))
+    assert specs
+    table = (REPO / "datasets" / "README.md").read_text(encoding="utf-8")
+    for path in specs:
+        load_spec(path)  # strict: an unknown key or bad value raises, naming it
+        assert f"| `{path.name}` |" in table, f"datasets/README.md: add a row of expected counts for {path.name}"
