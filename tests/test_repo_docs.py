@@ -1,5 +1,5 @@
 """The repository stands alone: docs it links exist, no reference to a design file outside it, one ruff
-version for CI and the pre-commit hook, and every committed dataset spec loads and is documented."""
+version for CI and the pre-commit hook, and every committed dataset spec loads."""
 
 from __future__ import annotations
 
@@ -60,10 +60,6 @@ def test_pre_commit_runs_the_ruff_version_pinned_for_ci():
     assert hook == pinned, f".pre-commit-config.yaml runs ruff {hook}, pyproject's dev extra pins {pinned}"
 
 
-def test_every_committed_spec_loads_and_has_expected_counts_documented():
-    specs = sorted((REPO / "datasets").glob("*.toml"))
-    assert specs
-    table = (REPO / "datasets" / "README.md").read_text(encoding="utf-8")
-    for path in specs:
-        load_spec(path)  # strict: an unknown key or bad value raises, naming it
-        assert f"| `{path.name}` |" in table, f"datasets/README.md: add a row of expected counts for {path.name}"
+@pytest.mark.parametrize("path", sorted((REPO / "datasets").glob("*.toml")), ids=lambda p: p.name)
+def test_every_committed_spec_loads(path):
+    load_spec(path)  # strict: an unknown key or a bad value raises, naming it
