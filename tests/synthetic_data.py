@@ -86,8 +86,11 @@ def write_synthetic_dataset(
     max_collaborators: int = 2,
     max_distance_m: float = 1.0,
     seed: int = 0,
+    study_conditions: bool = False,
 ) -> Path:
-    """Write a dataset with ``scenes`` = split -> number of scenes (default train 2, val 1, test 1)."""
+    """Write a dataset with ``scenes`` = split -> number of scenes (default train 2, val 1, test 1).
+    ``study_conditions``: groups also record ``heading_bin_deg`` (the yaw difference to the nearest 45
+    degrees), ``ego_view_depth_m``, ``same_room`` and the query-time flags, as the generator does."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenes = scenes or {"train": 2, "val": 1, "test": 1}
@@ -142,10 +145,17 @@ def write_synthetic_dataset(
                     agents.append(R.Frame(f"{qid}_a{k}", sid, k, R.Pose(x, y, CAMERA_Z_M, yaw, 0.0), rel))
                     n_images += 1
                 dist = tuple(math.dist(poses[0][:2], p[:2]) for p in poses[1:])
-                qs.append(R.QueryGroup(
-                    qid, sid, tuple(agents), dist, dist, tuple((False,) * (n + 1) for _ in range(n + 1)),
-                    tuple(max(0.0, 1 - d / 3) for d in dist),
-                    {"distance_bin_m": int(math.ceil(max(dist))), "team_size": n + 1}))
+                cond = {"distance_bin_m": int(math.ceil(max(dist))), "team_size": n + 1}
+                sees = tuple((False,) * (n + 1) for _ in range(n + 1))
+                if study_conditions:
+                    turn = abs(math.degrees(math.remainder(poses[1][2] - eyaw, 2 * math.pi)))
+                    cond.update(heading_bin_deg=45 * round(turn / 45), ego_view_depth_m=round(rng.uniform(0.5, 3), 3),
+                                same_room=bool(rng.random() < 0.7), occluder=bool(rng.random() < 0.3),
+                                light_changed=bool(rng.random() < 0.3), moved=False)
+                    seen = bool(rng.random() < 0.5)
+                    sees = tuple(tuple(seen and i == 0 and j > 0 for j in range(n + 1)) for i in range(n + 1))
+                qs.append(R.QueryGroup(qid, sid, tuple(agents), dist, dist, sees,
+                                       tuple(max(0.0, 1 - d / 3) for d in dist), cond))
         (out / split).mkdir(parents=True, exist_ok=True)
         R.write_jsonl(out / R.DATABASE_JSONL.format(split=split), db)
         R.write_jsonl(out / R.QUERIES_JSONL.format(split=split), qs)

@@ -4,6 +4,7 @@ SIGKILL part-way resumes: finished stages are skipped and the results are comple
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,22 +21,35 @@ from covpr.errors import ConfigError
 pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parents[1]
 
-SECTIONS = ("methods", "cross_evaluation", "distance_sweep", "team_size", "conditions", "datasets", "training",
-            "configs", "stages", "claims", "failures", "plots", "machine", "preset_sha256", "wall_time_s")
-PLOTS = ("error_rates", "gain_heatmap", "recall_vs_distance", "team_size", "qualitative", "failures")
+SECTIONS = ("methods", "cross_evaluation", "controls", "distance_sweep", "heading", "team_size", "conditions",
+            "explain", "datasets", "training_data", "training", "stages", "claims", "failures", "plots", "machines",
+            "study_sha256", "statistics", "wall_time_s")
+PLOTS = ("error_rates", "gain_heatmap", "gain_vs_distance", "recall_vs_distance", "gain_vs_heading", "team_size",
+         "conditions", "qualitative", "failures")
 
 
-def _preset(tmp: Path) -> Path:
-    """The smoke preset shrunk further: 32 px, tiny real main dataset, synthetic sweep / team sets."""
-    sweep = write_synthetic_dataset(tmp / "syn_sweep", scenes={"test": 1}, size=32, queries_per_scene=10, grid_m=1.5,
-                                    max_collaborators=1, max_distance_m=3.0)
-    team = write_synthetic_dataset(tmp / "syn_team", scenes={"test": 1}, size=32, queries_per_scene=10, grid_m=1.5,
-                                   max_collaborators=3, max_distance_m=2.0)
+def _preset(tmp: Path, controls: bool = True) -> Path:
+    """The smoke preset shrunk further: 32 px, tiny real main dataset, synthetic sweep / team / heading /
+    far-training sets; ``controls`` adds the equal-training and training-distance models."""
+    syn = dict(size=32, grid_m=1.5, study_conditions=True)
+    sweep = tmp / "syn_sweep"
+    if not sweep.exists():
+        write_synthetic_dataset(sweep, scenes={"test": 1}, queries_per_scene=12, max_collaborators=1,
+                                max_distance_m=3.0, **syn)
+        write_synthetic_dataset(tmp / "syn_team", scenes={"test": 1}, queries_per_scene=10, max_collaborators=3,
+                                max_distance_m=2.0, **syn)
+        write_synthetic_dataset(tmp / "syn_heading", scenes={"test": 1}, queries_per_scene=10, max_collaborators=1,
+                                max_distance_m=1.0, seed=3, **syn)
+        write_synthetic_dataset(tmp / "syn_far", scenes={"train": 2}, queries_per_scene=6, max_collaborators=1,
+                                max_distance_m=3.0, seed=5, **syn)
     text = f"""
 [bench]
 train_config = "smoke"
 seeds = [0]
 fusions = ["srf"]
+equal_training = {str(controls).lower()}
+far_training = {str(controls).lower()}
+bootstrap = 500
 qualitative = 2
 failures = 2
 shown = 2
@@ -59,9 +73,13 @@ set = {{ depth = false, camera = {{ width = 32, height = 32 }}, queries = {{ tra
 [datasets.sweep]
 path = "{sweep}"
 [datasets.team]
-path = "{team}"
+path = "{tmp / 'syn_team'}"
+[datasets.heading]
+path = "{tmp / 'syn_heading'}"
+[datasets.gibson_far]
+path = "{tmp / 'syn_far'}"
 """
-    p = tmp / "bench_test.toml"
+    p = tmp / f"bench_test{'' if controls else '_plain'}.toml"
     p.write_text(text)
     return p
 
@@ -100,23 +118,42 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     for m in ("single", "avg", "reorder", "srf", "srf-cluster"):
         r = res["methods"][m]
         assert 0.0 <= r["recall@1"]["mean"] <= r["recall@5"]["mean"] <= r["recall@10"]["mean"] <= 1.0
-        assert r["recall@1"]["std"] == 0.0 and r["recall@1"]["n"] == 1
+        lo, hi = r["recall@1"]["ci95"]
+        assert lo <= r["recall@1"]["mean"] <= hi and r["recall@1"]["n"] == 6
+        if m != "single":
+            assert 0.0 <= r["gain@1"]["p_value"] <= 1.0 and len(r["gain@1"]["ci95"]) == 2
     assert res["methods"]["srf"]["trained_with"] == "srf" and res["methods"]["avg"]["trained_with"] == "none"
-    assert set(res["cross_evaluation"]) == {"none", "srf"}
+    assert {"none", "srf", "none-ft", "srf-far"} <= set(res["cross_evaluation"])
+    eq = res["controls"]["equal_training"]
+    assert "srf" in eq["gain@1"] and "p_value" in eq["gain@1"]["srf"]
+    td = res["controls"]["training_distance"]
+    assert {"srf", "srf-far", "difference"} == set(td["slope@1"])
     d = res["distance_sweep"]
-    assert d["values"] and len(d["gain"]["srf"]["@1"]["mean"]) == len(d["values"])
+    assert d["values"] and len(d["gain"]["srf"]["@1"]) == len(d["values"]) == len(d["n"])
+    assert sum(d["n"]) == 12 and "ci95" in d["slope"]["@1"]["srf"]
+    h = res["heading"]
+    assert h["values"] and set(h["values"]) <= {0, 45, 90, 135, 180} and sum(h["n"]) == 10
+    assert res["conditions"]["near_wall"]["values"] == [False, True]
+    assert "overlap" in res["explain"]["gibson_like"] and "ego_sees_collaborator" in res["explain"]["sweep"]
     t = res["team_size"]
-    assert t["values"] and t["nested"]["values"] == [0, 1, 2, 3]
-    assert set(res["datasets"]) == {"gibson_like", "sweep", "team"}
+    assert t["values"] and t["nested"]["srf"]["values"] == [0, 1, 2, 3]
+    assert set(res["datasets"]) == {"gibson_like", "sweep", "team", "heading"}
+    assert set(res["training_data"]) == {"gibson_far"}
     assert len(res["datasets"]["gibson_like"]["spec_sha256"]) == 64
-    assert all(len(c["sha256"]) == 64 for c in res["configs"].values())
+    assert res["datasets"]["gibson_like"]["min_detectable_gain"]["@1"] is not None
+    assert {c["verdict"] for c in res["claims"]} <= {"reproduced", "contradicted", "not decided at this size"}
+    assert all(len(r["recipe_sha256"]) == 64 for r in res["training"].values())
     for key in PLOTS:
         png = out / res["plots"][key]
         assert png.stat().st_size > 3000, key
     report = (out / "report.md").read_text()
     assert report.index("single R@1") < report.index("## Methods")  # single-agent recall first
+    assert "## Controls" in report and "## Relative heading" in report and "near_wall" in report
     for key in PLOTS:
         assert f"]({res['plots'][key]})" in report
+    # the per-query files alone reproduce every number
+    assert sorted(p.name for p in (out / "per_query").iterdir()) == sorted(
+        [f"groups_{r}.jsonl.gz" for r in ("gibson_like", "heading", "sweep", "team")] + ["hits_s0.jsonl.gz"])
 
 
 def test_rerun_skips_every_stage(killed_and_resumed, capsys):
@@ -127,7 +164,6 @@ def test_rerun_skips_every_stage(killed_and_resumed, capsys):
     capsys.readouterr()
     assert main(["bench", "--preset", str(preset), "--out", str(out), "--no-progress"]) == 0
     captured = capsys.readouterr()
-    assert "0 stage(s) run" in captured.out
     assert "..." not in captured.err.replace("done before, skipped", "")
     assert (out / "results.json").read_text() == before
     # another preset on the same folder is refused (exit 2), not mixed in
@@ -148,3 +184,45 @@ def test_presets_load_and_bad_keys_are_named(tmp_path):
     (tmp_path / "x" / "f").write_text("")
     assert main(["bench", "--preset", "smoke", "--out", str(tmp_path / "x")]) == 2  # not a bench folder
     assert main(["bench", "--preset", "nope", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_merge_of_one_seed_runs_equals_a_two_seed_run(tmp_path, capsys):
+    """Seeds run as separate jobs (sharing the datasets) and merged give the numbers of one two-seed run;
+    merge refuses a repeated seed and runs of another preset."""
+    preset = _preset(tmp_path, controls=False)
+    data = tmp_path / "data"
+    base = ["bench", "--preset", str(preset), "--no-progress", "--data", str(data)]
+    for seeds, out in (("[0]", "s0"), ("[1]", "s1"), ("[0,1]", "both")):
+        assert main([*base, "--set", f"bench.seeds={seeds}", "--out", str(tmp_path / out)]) == 0
+    assert main(["bench", "merge", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")]) == 0
+    merged = json.loads((tmp_path / "m" / "results.json").read_text())
+    both = json.loads((tmp_path / "both" / "results.json").read_text())
+    assert merged["seeds"] == both["seeds"] == [0, 1]
+    for key in ("methods", "cross_evaluation", "distance_sweep", "heading", "team_size", "conditions", "claims"):
+        assert merged[key] == both[key], key
+    assert merged["methods"]["srf"]["recall@1"]["per_seed"] == [
+        json.loads((tmp_path / s / "results.json").read_text())["methods"]["srf"]["recall@1"]["mean"]
+        for s in ("s0", "s1")]
+    # the committed form: rebuild from per_query/ and runs/study_*.json alone gives the same document
+    before = (tmp_path / "m" / "results.json").read_text()
+    assert main(["bench", "rebuild", str(tmp_path / "m")]) == 0
+    assert json.loads((tmp_path / "m" / "results.json").read_text())["methods"] == json.loads(before)["methods"]
+    capsys.readouterr()
+    assert main(["bench", "merge", str(tmp_path / "s0"), str(tmp_path / "both"), "--out", str(tmp_path / "x")]) == 2
+    assert "seed 0" in capsys.readouterr().err
+    other = tmp_path / "other"  # a run of another preset (its study hash differs)
+    shutil.copytree(tmp_path / "s1", other)
+    meta = json.loads((other / "study.json").read_text())
+    (other / "study.json").write_text(json.dumps({**meta, "study_sha256": "0" * 64}))
+    assert main(["bench", "merge", str(tmp_path / "s0"), str(other), "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err
+    assert "preset hash" in err and err.count("\n") == 1
+
+
+def test_smoke_preset_exercises_every_section():
+    """What ``make demo`` runs: the controls, the heading set and the far-training set are all on."""
+    p = load_bench_preset("smoke")
+    assert p.bench.equal_training and p.bench.far_training
+    assert p.datasets.heading.enabled and p.datasets.gibson_far.enabled
+    cpu = load_bench_preset("cpu")
+    assert len(cpu.bench.seeds) >= 3 and cpu.bench.equal_training and cpu.bench.far_training

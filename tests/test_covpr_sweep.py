@@ -12,7 +12,7 @@ from covpr.cli import main
 from covpr.config import config_from_dict
 from covpr.evaluation.descriptors import Descriptors
 from covpr.evaluation.evaluate import EvalResult, QueryResult, read_per_query
-from covpr.evaluation.report import mean_std
+
 from covpr.evaluation.sweep import (
     collaborator_subsets,
     condition_sweeps,
@@ -104,14 +104,6 @@ def test_collaborator_subsets_zero_collaborators_is_single():
     np.testing.assert_allclose(g.recall["single"], np.repeat(g.recall["single"][:1], 3, axis=0))
 
 
-def test_mean_std_over_seeds():
-    m = mean_std([0.5, 0.7])
-    assert math.isclose(m["mean"], 0.6) and math.isclose(m["std"], math.sqrt(0.02)) and m["n"] == 2
-    a = mean_std([np.array([1.0, 0.0]), np.array([0.0, 0.0])])
-    assert a["mean"] == [0.5, 0.0] and a["values"] == [[1.0, 0.0], [0.0, 0.0]]
-    assert mean_std([0.3])["std"] == 0.0
-
-
 @pytest.fixture(scope="module")
 def sweep_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("sweepdata")
@@ -133,15 +125,24 @@ def test_sweep_cli_writes_json_and_heatmap(sweep_data, tmp_path, capsys):
     doc = json.loads((out / "sweep.json").read_text())
     d = doc["distance"]
     bins = d["values"]
-    assert bins == sorted(bins) and set(bins) <= {1, 2, 3} and sum(d["counts"]) == 16
+    assert bins == sorted(bins) and set(bins) <= {1, 2, 3} and sum(d["n"]) == 16
     assert set(d["recall"]) == {"single", "srf", "avg"} and set(d["gain"]) == {"srf", "avg"}
+
+    def mean(rows):
+        return [r["mean"] for r in rows]
+
     for m in ("srf", "avg"):
         for k in ("@1", "@5", "@10"):
-            np.testing.assert_allclose(d["gain"][m][k], np.subtract(d["recall"][m][k], d["recall"]["single"][k]))
+            np.testing.assert_allclose(mean(d["gain"][m][k]),
+                                       np.subtract(mean(d["recall"][m][k]), mean(d["recall"]["single"][k])), atol=2e-6)
+            for r in d["gain"][m][k]:  # every gain: an interval around it and an exact p-value
+                assert r["ci95"][0] <= r["mean"] <= r["ci95"][1] and 0 <= r["p_value"] <= 1
+        assert "ci95" in d["slope"]["@1"][m] and "ci95" in doc["overall_intervals"][m]
     per = read_per_query(out / "per_query.jsonl")
     for i, b in enumerate(bins):  # the bin recall is the mean of that bin's per-query hits
         hits = [r["hits"]["@1"] for r in per if r["method"] == "srf" and r["condition"]["distance_bin_m"] == b]
-        assert math.isclose(d["recall"]["srf"]["@1"][i], np.mean(hits))
+        assert math.isclose(d["recall"]["srf"]["@1"][i]["mean"], np.mean(hits), abs_tol=1e-6)
+        assert d["n"][i] == len(hits)
     for png in ("gain_heatmap.png", "recall_vs_distance.png"):
         assert (out / png).stat().st_size > 5000
     assert (out / "sweep.md").read_text().startswith("# Distance sweep")

@@ -115,11 +115,40 @@ def group_recall(per_query: Sequence[QueryResult], key: Callable[[QueryResult], 
     return {g: {k: float(np.mean([h[j] for h in hs])) for j, k in enumerate(ks)} for g, hs in groups.items()}
 
 
+def hits_matrix(result: EvalResult, method: str) -> np.ndarray:
+    """(Q, len_K) bool hits of one method, in the split's query order."""
+    rows = [r.hits for r in result.per_query if r.method == method]
+    return np.array(rows, bool).reshape(len(rows), len(result.ks))
+
+
+def interval_records(result: EvalResult, baseline: str = "single",
+                     num_resamples: int | None = None) -> dict[str, dict[str, Any]]:
+    """method -> {"ci95": {"recall@K": [lo, hi]}, "n", "gain@K": {"mean", "ci95", "p_value", "n"}} (gains vs
+    ``baseline`` when it was evaluated): paired bootstrap over the queries of this one model."""
+    from .stats import NUM_RESAMPLES, Resample, gain_estimate, recall_estimate
+
+    rs = Resample.draw(1, result.num_queries, num_resamples or NUM_RESAMPLES, rng=0)
+    hits = {m: hits_matrix(result, m).T[:, None, :] for m in result.methods}   # (len_K, 1, Q)
+    out = {}
+    for m, h in hits.items():
+        rec: dict[str, Any] = {"n": result.num_queries,
+                               "ci95": {f"recall@{k}": list(recall_estimate(h[j], rs).to_dict()["ci95"])
+                                        for j, k in enumerate(result.ks)}}
+        if baseline in hits and m != baseline:
+            for j, k in enumerate(result.ks):
+                rec[f"gain@{k}"] = gain_estimate(h[j], hits[baseline][j], rs).to_dict()
+        out[m] = rec
+    return out
+
+
 def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ...}}, "threshold_m",
-    "num_queries", "ks", ...extra}``."""
-    methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()}}
-               for m, r in result.recall.items()}
+    """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ..., "ci95": {"recall@K":
+    [lo, hi]}, "n": Q, "gain@K": {"mean", "ci95", "p_value", "n"}}}, "threshold_m", "num_queries", "ks",
+    ...extra}``: 95% paired-bootstrap intervals over the queries, gains against ``single`` (when evaluated)
+    with the exact McNemar p-value (see :mod:`covpr.evaluation.stats`)."""
+    ci = interval_records(result) if result.num_queries else {}
+    methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()},
+                   **ci.get(m, {})} for m, r in result.recall.items()}
     out = {"methods": methods, "threshold_m": result.threshold_m, "num_queries": result.num_queries,
            "ks": list(result.ks), "per_query": PER_QUERY_JSONL}
     out.update(extra or {})

@@ -198,6 +198,31 @@ def result_from_per_query(lines: Sequence[Mapping[str, Any]], ks: Sequence[int],
     return EvalResult(ks, float(threshold_m), nq, recall, tuple(recs))
 
 
+def distance_intervals(result: EvalResult, split, baseline: str = "single") -> dict[str, Any]:
+    """Recall and gain per distance bin with 95% paired-bootstrap intervals, ``n`` per bin, and the slope of
+    each method's per-query gain against distance (one model: the groups are resampled)."""
+    from .evaluate import hits_matrix
+    from .stats import slope_estimate
+    from .study import GroupInfo, Series, Study, grouped, resample_for
+
+    groups = tuple(GroupInfo.from_query_group(q) for q in split.queries)
+    hits = {("model", m): hits_matrix(result, m)[None] for m in result.methods}
+    study = Study(result.ks, (0,), {"sweep": groups}, {"sweep": hits})
+    rs = resample_for(study, "sweep")
+    col = np.array([g.distance_bin_m if g.distance_bin_m is not None else
+                    (None if g.distance_m is None else int(round(g.distance_m))) for g in groups], dtype=object)
+    series = [Series(m, "model", m) for m in result.methods]
+    base = Series(baseline, "model", baseline)
+    out = grouped(study, rs, "sweep", col, series, base)
+    x = np.array([np.nan if v is None else float(v) for v in col])
+    ok = np.isfinite(x)
+    out["slope"] = {f"@{k}": {m: slope_estimate(study.get("sweep", "model", m, k),
+                                                 study.get("sweep", "model", baseline, k), x, rs, ok).to_dict()
+                              for m in result.methods if m != baseline} for k in result.ks}
+    out["slope_units"] = "gain (recall fraction) per metre of inter-robot distance"
+    return out
+
+
 # --- covpr sweep ----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SweepResult:
@@ -235,8 +260,9 @@ def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike
     ``metrics.json`` / ``per_query.jsonl`` (the eval format), ``sweep.md``, ``gain_heatmap.png``,
     ``recall_vs_distance.png`` and, last and atomically, ``sweep.json``. Returns (result, sweep.json)."""
     from .. import plots
+    from ..data.reader import open_split
     from ..errors import UsageError
-    from .evaluate import evaluate_checkpoint
+    from .evaluate import evaluate_checkpoint, interval_records
 
     methods = tuple(methods)
     if baseline not in methods:
@@ -250,15 +276,25 @@ def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike
                          "a distance sweep needs collaborators (e.g. datasets/sweep.toml)")
     s = SweepResult(res, dist, baseline)
     write_atomic(out / SWEEP_MD, sweep_markdown(s, f"Distance sweep: {Path(str(checkpoint)).name} on {split}"))
+    intervals = distance_intervals(res, open_split(data_root, split), baseline)
     gains = dist.gain(baseline)
+
+    def trio(table):
+        out_ = {}
+        for m, byk in table.items():
+            cols = [[(r["mean"], r["ci95"][0], r["ci95"][1]) for r in byk[f"@{k}"]] for k in res.ks]
+            a = np.array(cols, dtype=float)          # (len_K, G, 3), None -> nan
+            out_[m] = tuple(a[:, :, i].T for i in range(3))
+        return out_
+
     if gains:
-        plots.gain_heatmap({m: (g, None) for m, g in gains.items()}, dist.values, dist.ks, out / "gain_heatmap.png")
-    plots.recall_vs_distance({m: (r, None) for m, r in dist.recall.items()}, dist.values, dist.ks,
-                             out / "recall_vs_distance.png")
+        plots.gain_heatmap(trio(intervals["gain"]), dist.values, dist.ks, out / "gain_heatmap.png")
+    plots.recall_vs_distance(trio(intervals["recall"]), dist.values, dist.ks, out / "recall_vs_distance.png")
     doc = {"checkpoint": str(checkpoint), "data": str(data_root), "split": split, "baseline": baseline,
            "threshold_m": res.threshold_m, "num_queries": res.num_queries, "ks": list(res.ks),
            "overall": {m: {f"recall@{k}": v for k, v in r.items()} for m, r in res.recall.items()},
-           "distance": dist.to_dict(baseline),
+           "overall_intervals": interval_records(res, baseline),
+           "distance": intervals,
            "plots": {"gain_heatmap": "gain_heatmap.png" if gains else None,
                      "recall_vs_distance": "recall_vs_distance.png"}}
     write_atomic(out / SWEEP_JSON, json.dumps(doc, indent=2) + "\n")
