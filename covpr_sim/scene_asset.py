@@ -37,7 +37,7 @@ def build_scene_asset(spec: DatasetSpec, scene_id: str, index: int, mesh_base_di
     """Build scene ``index`` (in train, val, test order) of the spec; seeded by the spec seed and scene id."""
     r = spec.robots.radius_m
     if spec.scenes.family == "mesh":
-        path = resolve_mesh(mesh_base_dir, spec.scenes.meshes[index])
+        path = resolve_mesh(mesh_base_dir, spec.scenes.meshes[index])[0]
         ext = scenes.load_external(path, up_axis=spec.scenes.up_axis, robot_radius_m=r,
                                    camera_height_m=spec.camera.height_m)
         mesh = ext.mesh.copy()
@@ -62,6 +62,8 @@ def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object]
 
 def write_scene_files(asset: SceneAsset, root: str | os.PathLike, hashes: dict[str, str]) -> None:
     """Write scene.json, scene.glb and free_space.npz (deterministic bytes) and record their sha256."""
+    from scenes.frames import export_scene_glb
+
     from .records import sha256_file
     from .writer import write_bytes
 
@@ -69,7 +71,7 @@ def write_scene_files(asset: SceneAsset, root: str | os.PathLike, hashes: dict[s
     scene_json = asset.layout.to_json() if asset.layout is not None else dumps(
         {"kind": "external", "source": asset.source})
     write_bytes(Path(root), SCENE_JSON.format(scene_id=sid), scene_json.encode("utf-8"), hashes)
-    write_bytes(Path(root), SCENE_GLB.format(scene_id=sid), asset.mesh.export(file_type="glb"), hashes)
+    write_bytes(Path(root), SCENE_GLB.format(scene_id=sid), export_scene_glb(asset.mesh), hashes)
     rel = FREE_SPACE_NPZ.format(scene_id=sid)
     asset.free.save_npz(Path(root) / rel)
     hashes[rel] = sha256_file(Path(root) / rel)

@@ -49,10 +49,22 @@ class ScenesSpec:
     """Number of test scenes."""
     overrides: dict = field(default_factory=dict)
     """Scene spec overrides passed to ``scenes.load_preset`` (e.g. ``{aliasing = 0.5}``)."""
-    meshes: tuple[str, ...] = ()
-    """External scans (.glb/.obj/.ply) when family = "mesh", assigned to train, val, test in order."""
-    up_axis: Literal["y", "z"] = "z"
-    """Up axis of the external scans (glTF/Gibson/Replica exports are often y-up)."""
+    meshes: tuple[str | tuple[str, ...], ...] = ()
+    """External scans when family = "mesh", one entry per scene, assigned to train, val, test in order. An
+    entry is a mesh file (.glb/.gltf/.obj/.ply/.stl/.off), a folder (every mesh file in it, one scene), or a
+    list of files that together make one scene; relative paths are relative to the spec file."""
+    up_axis: Literal["auto", "y", "z"] = "auto"
+    """Up axis of the external scans: "auto" tries both and keeps the one that gives a plausible interior
+    (see docs/scenes.md); "y" for Y-up files (glTF's own convention), "z" for Z-up ones."""
+    max_step_m: float = 0.2
+    """Scans: the largest height step between walkable floor regions that still joins them (metres); ramps
+    up to 25 deg are walkable whatever this is."""
+    storey: int | None = None
+    """Scans with several storeys: which one to use (0 = lowest); None = the documented rule (the lowest
+    storey with at least half the walkable area of the largest)."""
+    scan_light_intensity: float = 4.0
+    """Scans: intensity (pyrender units, as the presets' light_intensity) of the default ceiling lights,
+    one per ~12 m^2 of free space 0.3 m below the ceiling; 0 = ambient and headlight only."""
 
     def __post_init__(self) -> None:
         for split in ("train", "val", "test"):
@@ -62,6 +74,11 @@ class ScenesSpec:
         if self.family == "mesh":
             _check(len(self.meshes) == self.train + self.val + self.test, "scenes.meshes",
                    "one mesh path per scene (train + val + test)", list(self.meshes))
+        _check(0.0 <= self.max_step_m <= 1.0, "scenes.max_step_m", "metres in 0..1", self.max_step_m)
+        _check(self.storey is None or 0 <= self.storey <= 100, "scenes.storey", "a storey index >= 0 or unset",
+               self.storey)
+        _check(0.0 <= self.scan_light_intensity <= 100.0, "scenes.scan_light_intensity", "a value in 0..100",
+               self.scan_light_intensity)
 
 
 @dataclass(frozen=True)
@@ -200,6 +217,9 @@ class AppearanceSpec:
     """Largest furniture shift, metres."""
     move_rotate_deg: float = 20.0
     """Largest furniture rotation, degrees."""
+    move_max_size_m: float = 1.5
+    """Scans: the largest horizontal extent (metres) of a separable object standing on the floor that the
+    moved variant may move (procedural scenes move their furniture items instead)."""
     occluder_prob: float = 0.0
     """Probability, per agent, of a person-sized obstacle standing in front of its camera."""
     occluder_distance_m: tuple[float, float] = (0.8, 2.0)
@@ -212,6 +232,8 @@ class AppearanceSpec:
         _check_range("appearance.light_scale", self.light_scale, lo=0.05)
         _check(0 <= self.light_tint <= 0.5, "appearance.light_tint", "a value in [0, 0.5]", self.light_tint)
         _check(0 <= self.move_shift_m <= 2, "appearance.move_shift_m", "metres in [0, 2]", self.move_shift_m)
+        _check(0 < self.move_max_size_m <= 10, "appearance.move_max_size_m", "metres in (0, 10]",
+               self.move_max_size_m)
         _check(0 <= self.move_rotate_deg <= 180, "appearance.move_rotate_deg", "degrees in [0, 180]",
                self.move_rotate_deg)
         _check_range("appearance.occluder_distance_m", self.occluder_distance_m, lo=0.3)
@@ -265,13 +287,15 @@ def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Dataset
     spec = from_mapping(DatasetSpec, data)
     base = os.path.dirname(os.path.abspath(path))
     for m in spec.scenes.meshes:
-        _check(os.path.isfile(resolve_mesh(base, m)), "scenes.meshes", "paths of existing mesh files", m)
+        for p in resolve_mesh(base, m):
+            _check(os.path.exists(p), "scenes.meshes", "paths of existing mesh files or folders", m)
     return spec
 
 
-def resolve_mesh(base_dir: str | os.PathLike, mesh: str) -> str:
-    """A spec's mesh path, resolved against the folder of the spec file."""
-    return mesh if os.path.isabs(mesh) else os.path.normpath(os.path.join(base_dir, mesh))
+def resolve_mesh(base_dir: str | os.PathLike, mesh: str | Sequence[str]) -> tuple[str, ...]:
+    """A spec's mesh entry (a path, or a list of paths for one scene), resolved against the spec's folder."""
+    paths = (mesh,) if isinstance(mesh, str) else tuple(mesh)
+    return tuple(p if os.path.isabs(p) else os.path.normpath(os.path.join(base_dir, p)) for p in paths)
 
 
 def spec_from_data(data: dict[str, Any]) -> DatasetSpec:

@@ -44,6 +44,8 @@ class ExternalScene:
 def read_scene(path: str | os.PathLike, up_axis: str = "z") -> trimesh.Scene:
     """Load any mesh file as a Scene in the Z-up world; SpecError for missing, unreadable or empty files."""
     path = os.fspath(path)
+    if up_axis == "auto":
+        up_axis = "y" if path.lower().endswith((".glb", ".gltf")) else "z"
     if up_axis not in ("y", "z"):
         raise SpecError(f"up_axis: expected 'y' or 'z', got {up_axis!r}")
     if not os.path.isfile(path):

@@ -95,7 +95,7 @@ def contact_sheet(images: list[np.ndarray], labels: list[str], cols: int = 3) ->
 def run(args: argparse.Namespace) -> int:
     from scenes import build_mesh, free_space, generate_layout, load_external, load_preset, render_topdown
     from scenes.io import FREE_SPACE_NPZ, SCENE_GLB, SCENE_JSON, TOPDOWN_PNG, VIEWS_PNG, write_png
-    from scenes.mesh import export_glb
+    from scenes.frames import export_scene_glb
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if layout is not None:
         (out / SCENE_JSON).write_text(layout.to_json(), encoding="utf-8")
-    (out / SCENE_GLB).write_bytes(export_glb(scene))
+    (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
     grid.save_npz(out / FREE_SPACE_NPZ)
     write_png(out / TOPDOWN_PNG, render_topdown(layout, grid).image)
     n_views = 0
