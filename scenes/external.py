@@ -1,72 +1,203 @@
-"""External scans (.glb/.gltf/.obj/.ply: Gibson, Replica, Matterport-style meshes or any textured OBJ).
+"""External scans: Gibson, Replica, Matterport-style meshes, artist interiors exported as a folder of OBJ
+parts, vertex-coloured PLY from a scanner.
 
-``load_external`` reads the file with trimesh, rotates Y-up files to our Z-up world (+90 deg about X maps
-+Y to +Z), and derives free space from the geometry:
+Inputs (:func:`mesh_files`): a mesh file (.glb/.gltf/.obj/.ply/.stl/.off), a folder (every mesh file in it
+and its subfolders, sorted), or several of these, making one scene. trimesh reads each file; OBJ materials
+and textures resolve relative to each OBJ through its MTL; vertex colours are kept. Textures the
+environment cannot decode (KTX2/Basis Universal, as in some Habitat-era GLBs) and Draco-compressed meshes
+are refused with a SpecError naming the file and the format.
 
-1. floor height: area-weighted histogram (2 cm bins) of the heights of upward-facing triangles
-   (normal z > 0.9); the fullest bin is the floor (a room's floor outweighs its table tops).
-2. floor support: upward triangles within 8 cm of the floor height, rasterised onto the grid.
-3. obstacles: the mesh sliced by horizontal planes every 15 cm from 10 cm above the floor to 15 cm above
-   camera height; every cut segment (walls, furniture legs, tables) marks the cells it crosses.
-4. free = support minus obstacles, eroded by the robot radius (Euclidean distance transform), largest
-   8-connected component.
-
-The mesh keeps its own coordinates (no shift): poses should use z = floor_z_m + camera height.
+:func:`load_external` turns the parts into one scene in the world frame of :mod:`scenes.frames` (Z up, the
+chosen floor at z = 0): it rotates by the up axis (``"auto"``: both axes are tried, see
+:func:`choose_up_axis`), finds the walkable floor, its levels and storeys (:mod:`scenes.walkable`), and
+shifts the mesh so the chosen storey's main level is z = 0. ``ExternalScene.source_to_world`` is that
+(4, 4) transform. Scans bring no lights of their own (trimesh reads none), so :func:`ceiling_lights` adds
+point lights under the ceiling by the rule of procedural rooms.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
+import struct
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import trimesh
 
 from .errors import SpecError
-from .free_space import OccupancyGrid, erode
+from .frames import UP_AXES, up_to_world
+from .free_space import OccupancyGrid
+from .layout import Light
+from .lights import kelvin_to_rgb
+from .walkable import ImplausibleFloor, Walkable, analyse_walkable
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
-Y_UP_TO_Z_UP = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
+UNDECODABLE = {"KHR_texture_basisu": "KTX2/Basis Universal textures",
+               "KHR_draco_mesh_compression": "Draco-compressed meshes",
+               "EXT_meshopt_compression": "meshopt-compressed meshes"}
+LIGHT_AREA_M2 = 12.0  # one ceiling light per this much floor, as in procedural rooms
+LIGHT_BELOW_CEILING_M = 0.3
+LIGHT_KELVIN = 4000.0
+AUTO_MARGIN = 0.10  # auto up axis: the format's own axis wins unless the other gives 10% more free space
 
 
 @dataclass(frozen=True, eq=False)
 class ExternalScene:
-    """mesh: the scan in our Z-up world frame. free: robot free space at the floor. floor_z_m: detected
-    floor height in that frame. source: the file it came from."""
+    """A scan ready for the simulator.
+
+    mesh            : trimesh.Scene in the world frame (Z up, metres, chosen floor at z = 0).
+    free            : robot free space (world xy); ``free.floor_z_m`` holds the floor height per free cell
+                      in the world frame (0 on the main level, e.g. +0.2 on raised aisles).
+    walkable        : the floor analysis, heights in the source's up-rotated frame (before the shift).
+    source_to_world : (4, 4) float64, source mesh coordinates -> world.
+    up_axis         : the up axis used ("y" or "z").
+    sources         : the mesh files read, in order.
+    lights          : default ceiling lights (world frame); empty when the intensity is 0.
+    tried           : (axis, outcome) for every up axis tried: the free area or why it failed.
+    """
 
     mesh: trimesh.Scene
     free: OccupancyGrid
-    floor_z_m: float
-    source: str
+    walkable: Walkable
+    source_to_world: np.ndarray
+    up_axis: str
+    sources: tuple[str, ...]
+    lights: tuple[Light, ...]
+    tried: tuple[tuple[str, str], ...]
+
+    @property
+    def floor_z_m(self) -> float:
+        """Height of the chosen floor in the source's up-rotated frame."""
+        return self.walkable.floor_z_m
+
+    def describe(self, sources: tuple[str, ...] | None = None, n_objects: int | None = None) -> dict:
+        """JSON-ready summary for scene.json (heights in the world frame, metres); ``sources`` replaces the
+        file paths (datasets record them relative to the spec)."""
+        f = self.walkable.floor_z_m
+        w = self.walkable
+        out = {
+            "kind": "external",
+            "sources": list(self.sources if sources is None else sources),
+            "up_axis": self.up_axis,
+            "source_to_world": [[round(float(v), 9) for v in row] for row in self.source_to_world],
+            "storey": w.storey,
+            "storeys": [{"z_m": round(s.z_m - f, 4), "area_m2": round(s.area_m2, 3), "free_m2": round(s.free_m2, 3)}
+                        for s in w.storeys],
+            "levels": [{"z_m": round(lv.z_m - f, 4), "area_m2": lv.area_m2} for lv in w.levels],
+            "dropped": [{"what": d.what, "z_m": round(d.z_m - f, 4), "area_m2": round(d.area_m2, 3), "count": d.count}
+                        for d in w.dropped],
+            "floor_z_m": "free_space.npz array floor_z_m: (H, W) float32, world z of the floor under each free cell",
+            "open_fraction": round(w.open_fraction, 4),
+            "lights": [{"position_m": list(lt.position_m), "color": list(lt.color), "intensity": lt.intensity}
+                       for lt in self.lights],
+        }
+        if n_objects is not None:
+            out["separable_objects"] = n_objects
+        return out
 
 
-def read_scene(path: str | os.PathLike, up_axis: str = "z") -> trimesh.Scene:
-    """Load any mesh file as a Scene in the Z-up world; SpecError for missing, unreadable or empty files."""
-    path = os.fspath(path)
-    if up_axis == "auto":
-        up_axis = "y" if path.lower().endswith((".glb", ".gltf")) else "z"
-    if up_axis not in ("y", "z"):
-        raise SpecError(f"up_axis: expected 'y' or 'z', got {up_axis!r}")
-    if not os.path.isfile(path):
-        raise SpecError(f"mesh: no such file {path!r}")
-    if not path.lower().endswith(MESH_SUFFIXES):
-        raise SpecError(f"mesh: {path!r} has an unsupported suffix; allowed: {', '.join(MESH_SUFFIXES)}")
+def scan_json(ext: ExternalScene, sources: tuple[str, ...] | None = None, n_objects: int | None = None) -> str:
+    """scene.json text of a scan (sorted keys, deterministic): :meth:`ExternalScene.describe`."""
+    return json.dumps(ext.describe(sources, n_objects), indent=2, sort_keys=True) + "\n"
+
+
+# --- reading -----------------------------------------------------------------------------------------
+
+
+def mesh_files(sources: str | os.PathLike | list | tuple) -> tuple[str, ...]:
+    """The mesh files of one scene: each source is a file or a folder (every mesh file below it, sorted).
+    SpecError for a missing path, an unsupported suffix, a folder without mesh files or an empty file."""
+    items = [sources] if isinstance(sources, (str, os.PathLike)) else list(sources)
+    if not items:
+        raise SpecError("mesh: no files given")
+    out: list[str] = []
+    for item in items:
+        p = os.fspath(item)
+        if os.path.isdir(p):
+            found = sorted(os.path.join(root, f) for root, dirs, files in os.walk(p)
+                           for f in files if f.lower().endswith(MESH_SUFFIXES) and not f.startswith("."))
+            if not found:
+                raise SpecError(f"mesh: folder {p!r} holds no mesh files ({', '.join(MESH_SUFFIXES)})")
+            out += found
+        elif os.path.isfile(p):
+            if not p.lower().endswith(MESH_SUFFIXES):
+                raise SpecError(f"mesh: {p!r} has an unsupported suffix; allowed: {', '.join(MESH_SUFFIXES)}")
+            out.append(p)
+        else:
+            raise SpecError(f"mesh: no such file or folder {p!r}")
+    for p in out:
+        if os.path.getsize(p) == 0:
+            raise SpecError(f"mesh: {p!r} is empty (0 bytes)")
+    return tuple(out)
+
+
+def _gltf_json(path: str) -> dict | None:
+    """The glTF JSON of a .glb/.gltf file, or None if it cannot be parsed (trimesh will then complain)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        if path.lower().endswith(".glb"):
+            if len(data) < 20 or data[:4] != b"glTF":
+                return None
+            n = struct.unpack_from("<I", data, 12)[0]
+            return json.loads(data[20 : 20 + n])
+        return json.loads(data)
+    except (OSError, ValueError, struct.error):
+        return None
+
+
+def check_decodable(path: str) -> None:
+    """SpecError when a glTF file needs an extension this environment cannot decode."""
+    if not path.lower().endswith((".glb", ".gltf")):
+        return
+    doc = _gltf_json(path)
+    if not isinstance(doc, dict):
+        return
+    used = set(doc.get("extensionsUsed", [])) | set(doc.get("extensionsRequired", []))
+    images = [im for im in doc.get("images", []) if isinstance(im, dict)]
+    if any(im.get("mimeType") == "image/ktx2" or str(im.get("uri", "")).lower().endswith((".ktx2", ".basis"))
+           for im in images):
+        used.add("KHR_texture_basisu")
+    for ext, what in UNDECODABLE.items():
+        if ext in used:
+            raise SpecError(f"mesh: {path!r} uses {what} ({ext}), which this environment cannot decode; "
+                            "convert them first (e.g. gltf-transform to PNG textures / uncompressed meshes)")
+
+
+def _read_one(path: str) -> trimesh.Scene:
+    check_decodable(path)
     try:
         loaded = trimesh.load(path, force="scene", process=False)
     except Exception as e:  # trimesh raises many types for corrupt files
         raise SpecError(f"mesh: cannot read {path!r} ({type(e).__name__}: {str(e)[:120]})") from None
-    if not isinstance(loaded, trimesh.Scene) or not any(
-        isinstance(g, trimesh.Trimesh) and len(g.faces) for g in loaded.geometry.values()
-    ):
-        raise SpecError(f"mesh: {path!r} contains no triangles")
-    if up_axis == "y":
-        loaded.apply_transform(Y_UP_TO_Z_UP)
+    if not isinstance(loaded, trimesh.Scene):
+        raise SpecError(f"mesh: cannot read {path!r} as a scene")
     return loaded
 
 
+def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
+    """(one Scene holding every triangle mesh of the sources in their own coordinates, the files read).
+    Node names are ``<part>/<node>`` with the part's file name, so parts never clash."""
+    files = mesh_files(sources)
+    scene = trimesh.Scene()
+    for k, path in enumerate(files):
+        part = _read_one(path)
+        tag = os.path.basename(path) if len(files) == 1 else f"{k:03d}_{os.path.basename(path)}"
+        for node in sorted(part.graph.nodes_geometry):
+            transform, name = part.graph[node]
+            g = part.geometry[name]
+            if isinstance(g, trimesh.Trimesh) and len(g.faces):
+                scene.add_geometry(g, node_name=f"{tag}/{node}", geom_name=f"{tag}/{name}",
+                                   transform=np.asarray(transform, dtype=np.float64))
+    if not scene.geometry:
+        raise SpecError(f"mesh: {', '.join(map(repr, files))} contain no triangles")
+    return scene, files
+
+
 def world_triangles(scene: trimesh.Scene) -> np.ndarray:
-    """(F, 3, 3) float64: every triangle of the scene in world coordinates."""
+    """(F, 3, 3) float64: every triangle of the scene in world coordinates, nodes in sorted order."""
     tris = []
     for node in sorted(scene.graph.nodes_geometry):
         transform, name = scene.graph[node]
@@ -77,72 +208,141 @@ def world_triangles(scene: trimesh.Scene) -> np.ndarray:
     return np.concatenate(tris) if tris else np.zeros((0, 3, 3))
 
 
-def detect_floor(tris: np.ndarray, bin_m: float = 0.02) -> float:
-    """Height of the largest upward-facing area (metres)."""
-    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    area2 = np.linalg.norm(n, axis=1)
-    up = (n[:, 2] > 0.9 * area2) & (area2 > 0)
-    if not up.any():
-        raise SpecError("mesh: no upward-facing surfaces, cannot find a floor (wrong --up-axis?)")
-    z = tris[up, :, 2].mean(axis=1)
-    w = area2[up]
-    edges = np.arange(z.min() - bin_m, z.max() + 2 * bin_m, bin_m)
-    hist, _ = np.histogram(z, bins=edges, weights=w)
-    k = int(np.argmax(hist))
-    near = np.abs(z - (edges[k] + bin_m / 2)) <= bin_m
-    return float(np.average(z[near], weights=w[near]))
+def _transformed(scene: trimesh.Scene, m: np.ndarray) -> trimesh.Scene:
+    """A scene sharing the geometry, with every node transform premultiplied by ``m``."""
+    out = trimesh.Scene()
+    for node in sorted(scene.graph.nodes_geometry):
+        transform, name = scene.graph[node]
+        out.add_geometry(scene.geometry[name], node_name=node, geom_name=name,
+                         transform=m @ np.asarray(transform, dtype=np.float64))
+    return out
 
 
-def slice_segments(tris: np.ndarray, height: float) -> np.ndarray:
-    """(S, 2, 2) xy segments where the plane z = height cuts the triangles."""
-    d = tris[:, :, 2] - height
-    cross = (d.min(axis=1) < 0) & (d.max(axis=1) > 0)
-    t, dd = tris[cross], d[cross]
-    pts = []
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        da, db = dd[:, a], dd[:, b]
-        hit = (da < 0) != (db < 0)
-        s = np.where(hit, da / np.where(hit, da - db, 1.0), 0.0)
-        p = t[:, a, :2] + s[:, None] * (t[:, b, :2] - t[:, a, :2])
-        pts.append((hit, p))
-    hits = np.stack([h for h, _ in pts], 1)  # (F, 3)
-    ps = np.stack([p for _, p in pts], 1)  # (F, 3, 2)
-    ok = hits.sum(axis=1) == 2
-    order = np.argsort(~hits[ok], axis=1, kind="stable")[:, :2]
-    return np.take_along_axis(ps[ok], order[..., None], axis=1)
+def format_axis(files: tuple[str, ...]) -> str:
+    """The up axis the first file's format declares or usually has: glTF is Y up, others Z up."""
+    return "y" if files[0].lower().endswith((".glb", ".gltf")) else "z"
 
 
-def load_external(path: str | os.PathLike, up_axis: str = "z", robot_radius_m: float = 0.25,
-                  resolution_m: float = 0.05, camera_height_m: float = 1.0) -> ExternalScene:
-    """Load a scan and derive its free space (see the module docstring)."""
+def choose_up_axis(tris_source: np.ndarray, up_axis: str, files: tuple[str, ...], analyse) -> tuple[str, Walkable,
+                                                                                                 tuple]:
+    """(axis, walkable analysis, tried) for ``up_axis`` "y", "z" or "auto".
+
+    "auto" analyses the scan with both axes; an axis whose analysis is implausible is out; of two plausible
+    ones, the format's own axis (:func:`format_axis`) is kept unless the other gives over 10% more robot free
+    space. ``analyse(tris) -> Walkable`` raises ImplausibleFloor for an implausible result.
+    """
+    if up_axis not in (*UP_AXES, "auto"):
+        raise SpecError(f"up_axis: expected 'auto', 'y' or 'z', got {up_axis!r}")
+    prior = format_axis(files)
+    axes = [up_axis] if up_axis != "auto" else [prior] + [a for a in UP_AXES if a != prior]
+    results: dict[str, Walkable] = {}
+    tried: list[tuple[str, str]] = []
+    errors: dict[str, str] = {}
+    for axis in axes:
+        r = up_to_world(axis)[:3, :3]
+        try:
+            w = analyse(tris_source @ r.T)
+        except ImplausibleFloor as e:
+            errors[axis] = str(e)
+            tried.append((axis, str(e)))
+            continue
+        results[axis] = w
+        tried.append((axis, f"{w.storeys[w.storey].free_m2:.1f} m^2 free"))
+    if not results:
+        if up_axis != "auto":
+            other = [a for a in UP_AXES if a != up_axis][0]
+            raise ImplausibleFloor(f"{errors[up_axis]} (read with up axis {up_axis}; hint: try --up-axis {other} "
+                                   f"or auto, scenes.up_axis in a spec)")
+        raise ImplausibleFloor("; ".join(f"as {a.upper()}-up: {errors[a]}" for a in axes)
+                               + " (hint: is this an interior scan? --up-axis y|z forces an axis)")
+    best = prior if prior in results else next(iter(results))
+    for axis, w in results.items():
+        if w.storeys[w.storey].free_m2 > (1 + AUTO_MARGIN) * results[best].storeys[results[best].storey].free_m2:
+            best = axis
+    return best, results[best], tuple(tried)
+
+
+def ceiling_lights(walkable: Walkable, intensity: float, camera_height_m: float = 1.0) -> tuple[Light, ...]:
+    """Default lights for a scan, in the analysis frame: one per ~12 m^2 of free space on a regular grid
+    over it, 0.3 m below the local ceiling (or 2.6 m above the floor where none is found), intensity scaled
+    with the ceiling height squared as in procedural rooms (:mod:`scenes.lights`). Empty for intensity 0."""
+    free = walkable.free
+    if intensity <= 0 or not free.free.any():
+        return ()
+    xy = free.free_xy()
+    step = math.sqrt(LIGHT_AREA_M2)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    nx, ny = max(1, round((hi[0] - lo[0]) / step)), max(1, round((hi[1] - lo[1]) / step))
+    gx = lo[0] + (hi[0] - lo[0]) * (np.arange(nx) + 0.5) / nx
+    gy = lo[1] + (hi[1] - lo[1]) * (np.arange(ny) + 0.5) / ny
+    cells = np.argwhere(free.free)
+    floor = free.floor_z_m[cells[:, 0], cells[:, 1]].astype(np.float64)
+    ceil = walkable.ceiling_z_m[cells[:, 0], cells[:, 1]].astype(np.float64)
+    color = kelvin_to_rgb(LIGHT_KELVIN)
+    out = []
+    for y in gy:
+        for x in gx:
+            d = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
+            i = int(np.argmin(d))
+            if d[i] > step / 2:
+                continue  # no free space under this grid point
+            near = d <= max(0.5, d[i] + 0.25)
+            c = ceil[near]
+            f = float(np.median(floor[near]))
+            height = float(np.median(c[np.isfinite(c)]) - f) if np.isfinite(c).any() else 2.6 + LIGHT_BELOW_CEILING_M
+            z = f + max(height - LIGHT_BELOW_CEILING_M, camera_height_m + 0.5)
+            scale = intensity * (max(height, 1.5) / 2.6) ** 2
+            out.append(Light((round(float(xy[i, 0]), 4), round(float(xy[i, 1]), 4), round(z, 4)), color,
+                             round(scale, 4), -1))
+    return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)
+class ScanView:
+    """A mesh turned Z up in its own coordinates (no floor shift), for viewing and rendering.
+    mesh: trimesh.Scene; up_axis: the axis used; lights: default ceiling lights in that frame (empty when
+    the mesh is not a plausible interior)."""
+
+    mesh: trimesh.Scene
+    up_axis: str
+    lights: tuple[Light, ...]
+
+
+def read_scene(sources, up_axis: str = "auto", light_intensity: float = 4.0, camera_height_m: float = 1.0) -> ScanView:
+    """Read the sources for rendering: any mesh renders. ``"auto"`` uses :func:`choose_up_axis` when the
+    mesh is a plausible interior and the format's axis (:func:`format_axis`) otherwise."""
+    scene, files = read_parts(sources)
+    tris = world_triangles(scene)
+    lights: tuple[Light, ...] = ()
+    try:
+        up_axis, walk, _ = choose_up_axis(tris, up_axis, files, analyse_walkable)
+        lights = ceiling_lights(walk, light_intensity, camera_height_m)
+    except ImplausibleFloor:
+        if up_axis == "auto":
+            up_axis = format_axis(files)
+    return ScanView(_transformed(scene, up_to_world(up_axis)), up_axis, lights)
+
+
+def load_external(sources, up_axis: str = "auto", robot_radius_m: float = 0.25, resolution_m: float = 0.05,
+                  camera_height_m: float = 1.0, max_step_m: float = 0.2, storey: int | None = None,
+                  light_intensity: float = 4.0) -> ExternalScene:
+    """Load a scan (a file, a folder, or several) into the world frame with its free space (see the module
+    docstring). SpecError (exit 2 on the CLI) for unreadable input or an implausible interior."""
     if not robot_radius_m > 0 or not resolution_m > 0:
         raise SpecError("robot_radius_m and resolution_m must be > 0")
-    scene = read_scene(path, up_axis)
-    tris = world_triangles(scene)
-    floor_z = detect_floor(tris)
-    lo = tris.reshape(-1, 3).min(axis=0)
-    hi = tris.reshape(-1, 3).max(axis=0)
-    res = float(resolution_m)
-    origin = np.array([lo[0] - 2 * res, lo[1] - 2 * res])
-    shape = (int(np.ceil((hi[1] - lo[1]) / res)) + 4, int(np.ceil((hi[0] - lo[0]) / res)) + 4)
+    scene, files = read_parts(sources)
+    name = files[0] if len(files) == 1 else f"{files[0]} (+{len(files) - 1} parts)"
 
-    def px(xy: np.ndarray) -> np.ndarray:
-        return np.round(((xy - origin) / res - 0.5) * 16).astype(np.int32)
+    def analyse(tris: np.ndarray) -> Walkable:
+        return analyse_walkable(tris, robot_radius_m, resolution_m, camera_height_m, max_step_m, storey, name)
 
-    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    area2 = np.linalg.norm(n, axis=1)
-    floor_tris = tris[(n[:, 2] > 0.9 * area2) & (np.abs(tris[:, :, 2].mean(axis=1) - floor_z) < 0.08)]
-    support = np.zeros(shape, np.uint8)
-    if len(floor_tris):
-        cv2.fillPoly(support, list(px(floor_tris[:, :, :2])), 1, lineType=cv2.LINE_8, shift=4)
-    support = cv2.morphologyEx(support, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    blocked = np.zeros(shape, np.uint8)
-    for h in np.arange(floor_z + 0.10, floor_z + camera_height_m + 0.15 + 1e-9, 0.15):
-        segs = slice_segments(tris, float(h))
-        if len(segs):
-            cv2.polylines(blocked, list(px(segs)), False, 1, thickness=1, lineType=cv2.LINE_8, shift=4)
-    walkable = (support > 0) & (blocked == 0)
-    free = OccupancyGrid(erode(walkable, robot_radius_m, res), origin, res).largest_component()
-    if not free.free.any():
-        raise SpecError(f"mesh: {os.fspath(path)!r} has no free floor for a robot of radius {robot_radius_m} m")
-    return ExternalScene(scene, free, floor_z, os.fspath(path))
+    axis, walk, tried = choose_up_axis(world_triangles(scene), up_axis, files, analyse)
+    shift = np.eye(4)
+    shift[2, 3] = -walk.floor_z_m
+    to_world = shift @ up_to_world(axis)
+    g = walk.free
+    free = OccupancyGrid(g.free, g.origin_xy_m, g.resolution_m, (g.floor_z_m - walk.floor_z_m).astype(np.float32))
+    lights = tuple(Light((x, y, round(z - walk.floor_z_m, 4)), c, i, r)
+                   for (x, y, z), c, i, r in ((lt.position_m, lt.color, lt.intensity, lt.room_id)
+                                              for lt in ceiling_lights(walk, light_intensity, camera_height_m)))
+    return ExternalScene(_transformed(scene, to_world), free, walk, to_world, axis, files, lights, tried)

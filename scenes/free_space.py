@@ -34,11 +34,14 @@ _EIGHT = np.ones((3, 3), dtype=bool)
 @dataclass(frozen=True, eq=False)
 class OccupancyGrid:
     """free: (H, W) bool, True = a robot centre may stand here. origin_xy_m: (2,) float64, world xy of the
-    grid's lower-left corner (cell (0, 0)'s corner). resolution_m: cell side in metres."""
+    grid's lower-left corner (cell (0, 0)'s corner). resolution_m: cell side in metres. floor_z_m: None (the
+    floor is z = 0 everywhere, procedural scenes) or (H, W) float32, the floor height under each free cell
+    (NaN elsewhere; scans with levels)."""
 
     free: np.ndarray
     origin_xy_m: np.ndarray
     resolution_m: float
+    floor_z_m: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -78,7 +81,8 @@ class OccupancyGrid:
             return self
         sizes = np.bincount(labels.ravel())[1:]
         keep = labels == (int(np.argmax(sizes)) + 1)
-        return OccupancyGrid(keep, self.origin_xy_m.copy(), self.resolution_m)
+        floor = None if self.floor_z_m is None else np.where(keep, self.floor_z_m, np.nan).astype(np.float32)
+        return OccupancyGrid(keep, self.origin_xy_m.copy(), self.resolution_m, floor)
 
     def n_components(self) -> int:
         return int(ndimage.label(self.free, structure=_EIGHT)[1])
@@ -139,10 +143,12 @@ class OccupancyGrid:
 
     # -- files --------------------------------------------------------------------------------------
     def save_npz(self, path: str | os.PathLike) -> None:
-        """Write ``free``, ``origin_xy_m``, ``resolution_m`` as an uncompressed .npz with fixed zip
-        timestamps, so equal grids give byte-identical files."""
+        """Write ``free``, ``origin_xy_m``, ``resolution_m`` (and ``floor_z_m`` when the grid has one) as an
+        uncompressed .npz with fixed zip timestamps, so equal grids give byte-identical files."""
         arrays = {"free": self.free.astype(bool), "origin_xy_m": np.asarray(self.origin_xy_m, dtype=np.float64),
                   "resolution_m": np.asarray(self.resolution_m, dtype=np.float64)}
+        if self.floor_z_m is not None:
+            arrays["floor_z_m"] = np.asarray(self.floor_z_m, dtype=np.float32)
         with open(path, "wb") as f:
             f.write(npz_bytes(arrays))
 
@@ -152,7 +158,9 @@ class OccupancyGrid:
             missing = {"free", "origin_xy_m", "resolution_m"} - set(z.files)
             if missing:
                 raise ValueError(f"{os.fspath(path)}: missing arrays {sorted(missing)}")
-            return cls(z["free"].astype(bool), z["origin_xy_m"].astype(np.float64).reshape(2), float(z["resolution_m"]))
+            floor = z["floor_z_m"].astype(np.float32) if "floor_z_m" in z.files else None
+            return cls(z["free"].astype(bool), z["origin_xy_m"].astype(np.float64).reshape(2), float(z["resolution_m"]),
+                       floor)
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:

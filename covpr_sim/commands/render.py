@@ -27,14 +27,18 @@ def parse_pose(text: str) -> Pose:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("render", help="render one view of any mesh trimesh loads (.glb/.obj/.ply)")
-    p.add_argument("mesh", help="mesh or scene file (.glb, .gltf, .obj, .ply, ...)")
+    p.add_argument("mesh", nargs="+", help="mesh files (.glb, .gltf, .obj, .ply, .stl, .off) or folders of them, "
+                   "together one scene")
     p.add_argument("--pose", required=True, help="camera pose x,y,z,yaw_deg[,pitch_deg] in the mesh's frame (Z up)")
     p.add_argument("--out", required=True, help="RGB output, 8-bit PNG")
     p.add_argument("--depth", help="optional depth output, 16-bit PNG in millimetres (0 = no hit)")
     p.add_argument("--width", type=int, default=256)
     p.add_argument("--height", type=int, default=256)
     p.add_argument("--hfov-deg", type=float, default=90.0)
-    p.add_argument("--up-axis", choices=("y", "z"), default="z", help="the mesh's up axis (glTF files are y-up)")
+    p.add_argument("--up-axis", choices=("auto", "y", "z"), default="auto",
+                   help="the mesh's up axis; auto: the one giving a plausible interior, else the format's (glTF: y)")
+    p.add_argument("--light-intensity", type=float, default=4.0,
+                   help="intensity of the default ceiling lights added to interiors (0 = ambient and headlight)")
     p.add_argument("--double-sided", action="store_true", help="draw back faces (single-sided scans)")
     p.set_defaults(run=run)
 
@@ -49,14 +53,16 @@ def run(args: argparse.Namespace) -> int:
     for flag, path in (("--out", args.out), ("--depth", args.depth)):
         if path is not None and Path(path).suffix.lower() != ".png":
             raise UsageError(f"{flag}: expected a .png path, got {path!r}")
-    scene = read_scene(args.mesh, up_axis=args.up_axis)
+    view = read_scene(args.mesh, up_axis=args.up_axis, light_intensity=args.light_intensity)
 
-    from ..render.renderer import Renderer
+    from ..render.renderer import PointLight, Renderer
 
-    with Renderer(scene, intr, robot_body=None, double_sided=args.double_sided) as r:
+    lights = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in view.lights]
+    with Renderer(view.mesh, intr, lights=lights, robot_body=None, double_sided=args.double_sided) as r:
         res = r.render(pose, depth=args.depth is not None)
     write_rgb_png(args.out, res.rgb)
     if args.depth is not None:
         write_depth_png(args.depth, res.depth_m)
-    print(f"wrote {args.out}" + (f" and {args.depth}" if args.depth else "") + f" ({intr.width}x{intr.height})")
+    print(f"wrote {args.out}" + (f" and {args.depth}" if args.depth else "")
+          + f" ({intr.width}x{intr.height}, up axis {view.up_axis}, {len(lights)} default lights)")
     return 0

@@ -1,5 +1,6 @@
 """``covpr-sim scene``: write one procedural scene (``--family F --seed S``) or an external scan
-(``--mesh PATH``) as scene.json (procedural only), scene.glb, free_space.npz, topdown.png and views.png."""
+(``--mesh PATH [PATH ...]``: files or folders making one scene) as scene.json, scene.glb, free_space.npz,
+topdown.png and views.png. Everything is checked before the output folder is created."""
 
 from __future__ import annotations
 
@@ -17,10 +18,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("scene", help="write one procedural scene or an external scan with its free space")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--family", help="procedural family: apartment, office or hall")
-    src.add_argument("--mesh", help="external scan (.glb/.gltf/.obj/.ply)")
+    src.add_argument("--mesh", nargs="+", help="external scan: mesh files (.glb/.gltf/.obj/.ply/.stl/.off) or "
+                     "folders of them, together one scene")
     p.add_argument("--seed", type=int, default=0, help="layout seed (procedural)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a SceneSpec field")
-    p.add_argument("--up-axis", choices=("y", "z"), default="z", help="the scan's up axis (glTF files are y-up)")
+    p.add_argument("--up-axis", choices=("auto", "y", "z"), default="auto",
+                   help="the scan's up axis; auto (default) tries both and keeps the plausible interior")
+    p.add_argument("--max-step", type=float, default=0.2, help="scans: largest step joining floor regions, metres")
+    p.add_argument("--storey", type=int, default=None, help="scans: storey to use (0 = lowest; default: the rule "
+                   "in docs/scenes.md)")
+    p.add_argument("--light-intensity", type=float, default=4.0,
+                   help="scans: intensity of the default ceiling lights (0 = ambient and headlight only)")
     p.add_argument("--robot-radius", type=float, default=0.25, help="robot radius for free space, metres")
     p.add_argument("--resolution", type=float, default=0.05, help="free-space cell size, metres")
     p.add_argument("--out", required=True, help="output folder (must be empty unless --force)")
@@ -74,7 +82,11 @@ def view_poses(grid, layout, n: int, camera_height_m: float = 1.0) -> list[tuple
                 steps = np.arange(1, 400)[:, None] * grid.resolution_m * np.array([math.cos(cand), math.sin(cand)])
                 lengths.append(int(np.argmin(np.r_[grid.is_free(xy + steps), False])))
             yaw = float(np.argmax(lengths)) * math.pi / 4
-        out.append((Pose(float(xy[0]), float(xy[1]), camera_height_m, float(yaw), 0.0), label))
+        z0 = 0.0
+        if grid.floor_z_m is not None:  # scans with levels: the camera stands on the floor under it
+            rc = grid.world_to_cell(xy[None])[0]
+            z0 = float(np.nan_to_num(grid.floor_z_m[rc[0], rc[1]]))
+        out.append((Pose(float(xy[0]), float(xy[1]), z0 + camera_height_m, float(yaw), 0.0), label))
     return out
 
 
@@ -94,8 +106,9 @@ def contact_sheet(images: list[np.ndarray], labels: list[str], cols: int = 3) ->
 
 def run(args: argparse.Namespace) -> int:
     from scenes import build_mesh, free_space, generate_layout, load_external, load_preset, render_topdown
-    from scenes.io import FREE_SPACE_NPZ, SCENE_GLB, SCENE_JSON, TOPDOWN_PNG, VIEWS_PNG, write_png
+    from scenes.external import scan_json
     from scenes.frames import export_scene_glb
+    from scenes.io import FREE_SPACE_NPZ, SCENE_GLB, SCENE_JSON, TOPDOWN_PNG, VIEWS_PNG, write_png
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -104,27 +117,35 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: {str(out)!r} is not empty; use --force to write into it")
     if not args.robot_radius > 0 or not args.resolution > 0:
         raise UsageError("--robot-radius and --resolution must be > 0")
+    ext = None
     if args.family is not None:
         spec = load_preset(args.family, _overrides(args.set))
         layout = generate_layout(spec, np.random.default_rng(args.seed))
         scene = build_mesh(layout)
         grid = free_space(layout, args.robot_radius, args.resolution)
         lights = layout.lights
-        double_sided, z0 = False, 0.0
+        double_sided = False
+        scene_json = layout.to_json()
     else:
+        from scenes.scan_objects import separable_objects
+
+        from ..spec import AppearanceSpec
+
         if args.set:
             raise UsageError("--set applies to procedural scenes (--family) only")
+        if not 0 <= args.max_step <= 1:
+            raise UsageError(f"--max-step: expected metres in 0..1, got {args.max_step}")
+        if not 0 <= args.light_intensity <= 100:
+            raise UsageError(f"--light-intensity: expected 0..100, got {args.light_intensity}")
         ext = load_external(args.mesh, up_axis=args.up_axis, robot_radius_m=args.robot_radius,
-                            resolution_m=args.resolution)
-        layout, scene, grid, lights = None, ext.mesh, ext.free, ()
-        double_sided, z0 = True, ext.floor_z_m
-    out.mkdir(parents=True, exist_ok=True)
-    if layout is not None:
-        (out / SCENE_JSON).write_text(layout.to_json(), encoding="utf-8")
-    (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
-    grid.save_npz(out / FREE_SPACE_NPZ)
-    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid).image)
-    n_views = 0
+                            resolution_m=args.resolution, max_step_m=args.max_step, storey=args.storey,
+                            light_intensity=args.light_intensity)
+        layout, scene, grid, lights = None, ext.mesh, ext.free, ext.lights
+        double_sided = True
+        n_objects = len(separable_objects(ext.mesh, ext.free, ext.walkable.walkable_cells,
+                                          AppearanceSpec().move_max_size_m))
+        scene_json = scan_json(ext, None, n_objects)
+    sheet, n_views = None, 0
     if args.views > 0:
         from ..render.renderer import PointLight, Renderer
 
@@ -132,12 +153,32 @@ def run(args: argparse.Namespace) -> int:
         pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lights]
         intr = CameraIntrinsics(320, 240, 90.0)
         with Renderer(scene, intr, lights=pls, robot_body=None, double_sided=double_sided) as r:
-            imgs = [r.render(Pose(p.x_m, p.y_m, z0 + p.z_m, p.yaw_rad, 0.0), depth=False).rgb for p, _ in poses]
-        if imgs:
-            write_png(out / VIEWS_PNG, contact_sheet(imgs, [lab for _, lab in poses]))
-            n_views = len(imgs)
+            res = [r.render(p, depth=True) for p, _ in poses]
+        if ext is not None and res:
+            empty = [float((v.depth_m == 0).mean()) >= 0.9 for v in res]
+            if sum(empty) > len(res) / 2:
+                from scenes.walkable import ImplausibleFloor
+
+                raise ImplausibleFloor(f"mesh: {sum(empty)} of {len(res)} views see almost nothing (wrong up axis "
+                                       f"{ext.up_axis!r}? hint: --up-axis y or z)")
+        if res:
+            sheet = contact_sheet([v.rgb for v in res], [lab for _, lab in poses])
+            n_views = len(res)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
+    (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
+    grid.save_npz(out / FREE_SPACE_NPZ)
+    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid).image)
+    if sheet is not None:
+        write_png(out / VIEWS_PNG, sheet)
     tris = sum(len(g.faces) for g in scene.geometry.values())
-    what = f"{args.family} seed {args.seed}" if layout is not None else f"scan {args.mesh}"
-    rooms = f", {len(layout.rooms)} rooms" if layout is not None else ""
-    print(f"wrote {out} ({what}{rooms}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)")
+    if layout is not None:
+        what = f"{args.family} seed {args.seed}, {len(layout.rooms)} rooms"
+    else:
+        what = f"scan of {len(ext.sources)} file{'s' if len(ext.sources) > 1 else ''}, up axis {ext.up_axis}"
+        if args.up_axis == "auto":
+            what += " (auto: " + "; ".join(f"{a}: {o}" for a, o in ext.tried) + ")"
+    print(f"wrote {out} ({what}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)")
+    if ext is not None:
+        print(f"floor: {ext.walkable.summary()}; {len(ext.lights)} default lights; {n_objects} separable objects")
     return 0
