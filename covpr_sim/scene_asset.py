@@ -80,8 +80,13 @@ def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object]
         from scenes.walkable import analyse_walkable
 
         ext = asset.scan
-        mesh, _ = move_objects(asset.mesh, asset.objects, asset.free, ext.walkable.walkable_cells, rng,
-                               a.move_fraction, a.move_shift_m, np.radians(a.move_rotate_deg))
+        mesh, n_moved = move_objects(asset.mesh, asset.objects, asset.free, ext.walkable.walkable_cells, rng,
+                                     a.move_fraction, a.move_shift_m, np.radians(a.move_rotate_deg))
+        if n_moved == 0:  # never a silent no-op: groups marked "moved" must see something moved
+            raise scenes.SpecError(
+                f"appearance.move_prob: none of the {len(asset.objects)} separable objects of scan "
+                f"{asset.source!r} can move by up to appearance.move_shift_m = {a.move_shift_m:g} m without "
+                "leaving the floor; raise move_shift_m or set move_prob = 0")
         walk = analyse_walkable(world_triangles(mesh), spec.robots.radius_m, asset.free.resolution_m,
                                 spec.camera.height_m, spec.scenes.max_step_m, ext.walkable.storey, asset.source)
         return mesh, walk.free

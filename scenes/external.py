@@ -129,7 +129,7 @@ def mesh_files(sources: str | os.PathLike | list | tuple) -> tuple[str, ...]:
             raise SpecError(f"mesh: no such file or folder {p!r}")
     for p in out:
         if os.path.getsize(p) == 0:
-            raise SpecError(f"mesh: {p!r} is empty (0 bytes)")
+            raise SpecError(f"mesh: {p!r} is empty (0 bytes; hint: an export or copy that did not finish?)")
     return tuple(out)
 
 

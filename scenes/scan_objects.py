@@ -1,15 +1,16 @@
 """Separable objects of a scan, and the scan with some of them moved (``appearance.move_prob`` on scans).
 
 An object is a connected component of a mesh part (triangles joined through shared vertex positions,
-welded at 1 mm) that stands on the floor: its lowest point lies within ``FLOOR_TOL_M`` of the floor height
+welded at 1 mm; small components whose bounding boxes touch are one object, e.g. a table top on its legs)
+that stands on the floor: its lowest point lies within ``FLOOR_TOL_M`` of the floor height
 of the chosen storey under it, its horizontal extent is between ``MIN_SIZE_M`` and ``max_size_m``, it is
 at most ``MAX_HEIGHT_M`` tall and it stands over the walkable floor. Scanner meshes that fuse furniture
 and floor into one surface have no such objects; callers refuse ``move_prob`` for them.
 
 A move shifts an object by up to ``shift_m`` and turns it by up to ``rotate_rad`` about a vertical axis
-through its footprint centre; a move is kept only when every vertex still stands over the walkable floor
-or the object's own old footprint (so objects do not enter walls or each other), else it is redrawn (at
-most ``MOVE_TRIES`` times; then the object stays).
+through its footprint centre; a move is kept only when its whole (bounding-box) footprint still lies over
+the walkable floor or the object's own old footprint (so objects do not enter walls or each other), else it
+is redrawn (at most ``MOVE_TRIES`` times; then the object stays).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ FLOOR_TOL_M = 0.10
 MIN_SIZE_M = 0.10
 MAX_HEIGHT_M = 2.2
 MOVE_TRIES = 20
+TOUCH_M = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,8 +57,10 @@ def face_components(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) component label of every face; faces touching at a vertex position (1 mm) share a label."""
     q = np.round(vertices / 1e-3).astype(np.int64)
     q -= q.min(axis=0)
-    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]  # 21 bits per axis: 2 km at 1 mm
-    _, vid = np.unique(key, return_inverse=True)
+    if q.max(initial=0) < 1 << 21:  # one int64 key per position: 21 bits per axis (2 km at 1 mm)
+        _, vid = np.unique((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2], return_inverse=True)
+    else:
+        _, vid = np.unique(q, axis=0, return_inverse=True)
     vid = vid.ravel()
     f = vid[faces]
     n = int(vid.max()) + 1 if len(vid) else 0
@@ -82,10 +86,7 @@ def separable_objects(scene: trimesh.Scene, free: OccupancyGrid, floor_cells: np
         if not isinstance(g, trimesh.Trimesh) or len(g.faces) == 0:
             continue
         faces = np.asarray(g.faces)
-        lab = face_components(v, faces)
-        order = np.argsort(lab, kind="stable")
-        cuts = np.flatnonzero(np.diff(lab[order])) + 1
-        for part in np.split(order, cuts):
+        for part in _clusters(v, faces, max_size_m):
             pv = v[faces[part].ravel()]
             lo, hi = pv.min(axis=0), pv.max(axis=0)
             size = float(max(hi[0] - lo[0], hi[1] - lo[1]))
@@ -103,17 +104,47 @@ def separable_objects(scene: trimesh.Scene, free: OccupancyGrid, floor_cells: np
     return tuple(out)
 
 
-def _over(free: OccupancyGrid, cells: np.ndarray, xy: np.ndarray, own_xy: np.ndarray) -> np.ndarray:
-    """(P,) bool: the points lie over ``cells`` (grid of ``free``) or over a cell holding a point of own_xy."""
+def _clusters(v: np.ndarray, faces: np.ndarray, max_size_m: float) -> list[np.ndarray]:
+    """Face index arrays of the node's objects: connected components, with small components (at most
+    ``max_size_m`` across) whose bounding boxes touch (within ``TOUCH_M``) merged, since modelled furniture
+    is often several pieces (a table top on four legs) that touch without sharing vertices. Large
+    components (floor, walls) never absorb anything."""
+    lab = face_components(v, faces)
+    order = np.argsort(lab, kind="stable")
+    parts = np.split(order, np.flatnonzero(np.diff(lab[order])) + 1)
+    lo = np.array([v[faces[p].ravel()].min(axis=0) for p in parts])
+    hi = np.array([v[faces[p].ravel()].max(axis=0) for p in parts])
+    small = np.flatnonzero(np.max(hi[:, :2] - lo[:, :2], axis=1) <= max_size_m)
+    if len(small) > 1:
+        a, b = lo[small] - TOUCH_M, hi[small] + TOUCH_M
+        rows, cols = [], []
+        for i0 in range(0, len(small), 2048):
+            ov = np.all((a[i0 : i0 + 2048, None] <= b[None]) & (a[None] <= b[i0 : i0 + 2048, None]), axis=2)
+            r, c = np.nonzero(ov)
+            rows.append(r + i0)
+            cols.append(c)
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        _, group = connected_components(coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(len(small),) * 2),
+                                        directed=False)
+        merged = [np.concatenate([parts[small[i]] for i in np.flatnonzero(group == k)]) for k in range(group.max() + 1)]
+        parts = [parts[i] for i in np.setdiff1d(np.arange(len(parts)), small)] + merged
+    return parts
+
+
+def _footprint(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
+    """(P, 2) points covering the xy box [lo, hi] at ``step`` spacing (edges included)."""
+    xs = np.linspace(lo[0], hi[0], max(2, int(np.ceil((hi[0] - lo[0]) / step)) + 1))
+    ys = np.linspace(lo[1], hi[1], max(2, int(np.ceil((hi[1] - lo[1]) / step)) + 1))
+    return np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+
+
+def _over(free: OccupancyGrid, allowed: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(P,) bool: the points lie over ``allowed`` cells of ``free``'s grid."""
     rc = free.world_to_cell(xy)
-    h, w = cells.shape
+    h, w = allowed.shape
     inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
     ok = np.zeros(len(rc), bool)
-    ok[inside] = cells[rc[inside, 0], rc[inside, 1]]
-    if len(own_xy):
-        own = free.world_to_cell(own_xy)
-        own_set = set(map(tuple, own.tolist()))
-        ok |= np.array([tuple(x) in own_set for x in rc.tolist()], dtype=bool)
+    ok[inside] = allowed[rc[inside, 0], rc[inside, 1]]
     return ok
 
 
@@ -130,19 +161,22 @@ def move_objects(scene: trimesh.Scene, objects: tuple[ScanObject, ...], free: Oc
     moved = 0
     for k in pick:
         obj = objects[k]
-        g, t, v = _node_world(scene, obj.node)
+        g, t, _ = _node_world(scene, obj.node)
         verts = new_vertices.get(obj.node, np.asarray(g.vertices, dtype=np.float64).copy())
         idx = np.unique(np.asarray(g.faces)[obj.faces].ravel())
         world = verts[idx] @ t[:3, :3].T + t[:3, 3]
-        own = world[:, :2]
-        sample = world[np.linspace(0, len(world) - 1, num=min(400, len(world))).astype(int)]
+        foot = _footprint(obj.lo_m[:2], obj.hi_m[:2], free.resolution_m / 2)
+        allowed = floor_cells.copy()  # the walkable floor plus the object's own old footprint
+        own = free.world_to_cell(foot)
+        ok = (own[:, 0] >= 0) & (own[:, 0] < allowed.shape[0]) & (own[:, 1] >= 0) & (own[:, 1] < allowed.shape[1])
+        allowed[own[ok, 0], own[ok, 1]] = True
         c = obj.centre_xy_m
         for _ in range(MOVE_TRIES):
             a = float(rng.uniform(-rotate_rad, rotate_rad))
             r, phi = shift_m * np.sqrt(rng.random()), float(rng.uniform(0, 2 * np.pi))
             off = np.array([r * np.cos(phi), r * np.sin(phi)])
             rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-            if _over(free, floor_cells, (sample[:, :2] - c) @ rot.T + c + off, own).all():
+            if _over(free, allowed, (foot - c) @ rot.T + c + off).all():
                 break
         else:
             continue
