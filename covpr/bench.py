@@ -43,7 +43,6 @@ import math
 import os
 import shutil
 import sys
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -57,6 +56,7 @@ from covpr_sim.records import apply_overrides, dumps, from_mapping, load_toml, t
 from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from .errors import ConfigError, UsageError
 from .machine import machine_info as _machine_info
+from .stage_runner import Stage, make_runner
 
 BENCH_PRESETS = ("smoke", "cpu", "paper")
 ROLES = ("gibson_like", "sweep", "team", "heading", "gibson_far")
@@ -303,23 +303,18 @@ def machine_info() -> str:
     return _machine_info(with_torch=True)
 
 
-# --- stages -------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Stage:
-    """One resumable step. ``run`` returns a JSON-able ``info`` dict stored in the stamp."""
-
-    name: str
-    run: Callable[[], dict[str, Any]]
-
-
+# --- stages (Stage and the runners that execute them: covpr/stage_runner.py) ---------------------------
 class Bench:
     """The benchmark in ``out`` for ``preset``; :meth:`run` executes the stages not finished yet.
     ``data_root`` holds the generated datasets (default ``out/data``; several runs of one study may share it)."""
 
     def __init__(self, preset: BenchPreset, out: str | os.PathLike, *, specs_dir: str | os.PathLike | None = None,
                  workers: int | None = None, progress: bool = True, log: Callable[[str], None] | None = None,
-                 data_root: str | os.PathLike | None = None) -> None:
+                 data_root: str | os.PathLike | None = None, executor: str = "local", address: str | None = None
+                 ) -> None:
         self.preset = preset
+        self.executor = executor  # "local" or "ray": how stages (and generation units) run
+        self.runner = make_runner(executor, address)
         self.out = Path(out)
         self.data_root = Path(data_root) if data_root else self.out / "data"
         self.specs_dir = Path(specs_dir) if specs_dir else default_specs_dir()
@@ -371,33 +366,39 @@ class Bench:
         write_atomic(self.out / BENCH_JSON, text)
 
     def stages(self) -> list[Stage]:
+        """Every stage in an order that runs locally, each naming the stages it needs (for the Ray runner)."""
         p = self.preset
-        st = [Stage(f"data-{r}", lambda r=r: self._generate(r)) for r in p.roles() if not getattr(p.datasets, r).path]
-        st += [Stage(f"train-{spec.name(s)}", lambda spec=spec, s=s: self._train(spec, s)) for spec, s in self.runs]
-        st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r))
-               for spec, s in self.runs for r in spec.eval_roles(p)]
-        st.append(Stage("report", self._report))
+        data = {r: f"data-{r}" for r in p.roles() if not getattr(p.datasets, r).path}
+        st = [Stage(name, lambda r=r: self._generate(r)) for r, name in data.items()]
+        st += [Stage(f"train-{spec.name(s)}", lambda spec=spec, s=s: self._train(spec, s),
+                     needs=tuple(filter(None, (data.get(spec.role), spec.init and f"train-{spec.init}_s{s}"))),
+                     where="train") for spec, s in self.runs]
+        st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r),
+                     needs=(f"train-{spec.name(s)}", *dict.fromkeys(data[x] for x in (r, "gibson_like") if x in data)),
+                     where="eval") for spec, s in self.runs for r in spec.eval_roles(p)]
+        st.append(Stage("report", self._report, needs=tuple(x.name for x in st)))
         return st
 
     def run(self, force: bool = False) -> Path:
         """Run every unfinished stage; returns the path of ``report.md``."""
         self.prepare(force)
         stages = self.stages()
-        self.log(f"bench {self.preset.name}: {len(stages)} stages in {self.out}")
-        for i, stage in enumerate(stages, 1):
-            path = self.stamp(stage.name)
-            if path.is_file():
-                self.ran[stage.name] = False
-                self.log(f"[{i}/{len(stages)}] {stage.name}: done before, skipped")
-                continue
-            self.log(f"[{i}/{len(stages)}] {stage.name} ...")
-            t0 = time.perf_counter()
-            info = stage.run()
-            wall = time.perf_counter() - t0
-            self.ran[stage.name] = True
-            write_atomic(path, json.dumps({"stage": stage.name, "wall_s": wall, "info": info}, indent=2) + "\n")
-            self.log(f"[{i}/{len(stages)}] {stage.name}: {wall:.1f} s")
+        self.log(f"bench {self.preset.name}: {len(stages)} stages in {self.out}"
+                 + (" (Ray tasks)" if self.executor == "ray" else ""))
+        self.runner.run(stages, self)
         return self.out / REPORT_MD
+
+    def stage_done(self, stage: Stage) -> bool:
+        """True when ``stage`` is stamped (then it counts as skipped on this call)."""
+        if self.stamp(stage.name).is_file():
+            self.ran[stage.name] = False
+            return True
+        return False
+
+    def finish_stage(self, stage: Stage, wall_s: float, info: dict[str, Any]) -> None:
+        self.ran[stage.name] = True
+        write_atomic(self.stamp(stage.name), json.dumps({"stage": stage.name, "wall_s": wall_s, "info": info},
+                                                        indent=2) + "\n")
 
     # --- generation ---------------------------------------------------------------------------------
     def _generate(self, role: str) -> dict[str, Any]:
@@ -411,7 +412,7 @@ class Bench:
         try:
             spec = load_spec(path, _flatten(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
-                                mesh_base_dir=str(path.parent), progress=self.progress)
+                                mesh_base_dir=str(path.parent), progress=self.progress, executor=self.executor)
         except (RecordsConfigError, SimUsageError, PlacementError) as e:
             raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else e!r}") from None
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}
@@ -954,12 +955,15 @@ def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
 
 def run_bench(preset: str | os.PathLike, out: str | os.PathLike, overrides: Sequence[str] = (), *,
               force: bool = False, workers: int | None = None, specs_dir: str | None = None,
-              progress: bool = True, data_root: str | None = None) -> tuple[Path, dict[str, bool]]:
-    """Load the preset and run the benchmark; returns (report.md, stage -> ran on this call)."""
+              progress: bool = True, data_root: str | None = None, executor: str = "local",
+              address: str | None = None) -> tuple[Path, dict[str, bool]]:
+    """Load the preset and run the benchmark; returns (report.md, stage -> ran on this call).
+    executor : "local" (stages in order, here) or "ray" (independent stages as Ray tasks, covpr/stage_runner.py)."""
     p = load_bench_preset(preset, overrides)
     if workers is not None and not 1 <= workers <= 64:
         raise UsageError(f"--workers: expected 1..64, got {workers}")
-    b = Bench(p, out, specs_dir=specs_dir, workers=workers, progress=progress, data_root=data_root)
+    b = Bench(p, out, specs_dir=specs_dir, workers=workers, progress=progress, data_root=data_root,
+              executor=executor, address=address)
     report = b.run(force=force)
     return report, dict(b.ran)
 

@@ -27,6 +27,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=None, help="folder of the generated datasets (default OUT/data); runs of "
                                                 "several seeds may share one")
     p.add_argument("--specs", default=None, help="folder of the dataset specs the preset names (default: datasets/)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local: stages one after another; ray: independent stages as Ray tasks (docs/scale.md)")
+    p.add_argument("--address", default=None, metavar="auto|HOST:PORT",
+                   help="with --executor ray: join this Ray cluster (default: start a local one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(run=run)
 
@@ -63,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         if not args.out:
             raise UsageError("bench: --out is required")
         report, ran = run_bench(args.preset, args.out, args.set, force=args.force, workers=args.workers,
-                                specs_dir=args.specs, progress=not args.no_progress, data_root=args.data)
+                                specs_dir=args.specs, progress=not args.no_progress, data_root=args.data,
+                                executor=args.executor, address=args.address)
     res = json.loads((report.parent / RESULTS_JSON).read_text())
     name = res.get("datasets", {}).get("gibson_like", {}).get("name", "main")
     print(f"recall@1 ({name} test, {len(res['seeds'])} seed(s), 95% intervals): {_summary(res)}; report: {report}")
