@@ -12,7 +12,6 @@ from covpr.cli import main
 from covpr.config import config_from_dict
 from covpr.evaluation.descriptors import Descriptors
 from covpr.evaluation.evaluate import EvalResult, QueryResult, read_per_query
-
 from covpr.evaluation.sweep import (
     collaborator_subsets,
     condition_sweeps,

@@ -10,10 +10,10 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scan_meshes import parts_folder, vertex_coloured_room
 
 import scenes
 from covpr_sim.cli import main
-from scan_meshes import parts_folder, vertex_coloured_room
 from scenes.external import load_external, read_parts, world_triangles
 from scenes.frames import export_scene_glb
 from scenes.walkable import NORMAL_UP

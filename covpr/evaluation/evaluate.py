@@ -8,6 +8,7 @@ per-query records by any key, e.g. ``lambda r: r.condition.get("distance_bin_m")
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import defaultdict
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -156,16 +157,28 @@ def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> 
 
 
 def markdown_table(result: EvalResult, title: str = "") -> str:
-    head = "| method | " + " | ".join(f"R@{k}" for k in result.ks) + " | " + \
+    k1 = result.ks[0]
+    ci = interval_records(result) if result.num_queries else {}
+    head = "| method | " + " | ".join(f"R@{k}" for k in result.ks) + f" | R@{k1} 95% interval | gain@{k1} vs single | " + \
         " | ".join(f"err@{k}" for k in result.ks) + " |"
     lines = [title, ""] if title else []
-    lines += [head, "|" + "---|" * (1 + 2 * len(result.ks))]
+    lines += [head, "|" + "---|" * (3 + 2 * len(result.ks))]
     for m, r in result.recall.items():
-        lines.append(f"| {m} | " + " | ".join(f"{r[k]:.3f}" for k in result.ks) + " | "
+        c = ci.get(m, {})
+        lo, hi = c.get("ci95", {}).get(f"recall@{k1}", (math.nan, math.nan))
+        g = c.get(f"gain@{k1}")
+        gain = "" if not g or g["mean"] is None else \
+            f"{g['mean']:+.3f} [{g['ci95'][0]:+.2f}, {g['ci95'][1]:+.2f}] p={g['p_value']:.2g}"
+        lines.append(f"| {m} | " + " | ".join(f"{r[k]:.3f}" for k in result.ks) + f" | [{_n(lo)}, {_n(hi)}] | {gain} | "
                      + " | ".join(f"{1 - r[k]:.3f}" for k in result.ks) + " |")
     lines.append("")
-    lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego.")
+    lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego; "
+                 "intervals: 95% bootstrap over the queries, gains paired with an exact McNemar p-value.")
     return "\n".join(lines) + "\n"
+
+
+def _n(v: float | None) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.2f}"
 
 
 def write_results(out_dir: str | os.PathLike, result: EvalResult, extra: Mapping[str, Any] | None = None,

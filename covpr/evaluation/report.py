@@ -12,6 +12,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from .stats import MIN_GROUPS
+
 HARDNESS = ((0.9, "easy: single-agent recall@1 saturates, little room for collaboration"),
             (0.6, "moderate"),
             (0.0, "hard"))
@@ -37,7 +39,7 @@ def fmt(e: Mapping[str, Any] | None, signed: bool = False, p: bool = False) -> s
         txt = f"{e['mean']:.3f} [{_n(lo, '.2f')}, {_n(hi, '.2f')}]"
     if p and e.get("p_value") is not None:
         txt += f" p={e['p_value']:.2g}"
-    if signed and lo is not None and hi is not None and (lo > 0 or hi < 0):
+    if signed and lo is not None and hi is not None and (lo > 0 or hi < 0) and e.get("n", 0) >= MIN_GROUPS:
         txt = f"**{txt}**"
     return txt
 
@@ -85,8 +87,8 @@ def render_report(results: Mapping[str, Any]) -> str:
           f"models started from it {results['training_schedule']['fine_tune_epochs']} more",
           f"- correct = a top-K database image within {results['threshold_m']} m of the ego position",
           f"- every number: mean over seeds `[95% interval]`; {st['interval']}; {st['resamples']} replicates, "
-          f"seeded. Gains: method minus `single` on the same groups, with the {st['test']} p-value; bold = the "
-          "interval excludes 0.", ""]
+          f"seeded. Gains: method minus `single` on the same groups; p: {st['test']}. Bold: the interval "
+          f"excludes 0 (never with fewer than {MIN_GROUPS} groups).", ""]
 
     L += ["## Datasets and how hard they are", "",
           "Single-agent recall comes first: when it saturates, nothing can be learned about collaboration. "
@@ -297,4 +299,5 @@ def _slope(e: Mapping[str, Any] | None) -> str:
         return "n/a"
     lo, hi = e["ci95"]
     txt = f"{100 * e['mean']:+.2f} [{_n(None if lo is None else 100 * lo, '+.2f')}, {_n(None if hi is None else 100 * hi, '+.2f')}]"
-    return f"**{txt}**" if lo is not None and hi is not None and (lo > 0 or hi < 0) else txt
+    decided = lo is not None and hi is not None and (lo > 0 or hi < 0) and e.get("n", 0) >= MIN_GROUPS
+    return f"**{txt}**" if decided else txt

@@ -30,6 +30,9 @@ import numpy as np
 NUM_RESAMPLES = 2000
 """Bootstrap replicates of every interval (the report states it)."""
 LEVEL = 0.95
+MIN_GROUPS = 10
+"""Fewer query groups than this never decide anything: a percentile bootstrap of 2 or 3 groups can give a
+zero-width interval that excludes 0 by accident of the sample."""
 
 
 @dataclass(frozen=True)
@@ -86,8 +89,11 @@ class Estimate:
     p_value: float | None = None
 
     def excludes_zero(self) -> int:
-        """+1 if the interval lies above 0, -1 if below, 0 if it holds 0 (not decided)."""
+        """+1 if the interval lies above 0, -1 if below, 0 if it holds 0 or rests on fewer than
+        :data:`MIN_GROUPS` groups (not decided)."""
         lo, hi = self.ci95
+        if self.n < MIN_GROUPS:
+            return 0
         return 1 if lo > 0 else (-1 if hi < 0 else 0)
 
     def to_dict(self) -> dict[str, Any]:
@@ -195,7 +201,8 @@ def min_detectable_gain(hits: np.ndarray, base: np.ndarray, rs: Resample, mask: 
 
 def verdict(e: Estimate | None, direction: int) -> str | None:
     """"reproduced" when the interval excludes 0 in the claimed direction (+1 gain, -1 loss),
-    "contradicted" when it excludes 0 the other way, else "not decided at this size" (None: no data)."""
+    "contradicted" when it excludes 0 the other way, else (or with fewer than :data:`MIN_GROUPS` groups)
+    "not decided at this size" (None: no data)."""
     if e is None or not math.isfinite(e.value):
         return None
     side = e.excludes_zero()
@@ -204,5 +211,5 @@ def verdict(e: Estimate | None, direction: int) -> str | None:
     return "reproduced" if side == direction else "contradicted"
 
 
-__all__ = ["LEVEL", "NUM_RESAMPLES", "Estimate", "Resample", "gain_estimate", "mcnemar_exact",
+__all__ = ["LEVEL", "MIN_GROUPS", "NUM_RESAMPLES", "Estimate", "Resample", "gain_estimate", "mcnemar_exact",
            "min_detectable_gain", "recall_estimate", "slope_estimate", "verdict"]

@@ -257,7 +257,7 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                            "groups (one draw shared by every method) and the training seeds, "
                                            "both with replacement",
                                "resamples": num_resamples, "bootstrap_seed": BOOTSTRAP_SEED,
-                               "test": "exact McNemar (two-sided binomial on discordant pairs), seeds pooled, "
+                               "test": "exact McNemar test (two-sided binomial on the discordant pairs), seeds pooled, "
                                        "which equals the test stratified by seed under the null",
                                "verdict": "reproduced when the interval excludes 0 in the claimed direction, "
                                           "contradicted when it excludes 0 the other way, else not decided at "
