@@ -22,14 +22,16 @@ from covpr_sim import records
 from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
-FUSIONS = ("none", "avg", "srf", "srf-cluster")
-EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
+FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
+EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
+AGGREGATORS = ("netvlad", "gem")
 DEVICES = ("cpu", "cuda", "auto")
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The network. Descriptor dimension D = num_clusters x (256 for layer3, 512 for layer4)."""
+    """The network. Descriptor dimension D = num_clusters x (256 for layer3, 512 for layer4) for NetVLAD,
+    gem_dim for GeM."""
 
     layer: str = "layer4"
     """Last ResNet18 stage kept: "layer3" (256 channels, faster on CPU) or "layer4" (512, the paper's)."""
@@ -37,10 +39,17 @@ class ModelConfig:
     """NetVLAD clusters K."""
     weights: str = "none"
     """Backbone initialisation: "none" (random), "imagenet" (downloaded only when asked) or a file path."""
+    aggregator: str = "netvlad"
+    """Pooling of the backbone's feature map: "netvlad" (k-means initialised) or "gem" (learned-p generalised
+    mean + a linear projection to gem_dim; has no cluster blocks, so no srf-cluster)."""
+    gem_dim: int = 256
+    """GeM only: output size of the linear projection = descriptor dimension D."""
 
     def __post_init__(self) -> None:
         _choice("model.layer", self.layer, ("layer3", "layer4"))
         _positive("model.num_clusters", self.num_clusters)
+        _choice("model.aggregator", self.aggregator, AGGREGATORS)
+        _positive("model.gem_dim", self.gem_dim)
 
 
 @dataclass(frozen=True)
@@ -71,7 +80,8 @@ class TrainConfig:
     """Triplet training with hard-negative mining (NetVLAD protocol)."""
 
     fusion: str = "none"
-    """Query descriptor during training: "none" (single agent, ego only), "avg", "srf" or "srf-cluster"."""
+    """Query descriptor during training: "none" (single agent, ego only), "avg", "srf", "srf-cluster" or
+    "srf-learned" (srf with a learned gate, trained end to end)."""
     init_from: str = ""
     """Checkpoint to start from (e.g. a single-agent run's best.pt for a multi-agent run); "" = none."""
     epochs: int = 30
@@ -100,6 +110,9 @@ class TrainConfig:
     """torch intra-op threads; 0 = torch's default."""
     device: str = "cpu"
     """Where the network runs: "cpu" (bit-for-bit deterministic), "cuda", or "auto" (cuda when available)."""
+    scalar_lr: float = 1e-3
+    """Learning rate of the single-number parameters (srf-learned's gate a and b, GeM's p): Adam moves each
+    parameter by about lr per step, so at train.lr they would barely change. Follows the same schedule."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -107,6 +120,7 @@ class TrainConfig:
                   "cache_refresh_queries", "kmeans_images", "kmeans_features_per_image", "kmeans_iters"):
             _positive(f"train.{f}", getattr(self, f))
         _positive("train.lr", self.lr)
+        _positive("train.scalar_lr", self.scalar_lr)
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
@@ -146,6 +160,11 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if self.model.aggregator == "gem" and self.train.fusion == "srf-cluster":
+            raise ConfigError("train.fusion: srf-cluster needs NetVLAD cluster blocks; model.aggregator = gem "
+                              "has none (use srf, srf-learned or avg)")
 
 
 def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:

@@ -22,6 +22,7 @@ from covpr_sim.records import dumps, write_atomic
 
 from ..data.reader import DatasetSplit
 from ..data.torch_data import SplitImages
+from ..models.fusion import GateParams
 from .descriptors import Descriptors, compute_descriptors
 from .recall import hits_at_k
 from .retrieval import rank_method
@@ -75,14 +76,16 @@ class EvalResult:
 
 def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequence[str],
                          ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
-                         num_clusters: int | None = None, reorder_depth: int = 25) -> EvalResult:
-    """Rank, score and record every query of ``split`` under every method (descriptors already computed)."""
+                         num_clusters: int | None = None, reorder_depth: int = 25,
+                         gate: GateParams | None = None) -> EvalResult:
+    """Rank, score and record every query of ``split`` under every method (descriptors already computed).
+    num_clusters: NetVLAD's K (srf-cluster); gate: srf-learned's (``PlaceNet.gate_params()``)."""
     ks = tuple(int(k) for k in ks)
     kmax = max(ks)
     recall: dict[str, dict[int, float]] = {}
     records: list[QueryResult] = []
     for method in methods:
-        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth)
+        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth, gate)
         hits = hits_at_k(ranked, split.query_position, split.db_position, ks, threshold_m,
                          split.query_scene, split.db_scene)
         recall[method] = {k: float(hits[:, j].mean()) if len(hits) else 0.0 for j, k in enumerate(ks)}
@@ -102,7 +105,8 @@ def evaluate_model(model: torch.nn.Module, split: DatasetSplit, methods: Sequenc
     """Embed ``split`` with ``model`` (collaborators only when a method needs them) and evaluate."""
     ego_only = all(m == "single" for m in methods)
     desc = compute_descriptors(model, split, image_size, batch_size, images, ego_only=ego_only)
-    res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth)
+    res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth,
+                               gate=model.gate_params())
     return res, desc
 
 
@@ -163,7 +167,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded."""
     from ..data.reader import open_split
     from ..errors import UsageError
-    from ..models.placenet import PlaceNet, resolve_device
+    from ..models.placenet import model_from_config, resolve_device
     from ..training.checkpoint import load_checkpoint, load_model_state
 
     if threshold_m is not None and not threshold_m > 0:
@@ -172,7 +176,10 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
         raise UsageError(f"--batch-size: must be > 0, got {batch_size}")
     ck = load_checkpoint(checkpoint)
     cfg = ck.config
-    model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
+    if cfg.model.aggregator != "netvlad" and "srf-cluster" in methods:
+        raise UsageError(f"--methods: srf-cluster needs NetVLAD cluster blocks, but {checkpoint} has "
+                         f"model.aggregator = {cfg.model.aggregator}; leave srf-cluster out")
+    model = model_from_config(cfg)
     load_model_state(model, ck)
     model.to(resolve_device(device))
     data = open_split(data_root, split)
@@ -182,7 +189,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
                             e.reorder_depth)
     extra = {"split": split, "train_fusion": cfg.train.fusion, "checkpoint": str(checkpoint),
              "checkpoint_epoch": ck.epoch, "dataset": data.manifest.name,
-             "model": {"layer": cfg.model.layer, "num_clusters": cfg.model.num_clusters,
+             "model": {"layer": cfg.model.layer, "aggregator": cfg.model.aggregator,
+                       "num_clusters": cfg.model.num_clusters, "descriptor_dim": model.output_dim,
                        "image_size": cfg.data.image_size}}
+    if "srf-learned" in methods:  # the gate it ran with: trained, or srf's initial one (cross-evaluation)
+        g = model.gate_params()
+        extra["srf_learned_gate"] = {"a": g.a, "b": g.b, "trained": model.fusion_gate is not None}
     path = write_results(out_dir, res, extra, title=f"{split} split, trained with fusion = {cfg.train.fusion}")
     return res, path

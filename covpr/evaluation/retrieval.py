@@ -1,7 +1,8 @@
 """Nearest-neighbour search with faiss (exact inner product on unit vectors = cosine similarity) and the
 ranking of each evaluation method.
 
-Methods: ``single`` (ego descriptor only), ``avg``, ``srf``, ``srf-cluster`` (fused query descriptor, see
+Methods: ``single`` (ego descriptor only), ``avg``, ``srf``, ``srf-cluster``, ``srf-learned`` (fused query
+descriptor; srf-learned needs the model's gate, ``PlaceNet.gate_params()``; see
 :mod:`covpr.models.fusion`), and ``reorder``: every agent retrieves its own top ``depth`` items; the union is
 ranked by the sum of the agents' similarities (an agent adds its similarity to the items in its own list).
 With ``depth = Ndb`` this is the same ranking as ``avg``; the short lists are what makes it a re-ranking.
@@ -13,10 +14,10 @@ import faiss
 import numpy as np
 import torch
 
-from ..models.fusion import fuse
+from ..models.fusion import GateParams, fuse
 from .descriptors import Descriptors
 
-METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
+METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
 
 
 def retrieve(db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -30,13 +31,14 @@ def retrieve(db: np.ndarray, queries: np.ndarray, k: int) -> tuple[np.ndarray, n
     return sims, idx
 
 
-def fused_queries(desc: Descriptors, method: str, num_clusters: int | None = None) -> np.ndarray:
-    """(Q, D) query descriptors for ``single``, ``avg``, ``srf`` or ``srf-cluster``."""
+def fused_queries(desc: Descriptors, method: str, num_clusters: int | None = None,
+                  gate: GateParams | None = None) -> np.ndarray:
+    """(Q, D) query descriptors for ``single``, ``avg``, ``srf``, ``srf-cluster`` or ``srf-learned``."""
     if method == "single":
         return desc.agents[:, 0]
     agents = torch.from_numpy(desc.agents)
     valid = torch.from_numpy(desc.valid)
-    return fuse(agents[:, 0], agents[:, 1:], method, num_clusters, valid[:, 1:]).numpy()
+    return fuse(agents[:, 0], agents[:, 1:], method, num_clusters, valid[:, 1:], gate).numpy()
 
 
 def reorder(desc: Descriptors, k: int, depth: int) -> np.ndarray:
@@ -57,10 +59,10 @@ def reorder(desc: Descriptors, k: int, depth: int) -> np.ndarray:
 
 
 def rank_method(desc: Descriptors, method: str, k: int, num_clusters: int | None = None,
-                reorder_depth: int = 25) -> np.ndarray:
-    """(Q, k) ranked database indices for one evaluation method."""
+                reorder_depth: int = 25, gate: GateParams | None = None) -> np.ndarray:
+    """(Q, k) ranked database indices for one evaluation method (``gate``: srf-learned's)."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if method == "reorder":
         return reorder(desc, k, reorder_depth)
-    return retrieve(desc.database, fused_queries(desc, method, num_clusters), k)[1]
+    return retrieve(desc.database, fused_queries(desc, method, num_clusters, gate), k)[1]

@@ -32,6 +32,7 @@ import numpy as np
 
 from covpr_sim.records import write_atomic
 
+from ..models.fusion import GateParams
 from .descriptors import Descriptors
 from .evaluate import EvalResult, QueryResult, group_recall
 from .recall import hits_at_k
@@ -158,7 +159,8 @@ def condition_sweeps(result: EvalResult, keys: Sequence[str] = CONDITION_KEYS) -
 def collaborator_subsets(desc: Descriptors, query_position: np.ndarray, db_position: np.ndarray,
                          query_scene: np.ndarray, db_scene: np.ndarray, methods: Sequence[str],
                          ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
-                         num_clusters: int | None = None, reorder_depth: int = 25) -> GroupedRecall:
+                         num_clusters: int | None = None, reorder_depth: int = 25,
+                         gate: GateParams | None = None) -> GroupedRecall:
     """Recall when only the first n collaborators of each group are used, n = 0..N_max, on the groups that
     have all N_max collaborators (identical queries for every n, so only the team size changes).
 
@@ -174,7 +176,7 @@ def collaborator_subsets(desc: Descriptors, query_position: np.ndarray, db_posit
         valid[:, n + 1:] = False
         d = replace(sub, valid=valid)
         for m in methods:
-            ranked = rank_method(d, m, max(ks), num_clusters, reorder_depth)
+            ranked = rank_method(d, m, max(ks), num_clusters, reorder_depth, gate)
             hits = hits_at_k(ranked, query_position[full], db_position, ks, threshold_m, query_scene[full], db_scene)
             table[m][n] = hits.mean(axis=0) if len(hits) else math.nan
     return GroupedRecall("collaborators_used", ks, tuple(range(n_max + 1)), tuple([len(full)] * (n_max + 1)), table)

@@ -1,25 +1,83 @@
-"""Descriptor-level fusion of an ego robot's descriptor with its collaborators' (DESIGN.md section 7).
+"""Descriptor-level fusion of an ego robot's descriptor with its collaborators' (the CoVPR paper's section on
+fusion, with its normalisation typo fixed).
 
-With ``s(x) = x / ||x||_2`` and unit descriptors Y0 (ego) and Y1..YN (collaborators):
+With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators), and ``c_n = Y0 . Yn``:
 
 - ``none``: ``Y = Y0`` (single agent).
 - ``avg``: average pooling ``Y = s(mean(Y0, Y1, ..., YN))``.
-- ``srf``: similarity-regularized fusion ``Y = s(Y0 + (1/N) sum_n g_n Yn)``, ``g_n = max(Y0 . Yn, 0)``.
+- ``srf``: similarity-regularized fusion ``Y = s(Y0 + (1/N) sum_n g_n Yn)``, ``g_n = max(c_n, 0)``.
 - ``srf-cluster``: the same per NetVLAD cluster block: D splits into K blocks ``V_k`` (each re-normalised),
   each block fused with its own ``g_{n,k} = max(V0_k . Vn_k, 0)`` and normalised, then concatenated and
   L2-normalised. For NetVLAD descriptors (blocks of equal norm) identical inputs give the input back.
+- ``srf-learned``: srf with a learned gate, ``g_n = relu(a c_n - b)`` (``a = softplus(a_raw) > 0`` and ``b``
+  learned, :class:`LearnedGate`), each collaborator moving the ego along its own direction orthogonal to Y0::
+
+      Y = s(Y0 + sum_n h_n (Yn - c_n Y0)),   h_n = g_n / (1 + g_n max(c_n, 0))
+
+  For one collaborator with ``c_1 >= 0`` this is exactly ``s(Y0 + g_1 Y1)``: srf with the learned gate (at
+  the initial ``a = 1, b = 0`` it is srf itself). For N > 1 the per-collaborator moves are summed, not
+  averaged: srf's ``1/N`` means a copy of the ego in the team reweights the other collaborators, while here
+  a collaborator identical to the ego adds ``Yn - c_n Y0 = 0`` and changes nothing, for any N and any gate.
 
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
-collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego.
+collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;
+for ``srf-learned`` also: adding a collaborator identical to the ego changes nothing.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-METHODS = ("none", "avg", "srf", "srf-cluster")
+METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
 _EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class GateParams:
+    """The values of srf-learned's gate ``g = relu(a c - b)``: ``a`` > 0 (slope), ``b`` (offset), plain floats."""
+
+    a: float
+    b: float
+
+
+INITIAL_GATE = GateParams(1.0, 0.0)
+"""srf-learned's gate at initialisation, ``g = max(c, 0)``: the paper's srf gate."""
+
+
+def _inverse_softplus(y: float) -> float:
+    return y + math.log(-math.expm1(-y))
+
+
+class LearnedGate(nn.Module):
+    """srf-learned's two parameters; state-dict keys ``a_raw`` and ``b`` (``a = softplus(a_raw)``)."""
+
+    def __init__(self, init: GateParams = INITIAL_GATE) -> None:
+        super().__init__()
+        if not init.a > 0:
+            raise ValueError(f"srf-learned gate: a must be > 0, got {init.a}")
+        self.a_raw = nn.Parameter(torch.tensor(_inverse_softplus(init.a), dtype=torch.float32))
+        self.b = nn.Parameter(torch.tensor(float(init.b), dtype=torch.float32))
+
+    @property
+    def a(self) -> torch.Tensor:
+        return F.softplus(self.a_raw)
+
+    def params(self) -> GateParams:
+        return GateParams(float(self.a.detach()), float(self.b.detach()))
+
+
+def _gate_tensors(gate: LearnedGate | GateParams, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    if isinstance(gate, LearnedGate):
+        return gate.a.to(like.dtype), gate.b.to(like.dtype)  # keeps the autograd graph for training
+    if not gate.a > 0:
+        raise ValueError(f"srf-learned gate: a must be > 0, got {gate.a}")
+    return (torch.tensor(gate.a, dtype=like.dtype, device=like.device),
+            torch.tensor(gate.b, dtype=like.dtype, device=like.device))
 
 
 def fuse(
@@ -28,17 +86,22 @@ def fuse(
     method: str,
     num_clusters: int | None = None,
     valid: torch.Tensor | None = None,
+    gate: LearnedGate | GateParams | None = None,
 ) -> torch.Tensor:
     """Fuse ``ego`` (B, D) with ``collaborators`` (B, N, D), both L2-normalised, into (B, D) unit vectors.
 
     valid : optional (B, N) bool, False marks padding (groups of different team sizes in one batch).
             A row with no valid collaborator returns its ego descriptor.
+    gate  : srf-learned's gate (a :class:`LearnedGate` while training, :class:`GateParams` to evaluate);
+            required for ``srf-learned``, ignored otherwise.
     """
     if method not in METHODS:
         raise ValueError(f"fusion method: expected one of {', '.join(METHODS)}, got {method!r}")
     if ego.dim() != 2 or collaborators.dim() != 3 or collaborators.shape[::2] != ego.shape:
         raise ValueError(f"fuse: expected ego (B, D) and collaborators (B, N, D), got {tuple(ego.shape)} "
                          f"and {tuple(collaborators.shape)}")
+    if method == "srf-learned" and gate is None:
+        raise ValueError("srf-learned: needs the learned gate (a model trained with train.fusion = srf-learned)")
     b, n, d = collaborators.shape
     if method == "none" or n == 0:
         return ego
@@ -54,9 +117,17 @@ def fuse(
         g = torch.clamp((collaborators * ego.unsqueeze(1)).sum(2), min=0.0) * w  # (B, N)
         agg = (g.unsqueeze(2) * collaborators).sum(1) / count.clamp(min=1.0)  # (B, D)
         out = F.normalize(ego + agg, p=2, dim=1, eps=_EPS)
+    elif method == "srf-learned":
+        a, off = _gate_tensors(gate, ego)
+        c = (collaborators * ego.unsqueeze(1)).sum(2)  # (B, N) cosine to the ego
+        g = F.relu(a * c - off) * w  # (B, N)
+        h = g / (1.0 + g * F.relu(c))  # (B, N): the srf move of one collaborator, in the tangent direction
+        tangent = collaborators - c.unsqueeze(2) * ego.unsqueeze(1)  # (B, N, D), orthogonal to the ego
+        out = F.normalize(ego + (h.unsqueeze(2) * tangent).sum(1), p=2, dim=1, eps=_EPS)
     else:
         if num_clusters is None or num_clusters <= 0 or d % num_clusters:
-            raise ValueError(f"srf-cluster: num_clusters must divide D = {d}, got {num_clusters!r}")
+            raise ValueError(f"srf-cluster: needs NetVLAD cluster blocks (num_clusters dividing D = {d}), "
+                             f"got num_clusters = {num_clusters!r}")
         k = num_clusters
         e = F.normalize(ego.reshape(b, k, d // k), p=2, dim=2, eps=_EPS)  # (B, K, D/K)
         c = F.normalize(collaborators.reshape(b, n, k, d // k), p=2, dim=3, eps=_EPS)  # (B, N, K, D/K)

@@ -71,16 +71,27 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
 
 
 def check_model_matches(ckpt: Checkpoint, cfg: RunConfig) -> None:
-    """The checkpoint's network must be the one ``cfg`` builds (layer, clusters)."""
-    for f in ("layer", "num_clusters"):
+    """The checkpoint's network must be the one ``cfg`` builds (layer, aggregator and its size)."""
+    size = ("num_clusters",) if cfg.model.aggregator == "netvlad" else ("gem_dim",)
+    for f in ("layer", "aggregator", *size):
         a, b = getattr(ckpt.config.model, f), getattr(cfg.model, f)
         if a != b:
             raise CheckpointError(f"{ckpt.path}: model.{f} is {a!r} in the checkpoint but {b!r} in the config")
 
 
-def load_model_state(model: torch.nn.Module, ckpt: Checkpoint) -> None:
+FUSION_PREFIX = "fusion_gate."
+"""State-dict prefix of a fusion's own parameters (srf-learned's gate)."""
+
+
+def load_model_state(model: torch.nn.Module, ckpt: Checkpoint, fusion_params: str = "load") -> None:
+    """Load the checkpoint's weights strictly. ``fusion_params = "init"`` (``train.init_from``): the fusion's
+    own parameters are not carried over, the model keeps its initial ones (a single-agent checkpoint has none)."""
+    state = ckpt.model
+    if fusion_params == "init":
+        own = {k: v for k, v in model.state_dict().items() if k.startswith(FUSION_PREFIX)}
+        state = {**{k: v for k, v in state.items() if not k.startswith(FUSION_PREFIX)}, **own}
     try:
-        model.load_state_dict(ckpt.model, strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         first = str(e).strip().splitlines()
         raise CheckpointError(f"{ckpt.path}: weights do not fit the model ({first[1].strip() if len(first) > 1 else e})") from None

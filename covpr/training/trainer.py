@@ -44,7 +44,7 @@ from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
 from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
-from ..models.placenet import PlaceNet, build_placenet, resolve_device
+from ..models.placenet import PlaceNet, model_from_config, resolve_device
 from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
 from .loss import triplet_loss
 from .mining import mine_query
@@ -129,10 +129,12 @@ class Trainer:
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
         self.device = resolve_device(t.device)
-        self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
-                                    "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
-        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
-                                          lr=t.lr, weight_decay=t.weight_decay)
+        self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
+        scalars = {id(p) for p in self.model.scalar_parameters()}
+        groups = [{"params": [p for p in self.model.parameters() if p.requires_grad and id(p) not in scalars]}]
+        if scalars:  # srf-learned's gate, GeM's p: their own learning rate (see train.scalar_lr)
+            groups.append({"params": self.model.scalar_parameters(), "lr": t.scalar_lr, "weight_decay": 0.0})
+        self.optimizer = torch.optim.Adam(groups, lr=t.lr, weight_decay=t.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
         self.hardest = np.full((len(self.targets), t.num_negatives), -1, np.int64)
         self.epoch = 0
@@ -149,9 +151,9 @@ class Trainer:
             if t.init_from:
                 ck = load_checkpoint(t.init_from)
                 check_model_matches(ck, cfg)
-                load_model_state(self.model, ck)
+                load_model_state(self.model, ck, fusion_params="init")  # a fusion's own gate starts fresh
                 self._log({"event": "init_from", "checkpoint": str(t.init_from), "source_fusion": ck.config.train.fusion})
-            else:
+            elif cfg.model.aggregator == "netvlad":  # GeM needs no data-driven initialisation
                 alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
 
