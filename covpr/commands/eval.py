@@ -19,17 +19,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "default: the checkpoint's eval.threshold_m")
     p.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where the network runs")
+    p.add_argument("--share", default=None, metavar="SPEC",
+                   help="compress what collaborators send before fusion: none, fp16, int8, sign, pcaDIM[-CODE] "
+                        "(e.g. pca256-int8), +ego to compress the ego too; PCA / scales are fit on the train "
+                        "split's database of --data")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..evaluation.compression import parse_share
     from ..evaluation.evaluate import evaluate_checkpoint
 
     methods = parse_methods(args.methods, EVAL_METHODS)
+    if args.share is not None:
+        parse_share(args.share)  # bad grammar fails before anything is loaded or written
     out = prepare_out(args.out, args.force)
     res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
-                                    threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device)
+                                    threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device,
+                                    share=args.share)
     best = ", ".join(f"{m} {r[1]:.3f}" for m, r in res.recall.items())
-    print(f"recall@1 on {res.num_queries} {args.split} queries: {best}; wrote {path}")
+    shared = f" (collaborators share {args.share})" if args.share is not None else ""
+    print(f"recall@1 on {res.num_queries} {args.split} queries{shared}: {best}; wrote {path}")
     return 0

@@ -162,18 +162,24 @@ def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
                         out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
-                        batch_size: int | None = None, device: str = "cpu") -> tuple[EvalResult, Path]:
+                        batch_size: int | None = None, device: str = "cpu",
+                        share: str | None = None) -> tuple[EvalResult, Path]:
     """Load a checkpoint (its stored config builds the model), evaluate ``methods`` on ``split`` and write
-    the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded."""
+    the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded.
+
+    share: a :mod:`covpr.evaluation.compression` spec (e.g. "pca256-int8"): collaborators' descriptors are
+    encoded and decoded before fusion, with the codec fit on the train split's database of ``data_root``."""
     from ..data.reader import open_split
     from ..errors import UsageError
     from ..models.placenet import model_from_config, resolve_device
     from ..training.checkpoint import load_checkpoint, load_model_state
+    from .compression import compress_collaborators, fit_share_codec, parse_share
 
     if threshold_m is not None and not threshold_m > 0:
         raise UsageError(f"--threshold-m: must be > 0, got {threshold_m}")
     if batch_size is not None and batch_size <= 0:
         raise UsageError(f"--batch-size: must be > 0, got {batch_size}")
+    spec = parse_share(share) if share is not None else None
     ck = load_checkpoint(checkpoint)
     cfg = ck.config
     if cfg.model.aggregator != "netvlad" and "srf-cluster" in methods:
@@ -185,15 +191,27 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     data = open_split(data_root, split)
     e = cfg.eval
     thr = e.threshold_m if threshold_m is None else float(threshold_m)
-    res, _ = evaluate_model(model, data, methods, cfg.data.image_size, e.ks, thr, batch_size or e.batch_size,
-                            e.reorder_depth)
+    bs = batch_size or e.batch_size
+    codec = fit_share_codec(spec, model, data_root, cfg.data.image_size, bs) if spec is not None else None
+    ego_only = all(m == "single" for m in methods) and not (codec is not None and codec.spec.ego)
+    desc = compress_collaborators(compute_descriptors(model, data, cfg.data.image_size, bs, ego_only=ego_only), codec)
+    res = evaluate_descriptors(desc, data, methods, e.ks, thr, model.num_clusters, e.reorder_depth,
+                               gate=model.gate_params())
     extra = {"split": split, "train_fusion": cfg.train.fusion, "checkpoint": str(checkpoint),
              "checkpoint_epoch": ck.epoch, "dataset": data.manifest.name,
              "model": {"layer": cfg.model.layer, "aggregator": cfg.model.aggregator,
                        "num_clusters": cfg.model.num_clusters, "descriptor_dim": model.output_dim,
                        "image_size": cfg.data.image_size}}
+    if spec is not None:
+        extra["share"] = {"spec": spec.text, "bytes_per_message": codec.bytes_per_message if codec else 4 * model.output_dim,
+                          "full_bytes": 4 * model.output_dim, "values": codec.values if codec else model.output_dim,
+                          "code": spec.code, "ego": "compressed" if spec.ego else "full",
+                          "fit_on": "train database of the same dataset" if spec.needs_fit else "nothing (no fit)"}
     if "srf-learned" in methods:  # the gate it ran with: trained, or srf's initial one (cross-evaluation)
         g = model.gate_params()
         extra["srf_learned_gate"] = {"a": g.a, "b": g.b, "trained": model.fusion_gate is not None}
-    path = write_results(out_dir, res, extra, title=f"{split} split, trained with fusion = {cfg.train.fusion}")
+    title = f"{split} split, trained with fusion = {cfg.train.fusion}"
+    if spec is not None:
+        title += f", collaborators share {spec.text} ({extra['share']['bytes_per_message']} bytes per message)"
+    path = write_results(out_dir, res, extra, title=title)
     return res, path
