@@ -1,6 +1,6 @@
-"""fuse(): the formulas on hand-made vectors and the paper's constraints (consistency, permutation
-invariance, asymmetry, unit norm), plus srf-learned's "a copy of the ego changes nothing" at its initial
-gate, at other gates and after training steps."""
+"""fuse(): the formulas on hand-made vectors and the constraints of docs/architecture.md section 7
+(consistency, permutation invariance, asymmetry, unit norm), plus srf-learned's "a copy of the ego changes
+nothing" at its initial gate, at other gates and after training steps."""
 
 import math
 

@@ -1,5 +1,4 @@
-"""Descriptor-level fusion of an ego robot's descriptor with its collaborators' (the CoVPR paper's section on
-fusion, with its normalisation typo fixed).
+"""Descriptor-level fusion of the ego's descriptor with its collaborators' (docs/architecture.md section 7).
 
 With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators), and ``c_n = Y0 . Yn``:
 
