@@ -139,6 +139,11 @@ def test_compress_collaborators_leaves_ego_database_and_padding():
     both = compress_collaborators(desc, fit_codec("pca8-int8+ego", db))
     np.testing.assert_allclose(both.agents[:, 0], codec.roundtrip(agents[:, 0]))
     assert compress_collaborators(desc, fit_codec("none", db)) is desc
+    assert compress_collaborators(desc, "none") is desc
+    # a spec with the training database: fit here, the same result as the fitted codec
+    np.testing.assert_array_equal(compress_collaborators(desc, "pca8-int8", db).agents, out.agents)
+    with pytest.raises(ValueError, match="pass train_db"):
+        compress_collaborators(desc, "pca8-int8")
     with pytest.raises(UsageError, match="fit on 48-d"):
         compress_collaborators(Descriptors(db[:, :40], agents[:, :, :40], valid), codec)
 

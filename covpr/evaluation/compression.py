@@ -190,6 +190,8 @@ def fit_codec(spec: ShareSpec | str, train_db: np.ndarray) -> ShareCodec:
     x = np.asarray(train_db, np.float32)
     if x.ndim != 2 or len(x) == 0:
         raise UsageError(f"--share {spec.text}: needs training database descriptors (M, D), got {x.shape}")
+    if spec.is_none:
+        return ShareCodec(spec, int(x.shape[1]), None, None, None)
     pca = fit_pca(x, spec.pca_dim, f"--share {spec.text}") if spec.pca_dim is not None else None
     z = pca.project(x) if pca is not None else x
     scale = magnitude = None
@@ -236,11 +238,26 @@ def fit_share_codec(spec: ShareSpec | str, model: torch.nn.Module, data_root: st
     return fit_codec(spec, train_database_descriptors(model, data_root, image_size, batch_size))
 
 
-def compress_collaborators(desc: Descriptors, codec: ShareCodec | None) -> Descriptors:
+def compress_collaborators(desc: Descriptors, codec: ShareCodec | ShareSpec | str | None,
+                           train_db: np.ndarray | None = None) -> Descriptors:
     """The split's descriptors as the ego sees them after the collaborators' messages are decoded: every
     valid collaborator row (and the ego's too when ``codec.spec.ego``) replaced by ``codec.roundtrip``;
-    the database and padding rows are unchanged. ``None`` or a ``none`` spec returns ``desc`` itself."""
-    if codec is None or codec.spec.is_none:
+    the database and padding rows are unchanged. ``None`` or a ``none`` spec returns ``desc`` itself.
+
+    codec    : a fitted :class:`ShareCodec`, or a spec (text or :class:`ShareSpec`) fit here on ``train_db``
+               (Ndb_train, D), the training database's descriptors from the same model.
+    """
+    if codec is None:
+        return desc
+    if not isinstance(codec, ShareCodec):
+        spec = parse_share(codec) if isinstance(codec, str) else codec
+        if spec.is_none:
+            return desc
+        if train_db is None and spec.needs_fit:
+            raise ValueError(f"compress_collaborators: {spec.text} is fit on training database descriptors; "
+                             "pass train_db")
+        codec = fit_codec(spec, train_db) if spec.needs_fit else ShareCodec(spec, desc.dim, None, None, None)
+    if codec.spec.is_none:
         return desc
     if desc.dim != codec.input_dim:
         raise UsageError(f"--share {codec.spec.text}: the codec was fit on {codec.input_dim}-d descriptors, "
