@@ -10,6 +10,7 @@ from covpr.errors import UsageError
 from covpr.evaluation.compression import (
     compress_collaborators,
     fit_codec,
+    fit_codecs,
     fit_pca,
     link_budget,
     parse_share,
@@ -65,6 +66,15 @@ def test_pca_round_trip_error_equals_numpy_svd_optimum():
         fit_pca(x, 41)
     with pytest.raises(UsageError, match="20 training descriptors of dimension 40 give at most 19"):
         fit_pca(x[:20], 20)
+
+
+def test_fit_codecs_shares_one_svd_with_the_same_result():
+    train = unit_rows(80, 48, seed=12, rank=20)
+    x = unit_rows(6, 48, seed=13, rank=20)
+    many = fit_codecs(["pca20-int8", "pca8-sign", "fp16", "none"], train)
+    for spec, codec in many.items():
+        np.testing.assert_allclose(codec.roundtrip(x), fit_codec(spec, train).roundtrip(x), atol=1e-5)
+        assert codec.bytes_per_message == fit_codec(spec, train).bytes_per_message
 
 
 @pytest.mark.parametrize("spec, nbytes", [("none", 4 * 96), ("fp32", 4 * 96), ("fp16", 2 * 96), ("int8", 96),

@@ -26,8 +26,9 @@ and ranking run unchanged on D-dimensional unit vectors: **fusion runs on the de
 descriptors**, against the full database. Because decoding returns to the original space, whitening changes
 only what the quantisers see (an equal variance per component); retrieval itself is not whitened.
 
-:func:`compress_collaborators` applies a codec to a split's :class:`~covpr.evaluation.descriptors.Descriptors`
-(the benchmark's entry point); :func:`link_budget` says how many messages per second a team sustains on a link.
+:func:`fit_codecs` fits several specs on one training database with one SVD; :func:`compress_collaborators`
+applies a codec to a split's :class:`~covpr.evaluation.descriptors.Descriptors` (the benchmark's entry point);
+:func:`link_budget` says how many messages per second a team sustains on a link.
 """
 
 from __future__ import annotations
@@ -104,6 +105,10 @@ class PCA:
     def reconstruct(self, z: np.ndarray) -> np.ndarray:
         """(M, k) whitened coefficients -> (M, D), in the original space (not normalised)."""
         return ((z * self.std) @ self.components + self.mean).astype(np.float32)
+
+    def truncate(self, dim: int) -> PCA:
+        """The first ``dim`` components (the same as fitting ``dim`` directly)."""
+        return PCA(self.mean, self.components[:dim], self.std[:dim])
 
 
 def fit_pca(x: np.ndarray, dim: int, name: str = "pca") -> PCA:
@@ -183,8 +188,9 @@ class ShareCodec:
         return self.decode(self.encode(x))
 
 
-def fit_codec(spec: ShareSpec | str, train_db: np.ndarray) -> ShareCodec:
-    """Fit ``spec``'s PCA and quantiser parameters on the training database's descriptors (M, D)."""
+def fit_codec(spec: ShareSpec | str, train_db: np.ndarray, pca: PCA | None = None) -> ShareCodec:
+    """Fit ``spec``'s PCA and quantiser parameters on the training database's descriptors (M, D).
+    pca: an already fitted PCA of ``train_db`` with at least ``spec.pca_dim`` components (truncated here)."""
     if isinstance(spec, str):
         spec = parse_share(spec)
     x = np.asarray(train_db, np.float32)
@@ -192,7 +198,12 @@ def fit_codec(spec: ShareSpec | str, train_db: np.ndarray) -> ShareCodec:
         raise UsageError(f"--share {spec.text}: needs training database descriptors (M, D), got {x.shape}")
     if spec.is_none:
         return ShareCodec(spec, int(x.shape[1]), None, None, None)
-    pca = fit_pca(x, spec.pca_dim, f"--share {spec.text}") if spec.pca_dim is not None else None
+    if spec.pca_dim is None:
+        pca = None
+    elif pca is not None and pca.dim >= spec.pca_dim:
+        pca = pca.truncate(spec.pca_dim)
+    else:
+        pca = fit_pca(x, spec.pca_dim, f"--share {spec.text}")
     z = pca.project(x) if pca is not None else x
     scale = magnitude = None
     if spec.code == "int8":
@@ -200,6 +211,14 @@ def fit_codec(spec: ShareSpec | str, train_db: np.ndarray) -> ShareCodec:
     elif spec.code == "sign":
         magnitude = np.maximum(np.abs(z).mean(0), 1e-12).astype(np.float32)
     return ShareCodec(spec, int(x.shape[1]), pca, scale, magnitude)
+
+
+def fit_codecs(specs: list[str] | tuple[str, ...], train_db: np.ndarray) -> dict[str, ShareCodec]:
+    """spec text -> fitted codec for every spec, sharing one SVD (the largest PCA asked for)."""
+    parsed = [parse_share(t) for t in specs]
+    dims = [s.pca_dim for s in parsed if s.pca_dim is not None]
+    base = fit_pca(train_db, max(dims), f"--share pca{max(dims)}") if dims else None
+    return {t: fit_codec(s, train_db, base) for t, s in zip(specs, parsed, strict=True)}
 
 
 def train_database_descriptors(model: torch.nn.Module, data_root: str | os.PathLike, image_size: int,
