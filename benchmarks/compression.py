@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common import machine_info, markdown_table  # noqa: E402
 
 from covpr.errors import UsageError  # noqa: E402
-from covpr.evaluation.compression import fit_codec, link_budget  # noqa: E402
+from covpr.evaluation.compression import fit_codec, team_budget  # noqa: E402
 
 SPECS = ("none", "fp16", "int8", "sign", "pca4096-fp16", "pca1024", "pca1024-fp16", "pca1024-int8", "pca256",
          "pca256-int8", "pca256-sign", "pca64-int8", "pca64-sign")
@@ -59,7 +59,7 @@ def main() -> None:
         dec = codec.decode(msg)
         t2 = time.perf_counter()
         cos = (dec * test).sum(1)
-        b = link_budget(codec.bytes_per_message, a.robots, a.link_bps, 10.0)
+        b = team_budget(codec.bytes_per_message, a.robots, a.link_bps, 10.0)
         rows.append([spec, codec.bytes_per_message, f"{t1 - t0:.2f}", f"{1e6 * (t2 - t1) / a.messages:.1f}",
                      f"{cos.mean():.4f}", f"{cos.min():.4f}", f"{b.per_robot_hz:.1f}", "yes" if b.fits else "no"])
     print(f"# Share codecs: {a.train} x {a.dim} training descriptors (rank {a.rank} + noise), {a.messages} messages\n")

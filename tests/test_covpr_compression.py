@@ -13,7 +13,9 @@ from covpr.evaluation.compression import (
     fit_codecs,
     fit_pca,
     link_budget,
+    message_bytes,
     parse_share,
+    team_budget,
 )
 from covpr.evaluation.descriptors import Descriptors
 
@@ -158,17 +160,29 @@ def test_compress_collaborators_leaves_ego_database_and_padding():
         compress_collaborators(Descriptors(db[:, :40], agents[:, :, :40], valid), codec)
 
 
-def test_link_budget():
+def test_team_budget():
     # 1 Mbit/s shared, 2 robots broadcasting 256-byte messages: 488.3 msg/s, 244 Hz each: fits 10 Hz
-    b = link_budget(256, 2, 1e6, 10.0)
+    b = team_budget(256, 2, 1e6, 10.0)
     assert b.messages_per_s == pytest.approx(1e6 / 2048) and b.per_robot_hz == pytest.approx(1e6 / 4096) and b.fits
-    # a full 8192-d float32 NetVLAD descriptor (32 KiB) on the same link: 3.8 msg/s, far below 10 Hz
-    full = link_budget(4 * 8192, 2, 1e6)
+    # a full 8192-d float32 NetVLAD descriptor (32 KiB) on the same link: 1.9 Hz each, far below 10 Hz
+    full = team_budget(4 * 8192, 2, 1e6)
     assert full.per_robot_hz == pytest.approx(1e6 / (8 * 32768 * 2)) and not full.fits
-    uni = link_budget(256, 4, 1e6, mode="unicast", overhead_bytes=28)
+    uni = team_budget(256, 4, 1e6, mode="unicast", overhead_bytes=28)
     assert uni.per_robot_hz == pytest.approx(1e6 / (8 * 284) / 12)
     with pytest.raises(ValueError, match="at least 2 robots"):
-        link_budget(256, 1, 1e6)
+        team_budget(256, 1, 1e6)
+
+
+def test_message_bytes_and_link_table():
+    assert message_bytes("pca256-int8", 8192) == 256 and message_bytes("none", 8192) == 32768
+    assert message_bytes("pca64-sign", 8192) == 8 and message_bytes("fp16", 100) == 200
+    with pytest.raises(ValueError, match="more components"):
+        message_bytes("pca4096", 256)
+    rows = link_budget({"none": 32768, "pca256-int8": 256}, 1e6, 10.0, team_sizes=(2, 5))
+    assert [r["spec"] for r in rows] == ["none", "pca256-int8"]
+    assert rows[0]["2 robots: Hz each"] == pytest.approx(1.9, abs=0.05) and rows[0]["2 robots: fits 10 Hz"] == "no"
+    assert rows[1]["5 robots: Hz each"] == pytest.approx(97.7, abs=0.05) and rows[1]["5 robots: fits 10 Hz"] == "yes"
+    assert list(rows[0]) == list(rows[1])  # one header for the table
 
 
 # --- covpr eval --share, on an untrained checkpoint (the codec needs no training) ------------------------

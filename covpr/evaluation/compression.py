@@ -28,7 +28,8 @@ only what the quantisers see (an equal variance per component); retrieval itself
 
 :func:`fit_codecs` fits several specs on one training database with one SVD; :func:`compress_collaborators`
 applies a codec to a split's :class:`~covpr.evaluation.descriptors.Descriptors` (the benchmark's entry point);
-:func:`link_budget` says how many messages per second a team sustains on a link.
+:func:`message_bytes` gives a spec's size without fitting; :func:`team_budget` says how often every robot of a
+team can share on one link, :func:`link_budget` tabulates that per spec and team size.
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -304,7 +307,7 @@ class LinkBudget:
     fits: bool
 
 
-def link_budget(bytes_per_message: int, robots: int, link_bps: float, rate_hz: float = 10.0,
+def team_budget(bytes_per_message: int, robots: int, link_bps: float, rate_hz: float = 10.0,
                 mode: str = "broadcast", overhead_bytes: int = 0) -> LinkBudget:
     """Messages per second a team of ``robots`` sustains on one shared link of ``link_bps`` bit/s.
 
@@ -314,13 +317,39 @@ def link_budget(bytes_per_message: int, robots: int, link_bps: float, rate_hz: f
     is 0 unless given (UDP over IPv4 adds 28). Airtime, retransmissions and contention are not modelled.
     """
     if robots < 2:
-        raise ValueError(f"link_budget: a team needs at least 2 robots, got {robots}")
+        raise ValueError(f"team_budget: a team needs at least 2 robots, got {robots}")
     if not link_bps > 0 or not rate_hz > 0 or bytes_per_message <= 0:
-        raise ValueError("link_budget: link_bps, rate_hz and bytes_per_message must be > 0")
+        raise ValueError("team_budget: link_bps, rate_hz and bytes_per_message must be > 0")
     if mode not in ("broadcast", "unicast"):
-        raise ValueError(f"link_budget: mode must be broadcast or unicast, got {mode!r}")
+        raise ValueError(f"team_budget: mode must be broadcast or unicast, got {mode!r}")
     msgs = link_bps / (8.0 * (bytes_per_message + overhead_bytes))
     per_frame = robots if mode == "broadcast" else robots * (robots - 1)
     per_robot = msgs / per_frame
     return LinkBudget(int(bytes_per_message), int(robots), float(link_bps), float(rate_hz), mode, msgs, per_robot,
                       per_robot >= rate_hz)
+
+
+def message_bytes(spec: ShareSpec | str, dim: int) -> int:
+    """Bytes per message of ``spec`` for ``dim``-dimensional descriptors (no fit needed: sizes are fixed)."""
+    spec = parse_share(spec) if isinstance(spec, str) else spec
+    if spec.pca_dim is not None and spec.pca_dim > dim:
+        raise ValueError(f"message_bytes: {spec.text} keeps more components than the {dim}-d descriptor has")
+    values = spec.pca_dim if spec.pca_dim is not None else dim
+    return math.ceil(values * BYTES_PER_VALUE[spec.code])
+
+
+def link_budget(bytes_by_spec: Mapping[str, int], link_bps: float, rate_hz: float = 10.0,
+                team_sizes: Sequence[int] = (2, 3, 5), mode: str = "broadcast",
+                overhead_bytes: int = 0) -> list[dict[str, Any]]:
+    """The link-budget table: one row per spec (in the given order) with its bytes and, per team size n,
+    ``"n robots: Hz each"`` (how often every robot can share, :func:`team_budget`) and
+    ``"n robots: fits R Hz"`` ("yes" / "no")."""
+    rows = []
+    for spec, nbytes in bytes_by_spec.items():
+        row: dict[str, Any] = {"spec": spec, "bytes": int(nbytes)}
+        for n in team_sizes:
+            b = team_budget(int(nbytes), int(n), link_bps, rate_hz, mode, overhead_bytes)
+            row[f"{n} robots: Hz each"] = round(b.per_robot_hz, 1)
+            row[f"{n} robots: fits {rate_hz:g} Hz"] = "yes" if b.fits else "no"
+        rows.append(row)
+    return rows
