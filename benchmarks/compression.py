@@ -1,10 +1,10 @@
-"""Share codecs (covpr.evaluation.compression): fit time, encode + decode time, bytes per message, the
+"""Share codecs (covpr.evaluation.compression): fit time (one SVD), encode + decode time, bytes per message, the
 round-trip cosine on synthetic low-rank unit descriptors, and what a 1 Mbit/s link carries at 10 Hz.
 
 The data are synthetic (a rank-``--rank`` subspace plus noise, like NetVLAD descriptors' fast-decaying
 spectrum), so the cosines say how the codecs behave, not what recall a trained model keeps: the benchmark
 (``covpr bench``) measures that on real descriptors. Times are wall-clock on a shared machine: compare rows
-of one run only. Usage: .venv/bin/python benchmarks/compression.py [--train 3000] [--dim 8192]
+of one run only. Usage: .venv/bin/python benchmarks/compression.py [--train 5000] [--dim 8192]
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common import machine_info, markdown_table  # noqa: E402
 
-from covpr.errors import UsageError  # noqa: E402
-from covpr.evaluation.compression import fit_codec, team_budget  # noqa: E402
+from covpr.evaluation.compression import fit_codecs, parse_share, team_budget  # noqa: E402
 
 SPECS = ("none", "fp16", "int8", "sign", "pca4096-fp16", "pca1024", "pca1024-fp16", "pca1024-int8", "pca256",
          "pca256-int8", "pca256-sign", "pca64-int8", "pca64-sign")
@@ -46,25 +45,25 @@ def main() -> None:
     basis = rng.standard_normal((a.rank, a.dim), dtype=np.float32)
     train = descriptors(a.train, a.dim, a.rank, rng, basis)
     test = descriptors(a.messages, a.dim, a.rank, rng, basis)
+    specs = [t for t in SPECS if parse_share(t).pca_dim is None or parse_share(t).pca_dim < min(a.train, a.dim)]
+    t0 = time.perf_counter()
+    codecs = fit_codecs(specs, train)  # one SVD for every PCA size, as the benchmark fits them
+    fit_s = time.perf_counter() - t0
     rows = []
-    for spec in SPECS:
-        t0 = time.perf_counter()
-        try:
-            codec = fit_codec(spec, train)
-        except UsageError as e:  # more components than the training set gives
-            rows.append([spec, "-", "-", "-", "-", "-", "-", str(e).split(": ", 1)[-1]])
-            continue
+    for spec in specs:
+        codec = codecs[spec]
         t1 = time.perf_counter()
         msg = codec.encode(test)
         dec = codec.decode(msg)
         t2 = time.perf_counter()
         cos = (dec * test).sum(1)
         b = team_budget(codec.bytes_per_message, a.robots, a.link_bps, 10.0)
-        rows.append([spec, codec.bytes_per_message, f"{t1 - t0:.2f}", f"{1e6 * (t2 - t1) / a.messages:.1f}",
+        rows.append([spec, codec.bytes_per_message, f"{1e6 * (t2 - t1) / a.messages:.1f}",
                      f"{cos.mean():.4f}", f"{cos.min():.4f}", f"{b.per_robot_hz:.1f}", "yes" if b.fits else "no"])
     print(f"# Share codecs: {a.train} x {a.dim} training descriptors (rank {a.rank} + noise), {a.messages} messages\n")
     print(machine_info(with_torch=True) + " (shared machine: times are noisy)\n")
-    print(markdown_table(["spec", "bytes/msg", "fit s", "enc+dec us/msg", "mean cos", "min cos",
+    print(f"Fitting every codec (one SVD of the {a.train} x {a.dim} training descriptors): {fit_s:.1f} s\n")
+    print(markdown_table(["spec", "bytes/msg", "enc+dec us/msg", "mean cos", "min cos",
                           f"Hz per robot ({a.robots} robots, {a.link_bps / 1e6:g} Mbit/s)", "10 Hz fits"], rows))
 
 
