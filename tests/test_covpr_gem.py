@@ -10,7 +10,7 @@ from synthetic_data import write_synthetic_dataset
 
 from covpr.cli import main
 from covpr.config import ConfigError, config_from_dict
-from covpr.models.fusion import INITIAL_GATE
+from covpr.models.fusion import INITIAL_GATE, fuse
 from covpr.models.gem import GeM
 from covpr.models.placenet import PlaceNet, model_from_config
 from covpr.training.checkpoint import load_checkpoint
@@ -156,6 +156,13 @@ def test_tiny_srf_learned_run(gem_single, data, tmp_path):
     net.load_state_dict(ck.model)
     g = net.gate_params()
     assert g != INITIAL_GATE and abs(g.b - b) < 1e-7 and g.a == pytest.approx(float(F.softplus(torch.tensor(a_raw))))
+    # the trained gate keeps the properties: consistency and "a copy of the ego changes nothing"
+    d = F.normalize(torch.randn(3, 4, 64, generator=torch.Generator().manual_seed(0)), dim=2)
+    d[:, 1:] = F.normalize(d[:, :1] + 0.5 * d[:, 1:], dim=2)
+    out = fuse(d[:, 0], d[:, 1:], "srf-learned", gate=g)
+    torch.testing.assert_close(fuse(d[:, 0], d[:, :1].repeat(1, 3, 1), "srf-learned", gate=g), d[:, 0])
+    torch.testing.assert_close(fuse(d[:, 0], torch.cat([d[:, 1:], d[:, :1]], 1), "srf-learned", gate=g), out)
+    torch.testing.assert_close(fuse(d[:, 0], d[:, [3, 1, 2]], "srf-learned", gate=g), out)
     m = json.loads((run / "metrics.json").read_text())
     assert set(m["methods"]) == {"srf-learned"}  # validated with its own fusion
     out = tmp_path / "eval"

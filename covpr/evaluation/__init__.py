@@ -6,4 +6,6 @@
 - :func:`covpr.evaluation.recall.hits_at_k` / :func:`recall_at_k`: exact recall within a radius.
 - :func:`covpr.evaluation.evaluate.evaluate_descriptors`: every method -> :class:`EvalResult` with
   :class:`QueryResult` records (query id, condition, distances, hits@K per method) for later grouping.
+- :func:`covpr.evaluation.compression.compress_collaborators`: the descriptors after collaborators' messages
+  are compressed and decoded (``pca256-int8``, ...), for the same ranking code.
 """

@@ -1,1 +1,1 @@
-"""Backbone (ResNet18), NetVLAD pooling, descriptor fusion and their composition :class:`PlaceNet`."""
+"""Backbone (ResNet18), NetVLAD or GeM pooling, descriptor fusion and their composition :class:`PlaceNet`."""
