@@ -464,20 +464,20 @@ class Bench:
         split = open_split(self.data_dir(role), "test")
         e = cfg.eval
         methods = self._methods_for(spec)
-        nc = model.num_clusters
         res, desc = evaluate_model(model, split, methods, cfg.data.image_size, e.ks, e.threshold_m, e.batch_size,
                                    e.reorder_depth)
         out = self.eval_dir(name, role)
         out.mkdir(parents=True, exist_ok=True)
         extra: list[dict[str, Any]] = []
         if role == "team" and desc.valid.shape[1] > 1:
-            extra += _subset_hits(desc, split, methods, e, nc, role, seed, spec.label)
+            extra += _subset_hits(desc, split, methods, e, model, role, seed, spec.label)
         if role == "gibson_like" and self.preset.bench.share and spec.label in COMPRESSED and spec.fusion in methods:
             extra += self._compressed_hits(model, cfg, desc, split, spec, seed)
         write_jsonl_gz(out / EXTRA_HITS, extra)
         if role == "gibson_like":
             shown = max(self.preset.bench.shown, 1)
-            ranked = {m: rank_method(desc, m, shown, nc, e.reorder_depth) for m in methods}
+            ranked = {m: rank_method(desc, m, shown, model.num_clusters, e.reorder_depth, gate=model.gate_params())
+                      for m in methods}
             tmp = out / (RANKED_NPZ + ".tmp.npz")
             np.savez(tmp, **{m.replace("-", "_"): r for m, r in ranked.items()})
             os.replace(tmp, out / RANKED_NPZ)
@@ -489,21 +489,21 @@ class Bench:
     def _compressed_hits(self, model, cfg, desc, split, spec: RunSpec, seed: int) -> list[dict[str, Any]]:
         """Hits of the model's own fusion method when collaborators send compressed descriptors (PCA fit on
         the training database of the main dataset, embedded with the same model)."""
-        from .data.reader import open_split
         from .evaluation import compression
-        from .evaluation.descriptors import compute_descriptors
         from .evaluation.recall import hits_at_k
         from .evaluation.retrieval import rank_method
         from .evaluation.study import hit_rows
 
         e = cfg.eval
-        train = open_split(self.data_dir("gibson_like"), "train")
-        train_db = compute_descriptors(model, train, cfg.data.image_size, e.batch_size, ego_only=True).database
+        train_db = compression.train_database_descriptors(model, self.data_dir("gibson_like"), cfg.data.image_size,
+                                                          e.batch_size)
         ids = [q.query_id for q in split.queries]
         rows: list[dict[str, Any]] = []
+        codecs = compression.fit_codecs(self.preset.bench.share, train_db)
         for code in self.preset.bench.share:
-            shared = compression.compress_collaborators(desc, compression.parse_share(code), train_db)
-            ranked = rank_method(shared, spec.fusion, max(e.ks), model.num_clusters, e.reorder_depth)
+            shared = compression.compress_collaborators(desc, codecs[code])
+            ranked = rank_method(shared, spec.fusion, max(e.ks), model.num_clusters, e.reorder_depth,
+                                 gate=model.gate_params())
             hits = hits_at_k(ranked, split.query_position, split.db_position, e.ks, e.threshold_m,
                              split.query_scene, split.db_scene)
             rows += hit_rows("gibson_like", seed, spec.label, f"{spec.fusion}|{code}", ids, hits, e.ks)
@@ -582,7 +582,8 @@ class Bench:
         return {"format": FORMAT, "version": VERSION, "preset": p.name, "study_sha256": p.study_sha256(),
                 "preset_resolved": to_mapping(p), "seeds": list(p.bench.seeds), "methods": list(p.methods),
                 "ks": list(cfg0.eval.ks), "threshold_m": thr, "machine": machine_info(),
-                "descriptor_dim": cfg0.model.num_clusters * (256 if cfg0.model.layer == "layer3" else 512),
+                "descriptor_dim": cfg0.model.num_clusters * (256 if cfg0.model.layer == "layer3" else 512)
+                if cfg0.model.aggregator == "netvlad" else cfg0.model.gem_dim,
                 "model": f"ResNet18 to {cfg0.model.layer} + NetVLAD K={cfg0.model.num_clusters}, "
                          f"{cfg0.data.image_size} px, weights {cfg0.model.weights}",
                 "training_schedule": {"single_epochs": cfg0.train.epochs,
@@ -663,18 +664,15 @@ class Bench:
 
 def _model_from_checkpoint(ck):
     """The PlaceNet a checkpoint's stored config describes, with its weights."""
-    from .models.placenet import PlaceNet
+    from .models.placenet import model_from_config
     from .training.checkpoint import load_model_state
 
-    cfg = ck.config
-    agg = getattr(cfg.model, "aggregator", "netvlad")
-    kwargs = {"aggregator": agg, "gem_dim": cfg.model.gem_dim} if agg != "netvlad" else {}
-    model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion, **kwargs)
+    model = model_from_config(ck.config)
     load_model_state(model, ck)
     return model
 
 
-def _subset_hits(desc, split, methods, e, num_clusters, role, seed, label) -> list[dict[str, Any]]:
+def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict[str, Any]]:
     """Per-query hits of the largest groups with only their first n collaborators used (n = 0..N_max):
     method names ``<method>@first<n>``; only the full groups get rows."""
     from .evaluation.recall import hits_at_k
@@ -693,7 +691,7 @@ def _subset_hits(desc, split, methods, e, num_clusters, role, seed, label) -> li
         for m in methods:
             if m == "single":
                 continue
-            ranked = rank_method(d, m, max(e.ks), num_clusters, e.reorder_depth)
+            ranked = rank_method(d, m, max(e.ks), model.num_clusters, e.reorder_depth, gate=model.gate_params())
             hits = hits_at_k(ranked, split.query_position[full], split.db_position, e.ks, e.threshold_m,
                              split.query_scene[full], split.db_scene)
             rows += hit_rows(role, seed, label, f"{m}@first{n}", ids, hits, e.ks)

@@ -25,7 +25,7 @@ SECTIONS = ("methods", "cross_evaluation", "controls", "distance_sweep", "headin
             "explain", "datasets", "training_data", "training", "stages", "claims", "failures", "plots", "machines",
             "study_sha256", "statistics", "wall_time_s")
 PLOTS = ("error_rates", "gain_heatmap", "gain_vs_distance", "recall_vs_distance", "gain_vs_heading", "team_size",
-         "conditions", "qualitative", "failures")
+         "conditions", "recall_vs_bytes", "qualitative", "failures")
 
 
 def _preset(tmp: Path, controls: bool = True) -> Path:
@@ -40,15 +40,18 @@ def _preset(tmp: Path, controls: bool = True) -> Path:
                                 max_distance_m=2.0, **syn)
         write_synthetic_dataset(tmp / "syn_heading", scenes={"test": 1}, queries_per_scene=10, max_collaborators=1,
                                 max_distance_m=1.0, seed=3, **syn)
-        write_synthetic_dataset(tmp / "syn_far", scenes={"train": 2}, queries_per_scene=6, max_collaborators=1,
+        write_synthetic_dataset(tmp / "syn_far", scenes={"train": 3}, queries_per_scene=6, max_collaborators=1,
                                 max_distance_m=3.0, seed=5, **syn)
     text = f"""
 [bench]
 train_config = "smoke"
 seeds = [0]
-fusions = ["srf"]
+fusions = {'["srf", "srf-learned"]' if controls else '["srf"]'}
+methods = ["single", "avg", "reorder", "srf", "srf-cluster"{', "srf-learned"' if controls else ''}]
 equal_training = {str(controls).lower()}
 far_training = {str(controls).lower()}
+gem_fusions = {'["none", "srf"]' if controls else '[]'}
+share = {'["fp16", "pca16-int8", "pca16-sign"]' if controls else '[]'}
 bootstrap = 500
 qualitative = 2
 failures = 2
@@ -115,7 +118,7 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     for s in SECTIONS:
         assert res.get(s) is not None, s
     assert res["stages"]["train-none_s0"]["skipped"] and not res["stages"]["train-srf_s0"]["skipped"]
-    for m in ("single", "avg", "reorder", "srf", "srf-cluster"):
+    for m in ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned"):
         r = res["methods"][m]
         assert 0.0 <= r["recall@1"]["mean"] <= r["recall@5"]["mean"] <= r["recall@10"]["mean"] <= 1.0
         lo, hi = r["recall@1"]["ci95"]
@@ -123,7 +126,12 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
         if m != "single":
             assert 0.0 <= r["gain@1"]["p_value"] <= 1.0 and len(r["gain@1"]["ci95"]) == 2
     assert res["methods"]["srf"]["trained_with"] == "srf" and res["methods"]["avg"]["trained_with"] == "none"
-    assert {"none", "srf", "none-ft", "srf-far"} <= set(res["cross_evaluation"])
+    assert {"none", "srf", "srf-learned", "none-ft", "srf-far", "gem-none", "gem-srf"} <= set(res["cross_evaluation"])
+    assert set(res["gem"]["methods"]) >= {"gem single", "gem srf"}
+    comp = res["compression"]
+    assert set(comp["codes"]) == {"fp16", "pca16-int8", "pca16-sign"} and "srf" in comp["recall"]
+    assert comp["bytes"]["pca16-sign"] < comp["bytes"]["pca16-int8"] < comp["bytes"]["fp16"] < comp["bytes"]["none"]
+    assert comp["link"]["rows"] and "p_value" in comp["gain"]["srf"]["fp16"]
     eq = res["controls"]["equal_training"]
     assert "srf" in eq["gain@1"] and "p_value" in eq["gain@1"]["srf"]
     td = res["controls"]["training_distance"]
