@@ -75,18 +75,21 @@ class ExternalScene:
     def describe(self, sources: tuple[str, ...] | None = None, n_objects: int | None = None) -> dict:
         """JSON-ready summary for scene.json (heights in the world frame, metres); ``sources`` replaces the
         file paths (datasets record them relative to the spec)."""
-        f = self.walkable.floor_z_m
         w = self.walkable
+
+        def z(v: float) -> float:  # world height, no negative zero
+            return round(v - w.floor_z_m, 4) + 0.0
+
         out = {
             "kind": "external",
             "sources": list(self.sources if sources is None else sources),
             "up_axis": self.up_axis,
             "source_to_world": [[round(float(v), 9) for v in row] for row in self.source_to_world],
             "storey": w.storey,
-            "storeys": [{"z_m": round(s.z_m - f, 4), "area_m2": round(s.area_m2, 3), "free_m2": round(s.free_m2, 3)}
+            "storeys": [{"z_m": z(s.z_m), "area_m2": round(s.area_m2, 3), "free_m2": round(s.free_m2, 3)}
                         for s in w.storeys],
-            "levels": [{"z_m": round(lv.z_m - f, 4), "area_m2": lv.area_m2} for lv in w.levels],
-            "dropped": [{"what": d.what, "z_m": round(d.z_m - f, 4), "area_m2": round(d.area_m2, 3), "count": d.count}
+            "levels": [{"z_m": z(lv.z_m), "area_m2": lv.area_m2} for lv in w.levels],
+            "dropped": [{"what": d.what, "z_m": z(d.z_m), "area_m2": round(d.area_m2, 3), "count": d.count}
                         for d in w.dropped],
             "floor_z_m": "free_space.npz array floor_z_m: (H, W) float32, world z of the floor under each free cell",
             "open_fraction": round(w.open_fraction, 4),

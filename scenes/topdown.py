@@ -1,17 +1,18 @@
 """Top-down map of a scene: rooms (tinted per room, aliased rooms hatched), walls, doors, furniture
 footprints, free space, room labels and a scale bar. North (+y) is up. Works from the grid alone for
-external scans (layout None)."""
+external scans (layout None), with their floor levels shaded and their default lights marked."""
 
 from __future__ import annotations
 
 import colorsys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .free_space import OccupancyGrid
-from .layout import SceneLayout
+from .layout import Light, SceneLayout
 from .semantics import BLOCKING, WALL_MOUNTED
 
 MARGIN_PX = 24
@@ -38,8 +39,10 @@ def _pts(td: TopDown, xy: np.ndarray) -> np.ndarray:
     return np.round(td.world_to_px(xy) * 16).astype(np.int32)  # 4 bits of sub-pixel shift
 
 
-def render_topdown(layout: SceneLayout | None, grid: OccupancyGrid, px_per_m: float = 20.0) -> TopDown:
-    """Draw the map; overlays can use ``TopDown.world_to_px``."""
+def render_topdown(layout: SceneLayout | None, grid: OccupancyGrid, px_per_m: float = 20.0,
+                   lights: Sequence[Light] = ()) -> TopDown:
+    """Draw the map; overlays can use ``TopDown.world_to_px``. Scans: free cells whose floor lies off the
+    main level (``grid.floor_z_m``) are shaded blue (higher) or orange (lower), and ``lights`` are drawn."""
     h_cells, w_cells = grid.free.shape
     res = grid.resolution_m
     gx0, gy0 = grid.origin_xy_m
@@ -71,6 +74,21 @@ def render_topdown(layout: SceneLayout | None, grid: OccupancyGrid, px_per_m: fl
     if layout is None:
         img[ok & ~sel] = (90, 90, 95)
     img[sel] = (0.6 * img[sel] + 0.4 * np.array([120, 200, 120])).astype(np.uint8)
+    levels = []
+    if grid.floor_z_m is not None:  # scans: free cells off the main level shaded by their floor height
+        fz = np.zeros((H, W), np.float32)
+        fz[sel] = grid.floor_z_m[r[sel], c[sel]]
+        off = sel & (np.abs(fz) > 0.03)
+        if off.any():
+            span = max(float(np.abs(fz[off]).max()), 0.1)
+            k = np.clip(np.abs(fz[off]) / span, 0, 1)[:, None]
+            hue = np.where(fz[off][:, None] > 0, np.array([[70, 110, 215]]), np.array([[215, 120, 60]]))
+            img[off] = ((1 - 0.3 - 0.4 * k) * img[off] + (0.3 + 0.4 * k) * hue).astype(np.uint8)
+            levels = [f"floor {float(fz[off].min()):+.2f}..{float(fz[off].max()):+.2f} m shaded"]
+    for lt in lights:  # default scan lights: small yellow discs
+        u, v = td.world_to_px(np.array([lt.position_m[:2]]))[0]
+        cv2.circle(img, (int(u), int(v)), 3, (235, 190, 30), -1, cv2.LINE_AA)
+        cv2.circle(img, (int(u), int(v)), 3, (90, 70, 10), 1, cv2.LINE_AA)
     if layout is not None:
         t = layout.spec.wall_thickness_m
         for it in layout.furniture:
@@ -107,4 +125,8 @@ def render_topdown(layout: SceneLayout | None, grid: OccupancyGrid, px_per_m: fl
         cv2.line(img, (uk, v0 - 8), (uk, v0), (20, 20, 20), 1)
     cv2.putText(img, f"{bar_m} m", (u0 + int(bar_m * px_per_m) + 6, v0), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
                 cv2.LINE_AA)
+    for text in levels:
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.putText(img, text, (max(W - MARGIN_PX - tw, u0 + int(bar_m * px_per_m) + 40), v0),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1, cv2.LINE_AA)
     return td

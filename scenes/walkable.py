@@ -3,16 +3,19 @@
 Everything here works on the scan's triangles in a Z-up frame (metres), before any floor shift.
 
 1. **Surfaces.** Upward-facing triangles (normal within 25.8 deg of +Z, so ramps up to that slope count)
-   are sampled on a lattice finer than half a grid cell; each grid cell keeps one *node* per distinct
+   are sampled finer than half a grid cell (:func:`surface_samples`); each grid cell keeps one *node* per distinct
    surface height (heights more than ``LAYER_GAP_M`` apart: a floor, a table top, an upper storey).
-2. **Clearance.** A node is walkable when no geometry lies between ``max(OBSTACLE_FROM_M, max_step_m)``
-   and ``camera_height_m + CLEAR_ABOVE_CAMERA_M`` above it in its cell. Geometry is every near-horizontal
-   face (sampled like the floor) plus every steep face cut by horizontal planes every ``SLICE_PITCH_M``.
+2. **Clearance.** A node is walkable when nothing lies above it in its cell up to ``camera_height_m +
+   CLEAR_ABOVE_CAMERA_M``: no near-horizontal face (sampled like the floor; either side) from
+   ``FLAT_FROM_M`` up, and no steep face from ``OBSTACLE_FROM_M`` up (steep faces are cut by horizontal
+   planes every ``SLICE_PITCH_M``; lower ones, such as thresholds and step risers, do not block). So the
+   floor under a low platform is covered and the platform's top is the walkable surface there.
 3. **Regions.** Walkable nodes of 8-neighbouring cells are joined when their heights differ by at most
    ``max_step_m``: a hall with a 15 cm step and a ramp is one region; a table top or an upper storey is not.
 4. **Storeys.** A region is a storey when its robot free space (eroded by the robot radius, largest
-   8-connected part) has at least ``MIN_FREE_AREA_M2`` and it is not above most of the geometry (at most
-   ``ROOF_FRACTION`` of the mesh area lies below it: the top of walls or a roof is not a floor). Storeys are
+   8-connected part) has at least ``MIN_FREE_AREA_M2`` and it is not above most of the geometry (at least
+   ``ROOF_ABOVE_FRACTION`` of the mesh area lies above it: the top of walls or a roof is not a floor).
+   Storeys are
    numbered from the lowest (0). **Rule**: unless ``storey`` is given, the lowest storey whose free area is
    at least half that of the largest is used.
 5. **Levels.** Within the chosen storey, area-weighted peaks of the floor height (2 cm bins, peaks at
@@ -42,6 +45,7 @@ from .free_space import OccupancyGrid, erode
 NORMAL_UP = 0.9  # cos(25.8 deg): steeper faces are walls, not floor
 LAYER_GAP_M = 0.10
 OBSTACLE_FROM_M = 0.10
+FLAT_FROM_M = 0.05
 CLEAR_ABOVE_CAMERA_M = 0.15
 SLICE_PITCH_M = 0.10
 MIN_FREE_AREA_M2 = 2.0
@@ -261,6 +265,8 @@ def _sorted_keys(cell: np.ndarray, z: np.ndarray, z0: float, span: float) -> np.
 
 def _any_in(keys: np.ndarray, cell: np.ndarray, lo: np.ndarray, hi: np.ndarray, z0: float, span: float) -> np.ndarray:
     """(N,) bool: a key of ``cell`` with height in (lo, hi]."""
+    if len(keys) == 0:
+        return np.zeros(len(cell), bool)
     a = cell * span + (lo - z0)
     b = cell * span + (hi - z0)
     i = np.searchsorted(keys, a, side="right")
@@ -269,13 +275,13 @@ def _any_in(keys: np.ndarray, cell: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
 
 def _first_above(keys: np.ndarray, cell: np.ndarray, lo: np.ndarray, z0: float, span: float) -> np.ndarray:
     """(N,) the lowest height above ``lo`` among the keys of ``cell`` (NaN if none)."""
-    a = cell * span + (lo - z0)
-    i = np.searchsorted(keys, a, side="right")
-    j = np.minimum(i, len(keys) - 1)
-    ok = (i < len(keys)) & (np.floor(keys[j] / span) == cell) if len(keys) else np.zeros(len(cell), bool)
     out = np.full(len(cell), np.nan)
-    if len(keys):
-        out[ok] = keys[j[ok]] - cell[ok] * span + z0
+    if len(keys) == 0:
+        return out
+    i = np.searchsorted(keys, cell * span + (lo - z0), side="right")
+    j = np.minimum(i, len(keys) - 1)
+    ok = (i < len(keys)) & (np.floor(keys[j] / span) == cell)
+    out[ok] = keys[j[ok]] - cell[ok] * span + z0
     return out
 
 
@@ -311,19 +317,21 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
 
     # 2. clearance: flat samples (either side) plus steep faces cut by horizontal planes
     down_cell, down_z = surface_samples(tris[flat & ~up], g)
-    lo_clear = max(OBSTACLE_FROM_M, max_step_m)
     hi_clear = camera_height_m + CLEAR_ABOVE_CAMERA_M
-    kmin = np.ceil((node_z + lo_clear - z0) / SLICE_PITCH_M).astype(np.int64)
+    kmin = np.ceil((node_z + OBSTACLE_FROM_M - z0) / SLICE_PITCH_M).astype(np.int64)
     kmax = np.floor((node_z + hi_clear - z0) / SLICE_PITCH_M).astype(np.int64)
     need = np.zeros(int(kmax.max()) + 2, np.int64)
     np.add.at(need, kmin, 1)
     np.add.at(need, kmax + 1, -1)
     ks = np.flatnonzero(np.cumsum(need) > 0)  # every plane inside some node's window
     steep_pts = slice_points(tris[~flat], z0, ks, SLICE_PITCH_M, spacing)
-    obst_cell = np.concatenate([up_cell, down_cell, g.cells(steep_pts)])
+    steep_cell = g.cells(steep_pts)
+    flat_keys = _sorted_keys(np.concatenate([up_cell, down_cell]), np.concatenate([up_z, down_z]), z0, span)
+    steep_keys = _sorted_keys(steep_cell, steep_pts[:, 2], z0, span)
+    clear = ~(_any_in(flat_keys, node_cell, node_z + FLAT_FROM_M, node_z + hi_clear, z0, span)
+              | _any_in(steep_keys, node_cell, node_z + OBSTACLE_FROM_M - 1e-9, node_z + hi_clear, z0, span))
+    obst_cell = np.concatenate([up_cell, down_cell, steep_cell])
     obst_z = np.concatenate([up_z, down_z, steep_pts[:, 2]])
-    keys = _sorted_keys(obst_cell, obst_z, z0, span)
-    clear = ~_any_in(keys, node_cell, node_z + lo_clear, node_z + hi_clear, z0, span)
     node_cell, node_z = node_cell[clear], node_z[clear]
     if len(node_cell) == 0:
         raise ImplausibleFloor(f"{name}: no upward surface has {hi_clear:.2f} m of clearance above it for the "

@@ -168,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
     (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
     grid.save_npz(out / FREE_SPACE_NPZ)
-    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid).image)
+    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid, lights=lights if ext is not None else ()).image)
     if sheet is not None:
         write_png(out / VIEWS_PNG, sheet)
     tris = sum(len(g.faces) for g in scene.geometry.values())
