@@ -4,7 +4,7 @@ The scan is built here: a procedural apartment (seed 0) flattened into one verte
 subdivided to at least ``--triangles`` faces, as a scanner would deliver it (one fused surface, small
 triangles, no textures, no lights). Reported: seconds of the whole command in a fresh process (import, read,
 up-axis auto = two floor analyses, lights, scene.glb, top-down map, 6 rendered views), and in-process
-seconds per stage. Target: under 15 s on the project's 2-core machine.
+seconds per stage (the views are rendered on the Z-up reading; poses are in the mesh's own frame). Target: under 15 s on the project's 2-core machine.
 
 Usage: python benchmarks/scan_build.py [--triangles 170000] [--rounds 3] [--quick] [--json PATH]
 The machine is shared: absolute seconds vary with its load (the load average is recorded).
@@ -76,7 +76,17 @@ def stage_times(ply: Path) -> dict[str, float]:
     t3 = time.perf_counter()
     export_scene_glb(scene)
     t4 = time.perf_counter()
+    from covpr_sim.commands.scene import view_poses
+    from covpr_sim.records import CameraIntrinsics
+    from covpr_sim.render.renderer import Renderer
+
+    with Renderer(scene, CameraIntrinsics(320, 240, 90.0), robot_body=None, double_sided=True) as r:
+        t5 = time.perf_counter()
+        for p, _ in view_poses(w_z.free, None, 6):
+            r.render(p, depth=True)
+        t6 = time.perf_counter()
     return {"read_s": t1 - t0, "analysis_one_axis_s": t2 - t1, "up_axis_auto_s": t3 - t2, "glb_export_s": t4 - t3,
+            "renderer_setup_s": t5 - t4, "six_views_320x240_s": t6 - t5,
             "free_m2": float(w_z.free.free.sum()) * w_z.free.resolution_m**2}
 
 
@@ -112,6 +122,8 @@ def main() -> int:
     rows = [["triangles", n], ["`covpr-sim scene --mesh` (fresh process, median)", f"{med:.1f} s"],
             ["read + flatten", f"{stages['read_s']:.2f} s"], ["floor analysis, one axis", f"{stages['analysis_one_axis_s']:.2f} s"],
             ["up axis auto (both axes)", f"{stages['up_axis_auto_s']:.2f} s"], ["scene.glb export", f"{stages['glb_export_s']:.2f} s"],
+            ["renderer setup", f"{stages['renderer_setup_s']:.2f} s"],
+            ["6 views 320 x 240 (with depth)", f"{stages['six_views_320x240_s']:.2f} s"],
             ["robot free space", f"{stages['free_m2']:.1f} m^2"]]
     print(markdown_table(["what", "value"], rows))
     print(out_line)
