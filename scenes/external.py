@@ -102,8 +102,10 @@ class ExternalScene:
 
 
 def scan_json(ext: ExternalScene, sources: tuple[str, ...] | None = None, n_objects: int | None = None) -> str:
-    """scene.json text of a scan (sorted keys, deterministic): :meth:`ExternalScene.describe`."""
-    return json.dumps(ext.describe(sources, n_objects), indent=2, sort_keys=True) + "\n"
+    """scene.json text of a scan, :meth:`ExternalScene.describe` as canonical JSON (sorted keys, no
+    whitespace, no NaN: the records' format, so readers can spot ``"kind":"external"``)."""
+    return json.dumps(ext.describe(sources, n_objects), sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=True)
 
 
 # --- reading -----------------------------------------------------------------------------------------

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scan_meshes import parts_folder, vertex_coloured_room
 
 from covpr_sim.cli import main
 from covpr_sim.scene_asset import build_scene_asset, moved_variant
 from covpr_sim.spec import load_spec
-from scan_meshes import parts_folder, vertex_coloured_room
 from scenes import SpecError
 from scenes.external import load_external, world_triangles
 from scenes.scan_objects import separable_objects

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scan_meshes import ball, box, parts_folder, stepped_hall, two_storey, walls, walls_only
 
 from covpr_sim.cli import main
-from scan_meshes import ball, box, parts_folder, stepped_hall, two_storey, walls, walls_only
 from scenes import SpecError, load_external
 from scenes.walkable import ImplausibleFloor, analyse_walkable
 

@@ -10,10 +10,10 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scan_meshes import parts_folder, vertex_coloured_room
 
 import scenes
 from covpr_sim.cli import main
-from scan_meshes import parts_folder, vertex_coloured_room
 from scenes.external import load_external, read_parts, world_triangles
 from scenes.frames import export_scene_glb
 from scenes.walkable import NORMAL_UP
@@ -94,10 +94,11 @@ def test_scene_and_generate_write_the_same_scene_glb(tmp_path):
     assert main(["scene", "--mesh", str(tmp_path / "living"), "--out", str(tmp_path / "one"), "--views", "0"]) == 0
     spec_file = tmp_path / "s.toml"
     spec_file.write_text('[scenes]\nfamily = "mesh"\ntrain = 0\ntest = 1\nmeshes = ["living"]\n'
-                         "[camera]\nwidth = 32\nheight = 32\n[queries]\ntrain = 0\ntest = 0\n"
+                         "[camera]\nwidth = 32\nheight = 32\n[queries]\ntrain = 0\ntest = 2\n"
                          "[database]\nspacing_m = 1.5\nheadings = 1\n")
     generate(load_spec(spec_file), tmp_path / "ds", mesh_base_dir=str(tmp_path), progress=False)
     scene_dir = tmp_path / "ds" / "scenes" / "test_000"
     assert (scene_dir / "scene.glb").read_bytes() == (tmp_path / "one" / "scene.glb").read_bytes()
     info = json.loads((scene_dir / "scene.json").read_text())
     assert info["sources"] == ["living/floor.obj", "living/table.obj", "living/walls.obj"]  # no machine paths
+    assert main(["preview", str(tmp_path / "ds"), "--out", str(tmp_path / "montage.png")]) == 0  # reads scans too

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
+from scan_meshes import parts_folder, vertex_coloured_room
 
 from covpr_sim.records import ConfigError
 from covpr_sim.spec import load_spec, resolve_mesh
-from scan_meshes import parts_folder, vertex_coloured_room
 from scenes import SpecError, load_external
 from scenes.external import mesh_files
 
@@ -104,3 +104,17 @@ def test_spec_entries_are_files_folders_or_lists(tmp_path):
     spec_file.write_text('[scenes]\nfamily = "mesh"\ntrain = 0\ntest = 1\nmeshes = [["living/floor.obj", "x.obj"]]\n[queries]\ntrain = 0\n')
     with pytest.raises(ConfigError, match="scenes.meshes"):
         load_spec(spec_file)
+
+
+@pytest.mark.gl
+def test_render_takes_a_folder_and_finds_its_up_axis(tmp_path, capsys):
+    from covpr_sim.cli import main
+    from covpr_sim.imageio import read_rgb
+
+    parts_folder(tmp_path / "living")
+    out = tmp_path / "v.png"
+    assert main(["render", str(tmp_path / "living"), "--pose", "1.0,-1.0,1.0,150", "--out", str(out),
+                 "--width", "40", "--height", "30"]) == 0
+    assert "up axis y" in capsys.readouterr().out
+    rgb = read_rgb(out)
+    assert rgb.shape == (30, 40, 3) and rgb[-5:].mean() > 40  # the textured floor, upright at the bottom
