@@ -4,7 +4,8 @@ The scan is built here: a procedural apartment (seed 0) flattened into one verte
 subdivided to at least ``--triangles`` faces, as a scanner would deliver it (one fused surface, small
 triangles, no textures, no lights). Reported: seconds of the whole command in a fresh process (import, read,
 up-axis auto = two floor analyses, lights, scene.glb, top-down map, 6 rendered views), and in-process
-seconds per stage (the views are rendered on the Z-up reading; poses are in the mesh's own frame). Target: under 15 s on the project's 2-core machine.
+seconds per stage (the views are rendered on the Z-up reading; poses are in the mesh's own frame), and the
+command's CPU time (user + system over all its threads), which does not grow with other jobs' load. Target: under 15 s on the project's 2-core machine.
 
 Usage: python benchmarks/scan_build.py [--triangles 170000] [--rounds 3] [--quick] [--json PATH]
 The machine is shared: absolute seconds vary with its load (the load average is recorded).
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -106,20 +108,24 @@ def main() -> int:
         n = len(mesh.faces)
         stages = stage_times(ply)
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        cmd_s, out_line = [], ""
+        cmd_s, cpu_s, out_line = [], [], ""
         for k in range(rounds):
             out = Path(tmp) / f"out{k}"
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
             t = time.perf_counter()
             r = subprocess.run([sys.executable, "-c", "import sys; from covpr_sim.cli import main; sys.exit(main())",
                                 "scene", "--mesh", str(ply), "--out", str(out)], env=env, capture_output=True,
                                text=True)
             cmd_s.append(time.perf_counter() - t)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu_s.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
             if r.returncode != 0:
                 print(r.stdout, r.stderr)
                 return 1
             out_line = r.stdout.strip().splitlines()[0]
-    med = float(np.median(cmd_s))
+    med, cpu = float(np.median(cmd_s)), float(np.median(cpu_s))
     rows = [["triangles", n], ["`covpr-sim scene --mesh` (fresh process, median)", f"{med:.1f} s"],
+            ["its CPU time (user + system, all threads)", f"{cpu:.1f} s"],
             ["read + flatten", f"{stages['read_s']:.2f} s"], ["floor analysis, one axis", f"{stages['analysis_one_axis_s']:.2f} s"],
             ["up axis auto (both axes)", f"{stages['up_axis_auto_s']:.2f} s"], ["scene.glb export", f"{stages['glb_export_s']:.2f} s"],
             ["renderer setup", f"{stages['renderer_setup_s']:.2f} s"],
@@ -127,12 +133,13 @@ def main() -> int:
             ["robot free space", f"{stages['free_m2']:.1f} m^2"]]
     print(markdown_table(["what", "value"], rows))
     print(out_line)
-    print(f"target: under 15 s on 2 cores -> {'met' if med < 15 else 'NOT met'} ({med:.1f} s, rounds {rounds}, "
-          f"load average {os.getloadavg()[0]:.1f}; shared machine)")
+    print(f"target: under 15 s on 2 cores -> {'met' if med < 15 else 'NOT met'} ({med:.1f} s wall, {cpu:.1f} s CPU, "
+          f"rounds {rounds}, load average {os.getloadavg()[0]:.1f}; shared machine: with a load average above the "
+          "core count the wall time mostly measures waiting, while the CPU time bounds the idle wall time)")
     write_results_json(args.json, {
         "benchmark": "scan_build", "machine": machine_info(), "load_average": list(os.getloadavg()),
-        "rates": {"scene_mesh_command_s": med, **{k: v for k, v in stages.items() if k.endswith("_s")}},
-        "ratios": {"command_s_over_target_15_s": med / 15.0}, "triangles": n, "rounds": cmd_s})
+        "rates": {"scene_mesh_command_s": med, "scene_mesh_command_cpu_s": cpu, **{k: v for k, v in stages.items() if k.endswith("_s")}},
+        "ratios": {"command_s_over_target_15_s": med / 15.0}, "triangles": n, "rounds": cmd_s, "rounds_cpu_s": cpu_s})
     return 0
 
 
