@@ -4,7 +4,8 @@ World frame: Z up, metres, floor at z = 0, yaw CCW from +X (the conventions of :
 Pipeline: ``load_preset(family) -> SceneSpec``; ``generate_layout(spec, rng) -> SceneLayout`` (pure);
 ``build_mesh(layout) -> trimesh.Scene``; ``free_space(layout, robot_radius_m) -> OccupancyGrid``;
 ``render_topdown(layout, grid)``; ``perturb_layout`` for query-time furniture moves; ``load_external`` for
-.glb/.obj/.ply scans. This package imports numpy, scipy, OpenCV and trimesh (with Pillow for its textures)
+scans (a mesh file, a folder of parts or several files; floors from :mod:`scenes.walkable`, moved objects
+from :mod:`scenes.scan_objects`); :mod:`scenes.frames` writes every scene.glb as Y-up glTF. This package imports numpy, scipy, OpenCV and trimesh (with Pillow for its textures)
 only: never pyrender, torch or covpr_sim.
 """
 
