@@ -74,10 +74,11 @@ EXTRA_HITS = "extra_hits.jsonl.gz"
 FORMAT = "covpr-bench"
 VERSION = 2
 
-EVAL_ROLES = {"none": TEST_ROLES, "avg": TEST_ROLES, "srf": TEST_ROLES,
+EVAL_ROLES = {"none": TEST_ROLES, "srf": TEST_ROLES, "avg": ("gibson_like",),
               "none-ft": ("gibson_like",), "srf-far": ("gibson_like", "sweep")}
-"""Datasets each model is evaluated on; other fusion models: gibson_like, sweep and heading; GeM models:
-gibson_like. Disabled roles are skipped."""
+"""Datasets each model is evaluated on (what the analyses need: every method of the single-agent and SRF
+models everywhere, the controls where they answer their question); other fusion models: gibson_like, sweep
+and heading; GeM models: gibson_like. Disabled roles are skipped."""
 COMPRESSED = ("avg", "srf", "srf-learned")
 """Models whose own fusion method gets the recall-versus-bytes curve (``bench.share``)."""
 
@@ -371,9 +372,18 @@ class Bench:
         write_atomic(self.out / BENCH_JSON, text)
 
     def stages(self) -> list[Stage]:
+        """Training datasets, the trainings, the test-only datasets, the evaluations, the report: each
+        dataset is generated just before it is first needed."""
         p = self.preset
-        st = [Stage(f"data-{r}", lambda r=r: self._generate(r)) for r in p.roles() if not getattr(p.datasets, r).path]
+        train_roles = list(dict.fromkeys(spec.role for spec, _ in self.runs))
+        test_roles = [r for r in p.roles() if r not in train_roles]
+
+        def data(roles: list[str]) -> list[Stage]:
+            return [Stage(f"data-{r}", lambda r=r: self._generate(r)) for r in roles if not getattr(p.datasets, r).path]
+
+        st = data(train_roles)
         st += [Stage(f"train-{spec.name(s)}", lambda spec=spec, s=s: self._train(spec, s)) for spec, s in self.runs]
+        st += data(test_roles)
         st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r))
                for spec, s in self.runs for r in spec.eval_roles(p)]
         st.append(Stage("report", self._report))
