@@ -25,6 +25,7 @@ PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster")
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
 DEVICES = ("cpu", "cuda", "auto")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,10 @@ class TrainConfig:
     """torch intra-op threads; 0 = torch's default."""
     device: str = "cpu"
     """Where the network runs: "cpu" (bit-for-bit deterministic), "cuda", or "auto" (cuda when available)."""
+    precision: str = "fp32"
+    """Training forward/backward (and descriptor-cache) arithmetic: "fp32", or "bf16" (autocast to bfloat16
+    with channels_last tensors; several times faster on CPUs with AMX / AVX-512 BF16). Weights, optimiser
+    state and evaluation stay fp32."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -110,6 +115,7 @@ class TrainConfig:
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
+        _choice("train.precision", self.precision, PRECISIONS)
         for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")

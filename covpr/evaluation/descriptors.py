@@ -13,6 +13,7 @@ import torch
 
 from ..data.reader import DatasetSplit
 from ..data.torch_data import SplitImages, load_split_images
+from ..models.precision import autocast, prepare_images
 
 
 @dataclass(frozen=True)
@@ -35,17 +36,28 @@ class Descriptors:
 
 
 @torch.no_grad()
-def embed(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 32) -> torch.Tensor:
-    """uint8 (M, 3, S, S) -> (M, D) float32 descriptors, in eval mode (BatchNorm running statistics)."""
+def embed(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 32, precision: str = "fp32",
+          rows: torch.Tensor | None = None) -> torch.Tensor:
+    """uint8 (M, 3, S, S) -> (M, D) float32 descriptors, in eval mode (BatchNorm running statistics).
+
+    rows      : optional (R,) int64 rows of ``images`` to embed -> (R, D); each batch is gathered on its own,
+                so the selection is never copied whole.
+    precision : "fp32" or "bf16" (autocast, :mod:`covpr.models.precision`); evaluation uses "fp32".
+    """
+    n = len(images) if rows is None else len(rows)
+    out = torch.empty(n, model.output_dim)
+    device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     try:
-        parts = [model(images[i:i + batch_size]).cpu() for i in range(0, len(images), batch_size)]
+        for i in range(0, n, batch_size):
+            batch = images[i:i + batch_size] if rows is None else images[rows[i:i + batch_size]]
+            with autocast(precision, device):
+                d = model(prepare_images(batch, precision))
+            out[i:i + len(d)] = d.float()
     finally:
         model.train(was_training)
-    if not parts:
-        return torch.zeros(0, model.output_dim)
-    return torch.cat(parts)
+    return out
 
 
 def compute_descriptors(model: torch.nn.Module, split: DatasetSplit, image_size: int, batch_size: int = 32,
@@ -62,7 +74,7 @@ def compute_descriptors(model: torch.nn.Module, split: DatasetSplit, image_size:
     if ego_only:
         index[:, 1:] = -1
     valid = index >= 0
-    flat = embed(model, images.agents[index[valid]], batch_size)
+    flat = embed(model, images.agents, batch_size, rows=index[valid])
     agents = torch.zeros(*index.shape, db.shape[1])
     agents[valid] = flat
     return Descriptors(db.astype(np.float32), agents.numpy(), valid.numpy())

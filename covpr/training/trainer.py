@@ -45,6 +45,7 @@ from ..errors import CheckpointError, UsageError
 from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
 from ..models.placenet import PlaceNet, build_placenet, resolve_device
+from ..models.precision import autocast, check_precision, prepare_images, prepare_model
 from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
 from .loss import triplet_loss
 from .mining import mine_query
@@ -129,8 +130,11 @@ class Trainer:
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
         self.device = resolve_device(t.device)
+        check_precision(t.precision, self.device)
+        self.precision = t.precision
         self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
                                     "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
+        prepare_model(self.model, t.precision)
         self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
                                           lr=t.lr, weight_decay=t.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
@@ -198,19 +202,28 @@ class Trainer:
     # --- one epoch ------------------------------------------------------------------------------------
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ndb, D) database and (Qt, D) training-query descriptors (fused with the training fusion)."""
-        bs = self.cfg.eval.batch_size
-        db = embed(self.model, self.images.database, bs)
+        bs, p = self.cfg.eval.batch_size, self.precision
+        db = embed(self.model, self.images.database, bs, p)
         qidx = self.images.agent_index[torch.from_numpy(self.targets.query_index)]  # (Qt, N_max+1)
         if not self.multi:
-            q = embed(self.model, self.images.agents[qidx[:, 0]], bs)
+            q = embed(self.model, self.images.agents, bs, p, rows=qidx[:, 0])
         else:
             valid = qidx >= 0
-            flat = embed(self.model, self.images.agents[qidx[valid]], bs)
+            flat = embed(self.model, self.images.agents, bs, p, rows=qidx[valid])
             agents = torch.zeros(*qidx.shape, db.shape[1])
             agents[valid] = flat
             with torch.no_grad():
                 q = self.model.fuse_agents(agents, valid)
         return db.numpy(), q.numpy()
+
+    def gather_images(self, agent_rows: torch.Tensor, db_rows: torch.Tensor) -> torch.Tensor:
+        """(na,) agent rows + (nd,) database rows -> one (na + nd, 3, S, S) uint8 batch, gathered straight
+        into one buffer (no per-part copies and concatenation), in the precision's memory format."""
+        a, d = self.images.agents, self.images.database
+        out = torch.empty((len(agent_rows) + len(db_rows), *a.shape[1:]), dtype=torch.uint8)
+        torch.index_select(a, 0, agent_rows, out=out[:len(agent_rows)])
+        torch.index_select(d, 0, db_rows, out=out[len(agent_rows):])
+        return prepare_images(out, self.precision)
 
     def train_step(self, batch: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> dict[str, Any]:
         t = self.cfg.train
@@ -232,9 +245,10 @@ class Trainer:
             qrows = qrows[:, :1]
         valid = qrows >= 0  # (b, A)
         db_rows = torch.from_numpy(np.stack([np.concatenate([[m.positive], m.negatives]) for _, m in use]))  # (b, 1+M)
-        imgs = torch.cat([self.images.agents[qrows[valid]], self.images.database[db_rows.flatten()]])
-        desc = self.model(imgs)  # one batched forward of agents + positives + negatives
         na = int(valid.sum())
+        imgs = self.gather_images(qrows[valid], db_rows.flatten())
+        with autocast(self.precision, self.device):
+            desc = self.model(imgs).float()  # one batched forward of agents + positives + negatives
         valid = valid.to(desc.device)
         agents = desc.new_zeros(*valid.shape, desc.shape[1])
         agents[valid] = desc[:na]
@@ -263,12 +277,15 @@ class Trainer:
             order = order[: t.max_queries_per_epoch]
         start = time.perf_counter()
         db_cache, q_cache = self.refresh_cache()
+        cache_time = time.perf_counter() - start
         since, n_img, losses, viol, train_time = 0, 0, [], [], 0.0
         bar = tqdm(range(0, len(order), t.batch_size), desc=f"epoch {self.epoch + 1}/{t.epochs}",
                    disable=self.progress is False if self.progress is not None else None, leave=False)
         for s in bar:
             if since >= t.cache_refresh_queries:
+                t0 = time.perf_counter()
                 db_cache, q_cache = self.refresh_cache()
+                cache_time += time.perf_counter() - t0
                 since = 0
             batch = order[s:s + t.batch_size]
             t0 = time.perf_counter()
@@ -290,7 +307,8 @@ class Trainer:
             self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
         rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
                "violating_frac": float(np.mean(viol)) if viol else 0.0, "val_recall@1": None if math.isnan(r1) else r1,
-               "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9)}
+               "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9),
+               "cache_seconds": cache_time, "step_seconds": train_time}
         self.history.append(rec)
         self._log(rec)
         save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
