@@ -26,6 +26,7 @@ FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
 AGGREGATORS = ("netvlad", "gem")
 DEVICES = ("cpu", "cuda", "auto")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,10 @@ class TrainConfig:
     scalar_lr: float = 1e-3
     """Learning rate of the single-number parameters (srf-learned's gate a and b, GeM's p): Adam moves each
     parameter by about lr per step, so at train.lr they would barely change. Follows the same schedule."""
+    precision: str = "fp32"
+    """Training forward/backward (and descriptor-cache) arithmetic: "fp32", or "bf16" (autocast to bfloat16
+    with channels_last tensors; several times faster on CPUs with AMX / AVX-512 BF16). Weights, optimiser
+    state and evaluation stay fp32."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -124,6 +129,7 @@ class TrainConfig:
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
+        _choice("train.precision", self.precision, PRECISIONS)
         for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
