@@ -41,8 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from covpr_sim.records import ConfigError as RecordsConfigError
-from covpr_sim.records import apply_overrides, dumps, from_mapping, load_toml, to_mapping, write_atomic
+from covpr_sim.config_loader import ConfigError as RecordsConfigError
+from covpr_sim.config_loader import apply_overrides, from_mapping, load_toml, to_mapping
+from covpr_sim.records import dumps, write_atomic
 
 from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from .errors import ConfigError, UsageError
@@ -150,7 +151,7 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
     if not path.is_file():
         raise ConfigError(f"--preset: {source!r} is neither a preset ({', '.join(BENCH_PRESETS)}) nor a file")
     try:
-        data = load_toml(path)
+        data = load_toml(path, "bench preset")
         data.setdefault("name", path.stem.removeprefix("bench_"))
         data = apply_overrides(data, overrides)
         preset = from_mapping(BenchPreset, data)
@@ -347,8 +348,8 @@ class Bench:
         from .evaluation.evaluate import evaluate_model, write_results
         from .evaluation.retrieval import rank_method
         from .evaluation.sweep import collaborator_subsets
+        from .models.checkpoint import load_checkpoint, load_model_state
         from .models.placenet import PlaceNet, resolve_device
-        from .training.checkpoint import load_checkpoint, load_model_state
         from .training.trainer import CKPT_DIR
 
         ckpt = self.run_dir(name) / CKPT_DIR / "best.pt"

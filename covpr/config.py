@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from covpr_sim import records
+from covpr_sim import config_loader
 
 from .errors import ConfigError
 
@@ -161,20 +161,20 @@ def _positive(name: str, value: Any) -> None:
 def config_from_dict(data: Mapping[str, Any]) -> RunConfig:
     """Build a :class:`RunConfig` from nested plain data (a parsed TOML file or a checkpoint's copy)."""
     try:
-        return records.from_mapping(RunConfig, data)
-    except records.ConfigError as e:
+        return config_loader.from_mapping(RunConfig, data)
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
 
 
 def config_to_dict(cfg: RunConfig) -> dict[str, dict[str, Any]]:
-    return records.to_mapping(cfg)
+    return config_loader.to_mapping(cfg)
 
 
 def apply_overrides(data: dict[str, dict[str, Any]], overrides: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Apply ``section.key=value`` strings to nested plain data (validated when the config is built)."""
     try:
-        return records.apply_overrides(data, overrides)
-    except records.ConfigError as e:
+        return config_loader.apply_overrides(data, overrides)
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
 
 
@@ -190,8 +190,8 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
     if not path.is_file():
         raise ConfigError(f"{source}: no such config file (or preset: {', '.join(PRESETS)})")
     try:
-        data = records.load_toml(path)
-    except records.ConfigError as e:
+        data = config_loader.load_toml(path, "training config")
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
     try:
         return config_from_dict(apply_overrides(data, overrides))
@@ -201,4 +201,4 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
 
 def dump_toml(cfg: RunConfig) -> str:
     """The resolved config as TOML text that :func:`load_config` reads back to an equal config."""
-    return records.dumps_toml(config_to_dict(cfg))
+    return config_loader.dumps_toml(config_to_dict(cfg))

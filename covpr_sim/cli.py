@@ -10,8 +10,9 @@ import sys
 
 from scenes.errors import SpecError
 
+from .config_loader import ConfigError
 from .errors import UsageError
-from .records import ConfigError, RecordError
+from .records import RecordError
 
 COMMANDS = ("scene", "render", "generate", "validate", "preview", "export")
 

@@ -47,7 +47,7 @@ def export(root: str | os.PathLike, out: str | os.PathLike, fmt: str = "vg", for
     scene_index = {sid: i for i, sid in enumerate(s for ids in manifest.splits.values() for s in ids)}
     counts: dict[str, int] = {}
     for split in manifest.splits:
-        db, groups = read_split(root, split)
+        db, groups = read_split(root, split, manifest)
         for kind, frames in (("database", db), ("queries", [g.ego for g in groups])):
             folder = out / "images" / split / kind
             folder.mkdir(parents=True, exist_ok=True)

@@ -35,7 +35,7 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
     manifest = read_manifest(root)
     if split not in manifest.splits:
         raise UsageError(f"--split: {split!r} not in this dataset; have {', '.join(manifest.splits)}")
-    db, qs = read_split(root, split)
+    db, qs = read_split(root, split, manifest)
     if not qs:
         raise UsageError(f"--split: {split!r} has no query groups")
     radius = float(manifest.spec["queries"]["positive_radius_m"])

@@ -32,22 +32,14 @@ On-disk layout (DESIGN.md section 4)
 
 from __future__ import annotations
 
-import dataclasses as _dc
 import hashlib
 import json
 import math
 import os
-import types as _types
-import typing as _typing
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
-
-try:  # Python 3.11+
-    import tomllib as _toml
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as _toml  # type: ignore[no-redef]
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -453,188 +445,60 @@ def derive_seed(seed: int, *keys: str | int) -> int:
 
 def read_manifest(root: str | os.PathLike) -> Manifest:
     """Load and check ``<root>/manifest.json``. Raises RecordError if missing (= incomplete) or invalid."""
+    return read_manifest_with_sha256(root)[0]
+
+
+def read_manifest_with_sha256(root: str | os.PathLike) -> tuple[Manifest, str]:
+    """The checked manifest and the sha256 of its bytes (what identifies a dataset, e.g. for a training run)."""
     path = Path(root) / MANIFEST_FILE
     if not path.is_file():
         raise RecordError(f"{root}: no {MANIFEST_FILE}; the dataset is missing or incomplete")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
+        raw = path.read_bytes()
+        data = json.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RecordError(f"{path}: unreadable manifest ({e})") from None
     try:
-        return Manifest.from_dict(data)
+        return Manifest.from_dict(data), hashlib.sha256(raw).hexdigest()
     except (RecordError, TypeError) as e:
         raise RecordError(f"{path}: {e}") from None
 
 
-def read_split(root: str | os.PathLike, split: str) -> tuple[list[Frame], list[QueryGroup]]:
-    """Database frames and query groups of one split, as listed in the dataset folder."""
+def read_split(root: str | os.PathLike, split: str, manifest: Manifest | None = None, *,
+               verify: bool = True) -> tuple[list[Frame], list[QueryGroup]]:
+    """Database frames and query groups of one split.
+
+    With ``verify`` (every reader but ``validate``, which reports the same problems in its own words), the
+    two record files must match the manifest (``manifest`` or the one in ``root``) first: listed, the same
+    sha256, and as many records as its counts say; a mismatch is a RecordError naming the file. Cheap: the
+    record files are small and images are not read here.
+    """
     root = Path(root)
-    db = list(iter_jsonl(root / DATABASE_JSONL.format(split=split), Frame))
-    qs = list(iter_jsonl(root / QUERIES_JSONL.format(split=split), QueryGroup))
-    return db, qs
-
-
-# --- strict loading of TOML configs into frozen dataclasses (dataset specs and training configs) -------
-#
-# One loader for every config file: unknown keys are errors that list the valid keys, values are checked
-# against the field's annotation (bool, int, float, str, tuples, nested dataclasses, ``X | None``), and
-# ``--set a.b=value`` overrides are parsed as TOML values. Field meaning lives in each dataclass docstring.
-
-
-class ConfigError(ValueError):
-    """A bad config or spec value; the message names the key (``a.b``) and what is allowed."""
-
-
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    origin = _typing.get_origin(tp)
-    if origin in (_typing.Union, _types.UnionType):
-        args = _typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
+    rels = (DATABASE_JSONL.format(split=split), QUERIES_JSONL.format(split=split))
+    if verify and manifest is None:
+        manifest = read_manifest(root)
+    if not verify:
+        manifest = None
+    if manifest is not None:
+        for rel in rels:
+            want = manifest.files.get(rel)
+            if want is None:
+                raise RecordError(f"{root / rel}: not listed in the manifest")
             try:
-                return _coerce(value, a, key)
-            except ConfigError as e:
-                errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
-    if origin is _typing.Literal:
-        allowed = _typing.get_args(tp)
-        if value not in allowed:
-            raise ConfigError(f"{key}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")
-        return value
-    if origin is tuple:
-        args = _typing.get_args(tp)
-        if isinstance(value, str) and args[0] is str:
-            value = [v.strip() for v in value.split(",") if v.strip()]  # --set eval.methods=single,srf
-        elif not isinstance(value, (list, tuple)):
-            value = [value]  # a scalar where a list is expected: a one-element list
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
-        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True)))
-    if origin is dict or tp is dict:
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{key}: expected a table, got {value!r}")
-        return dict(value)
-    if _dc.is_dataclass(tp):
-        return from_mapping(tp, value, key)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return value
-    return value
-
-
-def from_mapping(cls: type, data: Any, where: str = "") -> Any:
-    """Build dataclass ``cls`` from a mapping, strictly. Missing keys take the field defaults."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where or 'config'}: expected a table, got {data!r}")
-    hints = _typing.get_type_hints(cls)
-    fields = {f.name: f for f in _dc.fields(cls) if f.init}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        prefix = f"{where}." if where else ""
-        raise ConfigError(
-            f"{prefix}{unknown[0]}: unknown key; valid keys{(' in ' + where) if where else ''}: {', '.join(fields)}"
-        )
-    kwargs = {}
-    for name, value in data.items():
-        kwargs[name] = _coerce(value, hints[name], f"{where}.{name}" if where else name)
+                got = sha256_file(root / rel)
+            except OSError as e:
+                raise RecordError(f"{root / rel}: unreadable ({e.strerror or e})") from None
+            if got != want:
+                raise RecordError(f"{root / rel}: sha256 differs from the manifest (modified or truncated); "
+                                  "run covpr-sim validate")
     try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ConfigError(f"{where or cls.__name__}: {e}") from None
-
-
-def to_mapping(obj: Any) -> Any:
-    """Dataclass -> plain JSON/TOML data (tuples become lists)."""
-    if _dc.is_dataclass(obj):
-        return {f.name: to_mapping(getattr(obj, f.name)) for f in _dc.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [to_mapping(v) for v in obj]
-    if isinstance(obj, Mapping):
-        return {k: to_mapping(v) for k, v in obj.items()}
-    return obj
-
-
-def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    """Apply ``a.b=value`` overrides (value parsed as TOML, else taken as a string) to nested data."""
-    out = json.loads(json.dumps(data))  # deep copy of plain data
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set: expected key=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        key = key.strip()
-        try:
-            value = _toml.loads(f"v = {raw}")["v"]
-        except _toml.TOMLDecodeError:
-            value = raw
-        node = out
-        parts = key.split(".")
-        for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {key}: {p!r} is not a table")
-            node = nxt
-        node[parts[-1]] = value
-    return out
-
-
-def load_toml(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a TOML file; a missing or malformed file is a ConfigError naming it."""
-    try:
-        with open(path, "rb") as f:
-            return _toml.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except _toml.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
-
-
-def dumps_toml(data: Mapping[str, Any]) -> str:
-    """Plain data -> TOML text (tables for nested mappings; enough for our configs). None is omitted."""
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf")
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, Mapping):
-            return "{" + ", ".join(f"{json.dumps(k)} = {value(x)}" for k, x in v.items() if x is not None) + "}"
-        raise TypeError(f"cannot write {v!r} as TOML")
-
-    lines: list[str] = []
-
-    def table(prefix: str, d: Mapping[str, Any]) -> None:
-        scalars = [(k, v) for k, v in d.items() if not isinstance(v, Mapping) and v is not None]
-        subs = [(k, v) for k, v in d.items() if isinstance(v, Mapping) and v]
-        if prefix and scalars:
-            lines.append(f"[{prefix}]")
-        lines.extend(f"{k} = {value(v)}" for k, v in scalars)
-        if scalars:
-            lines.append("")
-        for k, v in subs:
-            table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", data)
-    return "\n".join(lines).rstrip() + "\n"
+        db = list(iter_jsonl(root / rels[0], Frame))
+        qs = list(iter_jsonl(root / rels[1], QueryGroup))
+    except OSError as e:
+        raise RecordError(f"{e.filename}: unreadable ({e.strerror or e})") from None
+    if manifest is not None:
+        counts = manifest.counts.get(split, {})
+        for rel, key, n in ((rels[0], "database", len(db)), (rels[1], "queries", len(qs))):
+            if counts.get(key) != n:
+                raise RecordError(f"{root / rel}: {n} records, the manifest counts {counts.get(key)!r}")
+    return db, qs

@@ -13,16 +13,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from .records import (
-    CameraIntrinsics,
-    ConfigError,
-    RecordError,
-    apply_overrides,
-    dumps,
-    from_mapping,
-    load_toml,
-    to_mapping,
-)
+from .config_loader import ConfigError, apply_overrides, from_mapping, load_toml, to_mapping
+from .records import CameraIntrinsics, RecordError, dumps
 
 
 def _check(cond: bool, key: str, allowed: str, value: Any) -> None:
@@ -261,7 +253,7 @@ class DatasetSpec:
 def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> DatasetSpec:
     """Read ``path`` strictly, apply ``--set`` overrides, check every value (mesh files must exist,
     relative to the spec file's folder). Mesh paths stay as written, so no machine path enters a dataset."""
-    data = apply_overrides(load_toml(path), overrides)
+    data = apply_overrides(load_toml(path, "dataset spec"), overrides)
     spec = from_mapping(DatasetSpec, data)
     base = os.path.dirname(os.path.abspath(path))
     for m in spec.scenes.meshes:

@@ -90,7 +90,7 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
     teams = set(spec.robots.team_size)
     for split, scene_ids in manifest.splits.items():
         try:
-            db, groups = read_split(root, split)
+            db, groups = read_split(root, split, verify=False)
         except (RecordError, OSError) as e:
             if bad(f"{split}: {e}"):
                 return problems

@@ -1,8 +1,10 @@
 """Open one split of a dataset through :mod:`covpr_sim.records` only.
 
 The reader checks the manifest (presence = complete, ``format_version``, paths that escape the dataset
-folder), that the split exists and that every record's scene belongs to it, and resolves image paths with
-:func:`covpr_sim.records.resolve_in`. Per-frame and per-query arrays live in one record
+folder), that the split exists, that its two record files (``database.jsonl``, ``queries.jsonl``) have the
+sha256 and the record counts the manifest lists (a truncated or edited file is refused, naming it), and that
+every record's scene belongs to the split; it resolves image paths with :func:`covpr_sim.records.resolve_in`.
+Images stay lazy: they are checked where they are decoded. Per-frame and per-query arrays live in one record
 (:class:`DatasetSplit`) whose subsets are taken with :meth:`DatasetSplit.take_queries` /
 :meth:`DatasetSplit.take_scenes`, so filtering can never misalign them.
 """
@@ -15,12 +17,23 @@ from pathlib import Path
 
 import numpy as np
 
-from covpr_sim.records import Frame, Manifest, QueryGroup, RecordError, read_manifest, read_split, resolve_in
+from covpr_sim.records import (
+    Frame,
+    Manifest,
+    QueryGroup,
+    RecordError,
+    read_manifest,
+    read_manifest_with_sha256,
+    read_split,
+    resolve_in,
+)
 
 
 @dataclass(frozen=True)
 class DatasetSplit:
     """One split: database frames and query groups with their poses as arrays (world frame, metres).
+
+    manifest_sha256 : sha256 of the dataset's manifest.json bytes (identifies the dataset, e.g. for --resume).
 
     database      : (Ndb,) Frame records.
     queries       : (Q,) QueryGroup records (agents[0] = ego).
@@ -35,6 +48,7 @@ class DatasetSplit:
     root: Path
     split: str
     manifest: Manifest
+    manifest_sha256: str
     scene_ids: tuple[str, ...]
     database: tuple[Frame, ...]
     queries: tuple[QueryGroup, ...]
@@ -61,12 +75,12 @@ class DatasetSplit:
     def take_scenes(self, scene_ids: tuple[str, ...]) -> DatasetSplit:
         """Only the database frames and queries of ``scene_ids`` (scene indices renumbered)."""
         keep = tuple(s for s in self.scene_ids if s in set(scene_ids))
-        return _build(self.root, self.split, self.manifest, keep,
+        return _build(self.root, self.split, self.manifest, self.manifest_sha256, keep,
                       [f for f in self.database if f.scene_id in keep], [q for q in self.queries if q.scene_id in keep])
 
 
-def _build(root: Path, split: str, manifest: Manifest, scene_ids: tuple[str, ...], db: list[Frame],
-           qs: list[QueryGroup]) -> DatasetSplit:
+def _build(root: Path, split: str, manifest: Manifest, manifest_sha256: str, scene_ids: tuple[str, ...],
+           db: list[Frame], qs: list[QueryGroup]) -> DatasetSplit:
     index = {s: i for i, s in enumerate(scene_ids)}
     for what, recs in (("database", db), ("queries", qs)):
         for r in recs:
@@ -77,7 +91,8 @@ def _build(root: Path, split: str, manifest: Manifest, scene_ids: tuple[str, ...
         return f.pose.position
 
     return DatasetSplit(
-        root=root, split=split, manifest=manifest, scene_ids=scene_ids, database=tuple(db), queries=tuple(qs),
+        root=root, split=split, manifest=manifest, manifest_sha256=manifest_sha256, scene_ids=scene_ids,
+        database=tuple(db), queries=tuple(qs),
         db_position=np.array([pos(f) for f in db], np.float64).reshape(-1, 3),
         db_scene=np.array([index[f.scene_id] for f in db], np.int64),
         query_position=np.array([pos(q.ego) for q in qs], np.float64).reshape(-1, 3),
@@ -89,13 +104,13 @@ def _build(root: Path, split: str, manifest: Manifest, scene_ids: tuple[str, ...
 def open_split(root: str | os.PathLike, split: str) -> DatasetSplit:
     """Read one split; raises RecordError when the dataset is missing, incomplete or malformed."""
     root = Path(root)
-    manifest = read_manifest(root)
+    manifest, sha = read_manifest_with_sha256(root)
     if split not in manifest.splits:
         raise RecordError(f"{root}: no split {split!r}; the dataset has {', '.join(manifest.splits) or 'none'}")
-    db, qs = read_split(root, split)
+    db, qs = read_split(root, split, manifest)
     if not db:
         raise RecordError(f"{root}/{split}: the database is empty")
-    return _build(root, split, manifest, tuple(manifest.splits[split]), db, qs)
+    return _build(root, split, manifest, sha, tuple(manifest.splits[split]), db, qs)
 
 
 def available_splits(root: str | os.PathLike) -> tuple[str, ...]:

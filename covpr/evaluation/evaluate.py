@@ -164,7 +164,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     from ..data.reader import open_split
     from ..errors import UsageError
     from ..models.placenet import PlaceNet, resolve_device
-    from ..training.checkpoint import load_checkpoint, load_model_state
+    from ..models.checkpoint import load_checkpoint, load_model_state
 
     if threshold_m is not None and not threshold_m > 0:
         raise UsageError(f"--threshold-m: must be > 0, got {threshold_m}")

@@ -17,7 +17,11 @@ split there is no validation and the last epoch is "best". The validation method
 
 Determinism: everything random draws from one ``numpy.random.Generator`` seeded by ``train.seed`` and from
 torch's seeded generator; both states are checkpointed. The descriptor cache is recomputed at the start of
-every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly.
+every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly. On the CPU every
+thread count (torch, MKL, oneDNN, faiss) is pinned to ``train.num_threads`` (0 = torch's default, written to
+the log), so two runs with the same config, data and thread count give bit-identical weights; runs with
+different thread counts round differently (see :func:`pin_threads`). A run records the sha256 of its
+dataset's manifest and ``--resume`` refuses another dataset.
 """
 
 from __future__ import annotations
@@ -44,8 +48,15 @@ from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
 from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
+from ..models.checkpoint import (
+    Checkpoint,
+    DatasetStamp,
+    check_model_matches,
+    load_checkpoint,
+    load_model_state,
+)
 from ..models.placenet import PlaceNet, build_placenet, resolve_device
-from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
+from .checkpoint import save_checkpoint
 from .loss import triplet_loss
 from .mining import mine_query
 
@@ -65,6 +76,23 @@ class TrainSummary:
 
 def eval_method_for(fusion: str) -> str:
     return "single" if fusion == "none" else fusion
+
+
+def pin_threads(n: int) -> int:
+    """Fix every CPU thread count of a run to ``n`` and return it, so that CPU training is a function of the
+    inputs and ``n`` only (bit-identical from run to run at the same ``n``).
+
+    ``torch.set_num_threads`` also switches MKL's dynamic thread adjustment off (``mkl_set_dynamic(0)``;
+    left on when it is never called, MKL may change its thread count between calls, and with it the
+    summation order), faiss's k-means gets the same count in its own OpenMP runtime (it ignores torch's),
+    and torch and oneDNN are told to use deterministic kernels. Results still differ between thread counts:
+    oneDNN and MKL split reductions by thread, so 1 and 2 threads round differently.
+    """
+    torch.set_num_threads(n)
+    faiss.omp_set_num_threads(n)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.backends.mkldnn.deterministic = True
+    return n
 
 
 def split_train_val(root: Path, cfg: RunConfig, rng: np.random.Generator) -> tuple[DatasetSplit, DatasetSplit | None]:
@@ -114,12 +142,13 @@ class Trainer:
         self.progress = progress
         t = cfg.train
         torch.manual_seed(t.seed)
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        if t.num_threads:
-            torch.set_num_threads(t.num_threads)
+        self.threads = pin_threads(t.num_threads or torch.get_num_threads())
         self.rng = np.random.default_rng(t.seed)
 
         self.train_split, self.val_split = split_train_val(self.root, cfg, self.rng)
+        self.dataset = DatasetStamp(self.train_split.manifest.name, self.train_split.manifest_sha256)
+        self.ckpt_dir = self.run_dir / CKPT_DIR
+        resume_from = self._check_resumable() if resume else None  # before the (slow) image loading
         self.targets: TrainingTargets = training_targets(self.train_split, cfg.data.pos_radius_m, cfg.data.neg_radius_m)
         if len(self.targets) == 0:
             raise UsageError(f"{self.root}: no training query has a database frame within data.pos_radius_m = "
@@ -139,13 +168,13 @@ class Trainer:
         self.best_recall = -1.0
         self.best_epoch = -1
         self.history: list[dict[str, Any]] = []
-        self.ckpt_dir = self.run_dir / CKPT_DIR
-        if resume:
-            self._resume()
+        if resume_from is not None:
+            self._resume(resume_from)
         else:
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
             write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
             (self.run_dir / LOG_JSONL).write_text("")
+            self._log({"event": "start", "threads": self.threads, "torch": torch.__version__})
             if t.init_from:
                 ck = load_checkpoint(t.init_from)
                 check_model_matches(ck, cfg)
@@ -156,9 +185,17 @@ class Trainer:
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
 
     # --- state ----------------------------------------------------------------------------------------
-    def _resume(self) -> None:
+    def _check_resumable(self) -> Checkpoint:
+        """``last.pt``, checked against this run's dataset and config."""
         path = self.ckpt_dir / "last.pt"
         ck = load_checkpoint(path)
+        if ck.dataset is None:
+            raise CheckpointError(f"{path}: records no dataset hash (written by an older covpr); start a new run")
+        if ck.dataset.manifest_sha256 != self.dataset.manifest_sha256:
+            raise CheckpointError(f"--data: {self.root} (dataset {self.dataset.name!r}, manifest sha256 "
+                                  f"{self.dataset.manifest_sha256[:12]}) is not the dataset this run was trained on "
+                                  f"({ck.dataset.name!r}, {ck.dataset.manifest_sha256[:12]}); resume with that "
+                                  "dataset or start a new run")
         a, b = dict(ck.config.__dict__), dict(self.cfg.__dict__)
         for section in ("model", "data", "train", "eval"):
             sa, sb = a[section].__dict__, b[section].__dict__
@@ -166,14 +203,21 @@ class Trainer:
                 if key != "epochs" and sa[key] != sb[key]:
                     raise CheckpointError(f"{path}: {section}.{key} is {sa[key]!r} in the run but {sb[key]!r} "
                                           "in the config; resume with the run's config.toml")
+        return ck
+
+    def _resume(self, ck: Checkpoint) -> None:
+        path = ck.path
         load_model_state(self.model, ck)
         st = ck.train_state
         if st is None:
             raise CheckpointError(f"{path}: holds no training state to resume from")
-        self.optimizer.load_state_dict(st["optimizer"])
-        self.scheduler.load_state_dict(st["scheduler"])
-        torch.set_rng_state(st["torch_rng"])
-        self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        try:  # the types were checked on loading; these fail when the contents do not fit this run
+            self.optimizer.load_state_dict(st["optimizer"])
+            self.scheduler.load_state_dict(st["scheduler"])
+            torch.set_rng_state(st["torch_rng"])
+            self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            raise CheckpointError(f"{path}: its training state does not fit this run ({type(e).__name__})") from None
         self.hardest = st["hardest"].numpy().copy()
         if self.hardest.shape != (len(self.targets), self.cfg.train.num_negatives):
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
@@ -285,7 +329,9 @@ class Trainer:
         elapsed = time.perf_counter() - start
         self.epoch += 1
         r1 = self.validate()
-        improved = math.isnan(r1) or r1 > self.best_recall
+        # a validated epoch improves on a better recall only; without validation (the dataset has none) best.pt
+        # follows the last epoch, and an epoch without validation never replaces a validated best
+        improved = r1 > self.best_recall if not math.isnan(r1) else self.best_recall < 0
         if improved:
             self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
         rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
@@ -294,10 +340,10 @@ class Trainer:
         self.history.append(rec)
         self._log(rec)
         save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
-                        self.best_recall, self.best_epoch, self.history)
+                        self.best_recall, self.best_epoch, self.history, self.dataset)
         if improved:
             save_checkpoint(self.ckpt_dir / "best.pt", self.cfg, self.model, self.epoch, self.best_recall,
-                            self.best_epoch, self.history)
+                            self.best_epoch, self.history, self.dataset)
             if self.val_split is not None:
                 write_results(self.run_dir, self.last_val,
                               {"split": self.val_split.split, "train_fusion": self.cfg.train.fusion,
@@ -305,7 +351,7 @@ class Trainer:
                               title=f"validation, epoch {self.epoch}")
         # last.pt is written last: its presence means the epoch (and best.pt) is complete
         save_checkpoint(self.ckpt_dir / "last.pt", self.cfg, self.model, self.epoch, self.best_recall,
-                        self.best_epoch, self.history, self._train_state())
+                        self.best_epoch, self.history, self.dataset, self._train_state())
         return rec
 
     def run(self) -> TrainSummary:
