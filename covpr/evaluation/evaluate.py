@@ -8,6 +8,7 @@ per-query records by any key, e.g. ``lambda r: r.condition.get("distance_bin_m")
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import defaultdict
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -22,6 +23,7 @@ from covpr_sim.records import dumps, write_atomic
 
 from ..data.reader import DatasetSplit
 from ..data.torch_data import SplitImages
+from ..models.fusion import GateParams
 from .descriptors import Descriptors, compute_descriptors
 from .recall import hits_at_k
 from .retrieval import rank_method
@@ -75,14 +77,16 @@ class EvalResult:
 
 def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequence[str],
                          ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
-                         num_clusters: int | None = None, reorder_depth: int = 25) -> EvalResult:
-    """Rank, score and record every query of ``split`` under every method (descriptors already computed)."""
+                         num_clusters: int | None = None, reorder_depth: int = 25,
+                         gate: GateParams | None = None) -> EvalResult:
+    """Rank, score and record every query of ``split`` under every method (descriptors already computed).
+    num_clusters: NetVLAD's K (srf-cluster); gate: srf-learned's (``PlaceNet.gate_params()``)."""
     ks = tuple(int(k) for k in ks)
     kmax = max(ks)
     recall: dict[str, dict[int, float]] = {}
     records: list[QueryResult] = []
     for method in methods:
-        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth)
+        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth, gate)
         hits = hits_at_k(ranked, split.query_position, split.db_position, ks, threshold_m,
                          split.query_scene, split.db_scene)
         recall[method] = {k: float(hits[:, j].mean()) if len(hits) else 0.0 for j, k in enumerate(ks)}
@@ -102,7 +106,8 @@ def evaluate_model(model: torch.nn.Module, split: DatasetSplit, methods: Sequenc
     """Embed ``split`` with ``model`` (collaborators only when a method needs them) and evaluate."""
     ego_only = all(m == "single" for m in methods)
     desc = compute_descriptors(model, split, image_size, batch_size, images, ego_only=ego_only)
-    res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth)
+    res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth,
+                               gate=model.gate_params())
     return res, desc
 
 
@@ -115,11 +120,40 @@ def group_recall(per_query: Sequence[QueryResult], key: Callable[[QueryResult], 
     return {g: {k: float(np.mean([h[j] for h in hs])) for j, k in enumerate(ks)} for g, hs in groups.items()}
 
 
+def hits_matrix(result: EvalResult, method: str) -> np.ndarray:
+    """(Q, len_K) bool hits of one method, in the split's query order."""
+    rows = [r.hits for r in result.per_query if r.method == method]
+    return np.array(rows, bool).reshape(len(rows), len(result.ks))
+
+
+def interval_records(result: EvalResult, baseline: str = "single",
+                     num_resamples: int | None = None) -> dict[str, dict[str, Any]]:
+    """method -> {"ci95": {"recall@K": [lo, hi]}, "n", "gain@K": {"mean", "ci95", "p_value", "n"}} (gains vs
+    ``baseline`` when it was evaluated): paired bootstrap over the queries of this one model."""
+    from .stats import NUM_RESAMPLES, Resample, gain_estimate, recall_estimate
+
+    rs = Resample.draw(1, result.num_queries, num_resamples or NUM_RESAMPLES, rng=0)
+    hits = {m: hits_matrix(result, m).T[:, None, :] for m in result.methods}   # (len_K, 1, Q)
+    out = {}
+    for m, h in hits.items():
+        rec: dict[str, Any] = {"n": result.num_queries,
+                               "ci95": {f"recall@{k}": list(recall_estimate(h[j], rs).to_dict()["ci95"])
+                                        for j, k in enumerate(result.ks)}}
+        if baseline in hits and m != baseline:
+            for j, k in enumerate(result.ks):
+                rec[f"gain@{k}"] = gain_estimate(h[j], hits[baseline][j], rs).to_dict()
+        out[m] = rec
+    return out
+
+
 def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ...}}, "threshold_m",
-    "num_queries", "ks", ...extra}``."""
-    methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()}}
-               for m, r in result.recall.items()}
+    """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ..., "ci95": {"recall@K":
+    [lo, hi]}, "n": Q, "gain@K": {"mean", "ci95", "p_value", "n"}}}, "threshold_m", "num_queries", "ks",
+    ...extra}``: 95% paired-bootstrap intervals over the queries, gains against ``single`` (when evaluated)
+    with the exact McNemar p-value (see :mod:`covpr.evaluation.stats`)."""
+    ci = interval_records(result) if result.num_queries else {}
+    methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()},
+                   **ci.get(m, {})} for m, r in result.recall.items()}
     out = {"methods": methods, "threshold_m": result.threshold_m, "num_queries": result.num_queries,
            "ks": list(result.ks), "per_query": PER_QUERY_JSONL}
     out.update(extra or {})
@@ -127,16 +161,28 @@ def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> 
 
 
 def markdown_table(result: EvalResult, title: str = "") -> str:
-    head = "| method | " + " | ".join(f"R@{k}" for k in result.ks) + " | " + \
+    k1 = result.ks[0]
+    ci = interval_records(result) if result.num_queries else {}
+    head = "| method | " + " | ".join(f"R@{k}" for k in result.ks) + f" | R@{k1} 95% interval | gain@{k1} vs single | " + \
         " | ".join(f"err@{k}" for k in result.ks) + " |"
     lines = [title, ""] if title else []
-    lines += [head, "|" + "---|" * (1 + 2 * len(result.ks))]
+    lines += [head, "|" + "---|" * (3 + 2 * len(result.ks))]
     for m, r in result.recall.items():
-        lines.append(f"| {m} | " + " | ".join(f"{r[k]:.3f}" for k in result.ks) + " | "
+        c = ci.get(m, {})
+        lo, hi = c.get("ci95", {}).get(f"recall@{k1}", (math.nan, math.nan))
+        g = c.get(f"gain@{k1}")
+        gain = "" if not g or g["mean"] is None else \
+            f"{g['mean']:+.3f} [{g['ci95'][0]:+.2f}, {g['ci95'][1]:+.2f}] p={g['p_value']:.2g}"
+        lines.append(f"| {m} | " + " | ".join(f"{r[k]:.3f}" for k in result.ks) + f" | [{_n(lo)}, {_n(hi)}] | {gain} | "
                      + " | ".join(f"{1 - r[k]:.3f}" for k in result.ks) + " |")
     lines.append("")
-    lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego.")
+    lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego; "
+                 "intervals: 95% bootstrap over the queries, gains paired with an exact McNemar p-value.")
     return "\n".join(lines) + "\n"
+
+
+def _n(v: float | None) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.2f}"
 
 
 def write_results(out_dir: str | os.PathLike, result: EvalResult, extra: Mapping[str, Any] | None = None,
@@ -158,31 +204,56 @@ def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
                         out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
-                        batch_size: int | None = None, device: str = "cpu") -> tuple[EvalResult, Path]:
+                        batch_size: int | None = None, device: str = "cpu",
+                        share: str | None = None) -> tuple[EvalResult, Path]:
     """Load a checkpoint (its stored config builds the model), evaluate ``methods`` on ``split`` and write
-    the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded."""
+    the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded.
+
+    share: a :mod:`covpr.evaluation.compression` spec (e.g. "pca256-int8"): collaborators' descriptors are
+    encoded and decoded before fusion, with the codec fit on the train split's database of ``data_root``."""
     from ..data.reader import open_split
     from ..errors import UsageError
-    from ..models.placenet import PlaceNet, resolve_device
     from ..models.checkpoint import load_checkpoint, load_model_state
+    from ..models.placenet import model_from_config, resolve_device
+    from .compression import compress_collaborators, fit_share_codec, parse_share
 
     if threshold_m is not None and not threshold_m > 0:
         raise UsageError(f"--threshold-m: must be > 0, got {threshold_m}")
     if batch_size is not None and batch_size <= 0:
         raise UsageError(f"--batch-size: must be > 0, got {batch_size}")
+    spec = parse_share(share) if share is not None else None
     ck = load_checkpoint(checkpoint)
     cfg = ck.config
-    model = PlaceNet(cfg.model.layer, cfg.model.num_clusters, cfg.train.fusion)
+    if cfg.model.aggregator != "netvlad" and "srf-cluster" in methods:
+        raise UsageError(f"--methods: srf-cluster needs NetVLAD cluster blocks, but {checkpoint} has "
+                         f"model.aggregator = {cfg.model.aggregator}; leave srf-cluster out")
+    model = model_from_config(cfg)
     load_model_state(model, ck)
     model.to(resolve_device(device))
     data = open_split(data_root, split)
     e = cfg.eval
     thr = e.threshold_m if threshold_m is None else float(threshold_m)
-    res, _ = evaluate_model(model, data, methods, cfg.data.image_size, e.ks, thr, batch_size or e.batch_size,
-                            e.reorder_depth)
+    bs = batch_size or e.batch_size
+    codec = fit_share_codec(spec, model, data_root, cfg.data.image_size, bs) if spec is not None else None
+    ego_only = all(m == "single" for m in methods) and not (codec is not None and codec.spec.ego)
+    desc = compress_collaborators(compute_descriptors(model, data, cfg.data.image_size, bs, ego_only=ego_only), codec)
+    res = evaluate_descriptors(desc, data, methods, e.ks, thr, model.num_clusters, e.reorder_depth,
+                               gate=model.gate_params())
     extra = {"split": split, "train_fusion": cfg.train.fusion, "checkpoint": str(checkpoint),
              "checkpoint_epoch": ck.epoch, "dataset": data.manifest.name,
-             "model": {"layer": cfg.model.layer, "num_clusters": cfg.model.num_clusters,
+             "model": {"layer": cfg.model.layer, "aggregator": cfg.model.aggregator,
+                       "num_clusters": cfg.model.num_clusters, "descriptor_dim": model.output_dim,
                        "image_size": cfg.data.image_size}}
-    path = write_results(out_dir, res, extra, title=f"{split} split, trained with fusion = {cfg.train.fusion}")
+    if spec is not None:
+        extra["share"] = {"spec": spec.text, "bytes_per_message": codec.bytes_per_message if codec else 4 * model.output_dim,
+                          "full_bytes": 4 * model.output_dim, "values": codec.values if codec else model.output_dim,
+                          "code": spec.code, "ego": "compressed" if spec.ego else "full",
+                          "fit_on": "train database of the same dataset" if spec.needs_fit else "nothing (no fit)"}
+    if "srf-learned" in methods:  # the gate it ran with: trained, or srf's initial one (cross-evaluation)
+        g = model.gate_params()
+        extra["srf_learned_gate"] = {"a": g.a, "b": g.b, "trained": model.fusion_gate is not None}
+    title = f"{split} split, trained with fusion = {cfg.train.fusion}"
+    if spec is not None:
+        title += f", collaborators share {spec.text} ({extra['share']['bytes_per_message']} bytes per message)"
+    path = write_results(out_dir, res, extra, title=title)
     return res, path

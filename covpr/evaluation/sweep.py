@@ -6,7 +6,7 @@ Everything here works from :class:`~covpr.evaluation.evaluate.QueryResult` recor
 every analysis. The one exception is :func:`collaborator_subsets`, which re-ranks the same descriptors with
 only the first ``n`` collaborators of each group (a controlled team-size curve on identical queries).
 
-Grouping keys (DESIGN.md section 4, ``QueryGroup.condition``):
+Grouping keys (docs/architecture.md section 4, ``QueryGroup.condition``):
 
 - distance: ``condition["distance_bin_m"]`` (sweep datasets label every group); without it, the largest
   ego-to-collaborator distance rounded to the nearest metre.
@@ -32,6 +32,7 @@ import numpy as np
 
 from covpr_sim.records import write_atomic
 
+from ..models.fusion import GateParams
 from .descriptors import Descriptors
 from .evaluate import EvalResult, QueryResult, group_recall
 from .recall import hits_at_k
@@ -158,7 +159,8 @@ def condition_sweeps(result: EvalResult, keys: Sequence[str] = CONDITION_KEYS) -
 def collaborator_subsets(desc: Descriptors, query_position: np.ndarray, db_position: np.ndarray,
                          query_scene: np.ndarray, db_scene: np.ndarray, methods: Sequence[str],
                          ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
-                         num_clusters: int | None = None, reorder_depth: int = 25) -> GroupedRecall:
+                         num_clusters: int | None = None, reorder_depth: int = 25,
+                         gate: GateParams | None = None) -> GroupedRecall:
     """Recall when only the first n collaborators of each group are used, n = 0..N_max, on the groups that
     have all N_max collaborators (identical queries for every n, so only the team size changes).
 
@@ -174,7 +176,7 @@ def collaborator_subsets(desc: Descriptors, query_position: np.ndarray, db_posit
         valid[:, n + 1:] = False
         d = replace(sub, valid=valid)
         for m in methods:
-            ranked = rank_method(d, m, max(ks), num_clusters, reorder_depth)
+            ranked = rank_method(d, m, max(ks), num_clusters, reorder_depth, gate)
             hits = hits_at_k(ranked, query_position[full], db_position, ks, threshold_m, query_scene[full], db_scene)
             table[m][n] = hits.mean(axis=0) if len(hits) else math.nan
     return GroupedRecall("collaborators_used", ks, tuple(range(n_max + 1)), tuple([len(full)] * (n_max + 1)), table)
@@ -196,6 +198,31 @@ def result_from_per_query(lines: Sequence[Mapping[str, Any]], ks: Sequence[int],
               for m in methods}
     nq = len({r.query_id for r in recs})
     return EvalResult(ks, float(threshold_m), nq, recall, tuple(recs))
+
+
+def distance_intervals(result: EvalResult, split, baseline: str = "single") -> dict[str, Any]:
+    """Recall and gain per distance bin with 95% paired-bootstrap intervals, ``n`` per bin, and the slope of
+    each method's per-query gain against distance (one model: the groups are resampled)."""
+    from .evaluate import hits_matrix
+    from .stats import slope_estimate
+    from .study import GroupInfo, Series, Study, grouped, resample_for
+
+    groups = tuple(GroupInfo.from_query_group(q) for q in split.queries)
+    hits = {("model", m): hits_matrix(result, m)[None] for m in result.methods}
+    study = Study(result.ks, (0,), {"sweep": groups}, {"sweep": hits})
+    rs = resample_for(study, "sweep")
+    col = np.array([g.distance_bin_m if g.distance_bin_m is not None else
+                    (None if g.distance_m is None else int(round(g.distance_m))) for g in groups], dtype=object)
+    series = [Series(m, "model", m) for m in result.methods]
+    base = Series(baseline, "model", baseline)
+    out = grouped(study, rs, "sweep", col, series, base)
+    x = np.array([np.nan if v is None else float(v) for v in col])
+    ok = np.isfinite(x)
+    out["slope"] = {f"@{k}": {m: slope_estimate(study.get("sweep", "model", m, k),
+                                                 study.get("sweep", "model", baseline, k), x, rs, ok).to_dict()
+                              for m in result.methods if m != baseline} for k in result.ks}
+    out["slope_units"] = "gain (recall fraction) per metre of inter-robot distance"
+    return out
 
 
 # --- covpr sweep ----------------------------------------------------------------------------------------
@@ -235,8 +262,9 @@ def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike
     ``metrics.json`` / ``per_query.jsonl`` (the eval format), ``sweep.md``, ``gain_heatmap.png``,
     ``recall_vs_distance.png`` and, last and atomically, ``sweep.json``. Returns (result, sweep.json)."""
     from .. import plots
+    from ..data.reader import open_split
     from ..errors import UsageError
-    from .evaluate import evaluate_checkpoint
+    from .evaluate import evaluate_checkpoint, interval_records
 
     methods = tuple(methods)
     if baseline not in methods:
@@ -250,15 +278,25 @@ def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike
                          "a distance sweep needs collaborators (e.g. datasets/sweep.toml)")
     s = SweepResult(res, dist, baseline)
     write_atomic(out / SWEEP_MD, sweep_markdown(s, f"Distance sweep: {Path(str(checkpoint)).name} on {split}"))
+    intervals = distance_intervals(res, open_split(data_root, split), baseline)
     gains = dist.gain(baseline)
+
+    def trio(table):
+        out_ = {}
+        for m, byk in table.items():
+            cols = [[(r["mean"], r["ci95"][0], r["ci95"][1]) for r in byk[f"@{k}"]] for k in res.ks]
+            a = np.array(cols, dtype=float)          # (len_K, G, 3), None -> nan
+            out_[m] = tuple(a[:, :, i].T for i in range(3))
+        return out_
+
     if gains:
-        plots.gain_heatmap({m: (g, None) for m, g in gains.items()}, dist.values, dist.ks, out / "gain_heatmap.png")
-    plots.recall_vs_distance({m: (r, None) for m, r in dist.recall.items()}, dist.values, dist.ks,
-                             out / "recall_vs_distance.png")
+        plots.gain_heatmap(trio(intervals["gain"]), dist.values, dist.ks, out / "gain_heatmap.png")
+    plots.recall_vs_distance(trio(intervals["recall"]), dist.values, dist.ks, out / "recall_vs_distance.png")
     doc = {"checkpoint": str(checkpoint), "data": str(data_root), "split": split, "baseline": baseline,
            "threshold_m": res.threshold_m, "num_queries": res.num_queries, "ks": list(res.ks),
            "overall": {m: {f"recall@{k}": v for k, v in r.items()} for m, r in res.recall.items()},
-           "distance": dist.to_dict(baseline),
+           "overall_intervals": interval_records(res, baseline),
+           "distance": intervals,
            "plots": {"gain_heatmap": "gain_heatmap.png" if gains else None,
                      "recall_vs_distance": "recall_vs_distance.png"}}
     write_atomic(out / SWEEP_JSON, json.dumps(doc, indent=2) + "\n")
