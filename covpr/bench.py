@@ -51,8 +51,9 @@ from typing import Any
 
 import numpy as np
 
-from covpr_sim.records import ConfigError as RecordsConfigError
-from covpr_sim.records import apply_overrides, dumps, from_mapping, load_toml, to_mapping, write_atomic
+from covpr_sim.config_loader import ConfigError as RecordsConfigError
+from covpr_sim.config_loader import apply_overrides, from_mapping, load_toml, to_mapping
+from covpr_sim.records import dumps, write_atomic
 
 from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from .errors import ConfigError, UsageError
@@ -243,7 +244,7 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
     if not path.is_file():
         raise ConfigError(f"--preset: {source!r} is neither a preset ({', '.join(BENCH_PRESETS)}) nor a file")
     try:
-        data = load_toml(path)
+        data = load_toml(path, "bench preset")
         data.setdefault("name", path.stem.removeprefix("bench_"))
         data = apply_overrides(data, overrides)
         preset = from_mapping(BenchPreset, data)
@@ -448,8 +449,8 @@ class Bench:
 
     # --- evaluation ---------------------------------------------------------------------------------
     def _load_model(self, run: str):
+        from .models.checkpoint import load_checkpoint
         from .models.placenet import resolve_device
-        from .training.checkpoint import load_checkpoint
         from .training.trainer import CKPT_DIR
 
         ck = load_checkpoint(self.run_dir(run) / CKPT_DIR / "best.pt")
@@ -674,8 +675,8 @@ class Bench:
 
 def _model_from_checkpoint(ck):
     """The PlaceNet a checkpoint's stored config describes, with its weights."""
+    from .models.checkpoint import load_model_state
     from .models.placenet import model_from_config
-    from .training.checkpoint import load_model_state
 
     model = model_from_config(ck.config)
     load_model_state(model, ck)

@@ -213,8 +213,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     encoded and decoded before fusion, with the codec fit on the train split's database of ``data_root``."""
     from ..data.reader import open_split
     from ..errors import UsageError
+    from ..models.checkpoint import load_checkpoint, load_model_state
     from ..models.placenet import model_from_config, resolve_device
-    from ..training.checkpoint import load_checkpoint, load_model_state
     from .compression import compress_collaborators, fit_share_codec, parse_share
 
     if threshold_m is not None and not threshold_m > 0:
