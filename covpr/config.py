@@ -17,19 +17,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from covpr_sim import records
+from covpr_sim import config_loader
 
 from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
-FUSIONS = ("none", "avg", "srf", "srf-cluster")
-EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
+FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
+EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
+AGGREGATORS = ("netvlad", "gem")
 DEVICES = ("cpu", "cuda", "auto")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The network. Descriptor dimension D = num_clusters x (256 for layer3, 512 for layer4)."""
+    """The network. Descriptor dimension D = num_clusters x (256 for layer3, 512 for layer4) for NetVLAD,
+    gem_dim for GeM."""
 
     layer: str = "layer4"
     """Last ResNet18 stage kept: "layer3" (256 channels, faster on CPU) or "layer4" (512, the paper's)."""
@@ -37,10 +40,17 @@ class ModelConfig:
     """NetVLAD clusters K."""
     weights: str = "none"
     """Backbone initialisation: "none" (random), "imagenet" (downloaded only when asked) or a file path."""
+    aggregator: str = "netvlad"
+    """Pooling of the backbone's feature map: "netvlad" (k-means initialised) or "gem" (learned-p generalised
+    mean + a linear projection to gem_dim; has no cluster blocks, so no srf-cluster)."""
+    gem_dim: int = 256
+    """GeM only: output size of the linear projection = descriptor dimension D."""
 
     def __post_init__(self) -> None:
         _choice("model.layer", self.layer, ("layer3", "layer4"))
         _positive("model.num_clusters", self.num_clusters)
+        _choice("model.aggregator", self.aggregator, AGGREGATORS)
+        _positive("model.gem_dim", self.gem_dim)
 
 
 @dataclass(frozen=True)
@@ -71,7 +81,8 @@ class TrainConfig:
     """Triplet training with hard-negative mining (NetVLAD protocol)."""
 
     fusion: str = "none"
-    """Query descriptor during training: "none" (single agent, ego only), "avg", "srf" or "srf-cluster"."""
+    """Query descriptor during training: "none" (single agent, ego only), "avg", "srf", "srf-cluster" or
+    "srf-learned" (srf with a learned gate, trained end to end)."""
     init_from: str = ""
     """Checkpoint to start from (e.g. a single-agent run's best.pt for a multi-agent run); "" = none."""
     epochs: int = 30
@@ -100,6 +111,13 @@ class TrainConfig:
     """torch intra-op threads; 0 = torch's default."""
     device: str = "cpu"
     """Where the network runs: "cpu" (bit-for-bit deterministic), "cuda", or "auto" (cuda when available)."""
+    scalar_lr: float = 1e-3
+    """Learning rate of the single-number parameters (srf-learned's gate a and b, GeM's p): Adam moves each
+    parameter by about lr per step, so at train.lr they would barely change. Follows the same schedule."""
+    precision: str = "fp32"
+    """Training forward/backward (and descriptor-cache) arithmetic: "fp32", or "bf16" (autocast to bfloat16
+    with channels_last tensors; several times faster on CPUs with AMX / AVX-512 BF16). Weights, optimiser
+    state and evaluation stay fp32."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -107,9 +125,11 @@ class TrainConfig:
                   "cache_refresh_queries", "kmeans_images", "kmeans_features_per_image", "kmeans_iters"):
             _positive(f"train.{f}", getattr(self, f))
         _positive("train.lr", self.lr)
+        _positive("train.scalar_lr", self.scalar_lr)
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
+        _choice("train.precision", self.precision, PRECISIONS)
         for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
@@ -147,6 +167,11 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
+    def __post_init__(self) -> None:
+        if self.model.aggregator == "gem" and self.train.fusion == "srf-cluster":
+            raise ConfigError("train.fusion: srf-cluster needs NetVLAD cluster blocks; model.aggregator = gem "
+                              "has none (use srf, srf-learned or avg)")
+
 
 def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
     if value not in allowed:
@@ -161,20 +186,20 @@ def _positive(name: str, value: Any) -> None:
 def config_from_dict(data: Mapping[str, Any]) -> RunConfig:
     """Build a :class:`RunConfig` from nested plain data (a parsed TOML file or a checkpoint's copy)."""
     try:
-        return records.from_mapping(RunConfig, data)
-    except records.ConfigError as e:
+        return config_loader.from_mapping(RunConfig, data)
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
 
 
 def config_to_dict(cfg: RunConfig) -> dict[str, dict[str, Any]]:
-    return records.to_mapping(cfg)
+    return config_loader.to_mapping(cfg)
 
 
 def apply_overrides(data: dict[str, dict[str, Any]], overrides: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Apply ``section.key=value`` strings to nested plain data (validated when the config is built)."""
     try:
-        return records.apply_overrides(data, overrides)
-    except records.ConfigError as e:
+        return config_loader.apply_overrides(data, overrides)
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
 
 
@@ -190,8 +215,8 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
     if not path.is_file():
         raise ConfigError(f"{source}: no such config file (or preset: {', '.join(PRESETS)})")
     try:
-        data = records.load_toml(path)
-    except records.ConfigError as e:
+        data = config_loader.load_toml(path, "training config")
+    except config_loader.ConfigError as e:
         raise ConfigError(str(e)) from None
     try:
         return config_from_dict(apply_overrides(data, overrides))
@@ -201,4 +226,4 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
 
 def dump_toml(cfg: RunConfig) -> str:
     """The resolved config as TOML text that :func:`load_config` reads back to an equal config."""
-    return records.dumps_toml(config_to_dict(cfg))
+    return config_loader.dumps_toml(config_to_dict(cfg))

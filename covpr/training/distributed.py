@@ -109,7 +109,10 @@ class DistContext:
             return
         with torch.no_grad():
             for t in [*model.parameters(), *model.buffers()]:
-                torch.distributed.broadcast(t.data, src=0)
+                buf = t.data.contiguous()  # channels_last weights (bf16 precision) are not contiguous
+                torch.distributed.broadcast(buf, src=0)
+                if buf.data_ptr() != t.data.data_ptr():
+                    t.data.copy_(buf)
 
     # --- one training step ------------------------------------------------------------------------
     def share(self, items: Sequence[T]) -> tuple[list[T], float]:
@@ -153,24 +156,29 @@ class DistContext:
         return tuple(float(x) for x in flat[at:].tolist())
 
     # --- the hard-negative cache ------------------------------------------------------------------
-    def embed(self, model: torch.nn.Module, images: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """uint8 (M, 3, S, S) -> (M, D) float32 descriptors on CPU, each rank embedding its run of whole
-        batches (so each batch is the one a single process would embed) and all ranks gathering them."""
+    def embed(self, model: torch.nn.Module, images: torch.Tensor, batch_size: int, precision: str = "fp32",
+              rows: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`covpr.evaluation.descriptors.embed` ((M, D) float32 on CPU, M = len(rows or images)), each
+        rank embedding its run of whole batches (so each batch is the one a single process would embed) and
+        all ranks gathering them."""
         if not self.active:
-            return _embed(model, images, batch_size)
-        n = len(images)
+            return _embed(model, images, batch_size, precision, rows=rows)
+        n = len(images) if rows is None else len(rows)
         batches = math.ceil(n / batch_size)
         cut = np.linspace(0, batches, self.world_size + 1).round().astype(int)
-        rows = [(min(a * batch_size, n), min(b * batch_size, n)) for a, b in zip(cut[:-1], cut[1:], strict=True)]
-        lo, hi = rows[self.rank]
-        mine = _embed(model, images[lo:hi], batch_size)  # (hi - lo, D)
-        most = max(b - a for a, b in rows)
+        spans = [(min(a * batch_size, n), min(b * batch_size, n)) for a, b in zip(cut[:-1], cut[1:], strict=True)]
+        lo, hi = spans[self.rank]
+        if rows is None:
+            mine = _embed(model, images[lo:hi], batch_size, precision)  # (hi - lo, D)
+        else:
+            mine = _embed(model, images, batch_size, precision, rows=rows[lo:hi])
+        most = max(b - a for a, b in spans)
         dev = self._comm_device()
         padded = torch.zeros(most, model.output_dim, device=dev)
         padded[: hi - lo] = mine.to(dev)
         gathered = [torch.empty_like(padded) for _ in range(self.world_size)]
         torch.distributed.all_gather(gathered, padded)
-        return torch.cat([g[: b - a].cpu() for g, (a, b) in zip(gathered, rows, strict=True)])
+        return torch.cat([g[: b - a].cpu() for g, (a, b) in zip(gathered, spans, strict=True)])
 
     def _comm_device(self) -> torch.device:
         return torch.device("cuda", self.local_rank) if self.backend == "nccl" else torch.device("cpu")

@@ -17,7 +17,11 @@ split there is no validation and the last epoch is "best". The validation method
 
 Determinism: everything random draws from one ``numpy.random.Generator`` seeded by ``train.seed`` and from
 torch's seeded generator; both states are checkpointed. The descriptor cache is recomputed at the start of
-every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly.
+every epoch, so an epoch boundary carries no cache state and ``--resume`` continues exactly. On the CPU every
+thread count (torch, MKL, oneDNN, faiss) is pinned to ``train.num_threads`` (0 = torch's default, written to
+the log), so two runs with the same config, data and thread count give bit-identical weights; runs with
+different thread counts round differently (see :func:`pin_threads`). A run records the sha256 of its
+dataset's manifest and ``--resume`` refuses another dataset.
 
 Data-parallel (``torchrun --nproc-per-node N -m covpr train ...``): the same loop on every rank with small
 hooks (``self.dist``) that shard the cache embedding and each step's queries, sum gradients, and let rank 0
@@ -47,8 +51,16 @@ from ..data.reader import DatasetSplit, available_splits, open_split
 from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
 from ..evaluation.evaluate import evaluate_model, write_results
-from ..models.placenet import PlaceNet, build_placenet, resolve_device
-from .checkpoint import check_model_matches, load_checkpoint, load_model_state, save_checkpoint
+from ..models.checkpoint import (
+    Checkpoint,
+    DatasetStamp,
+    check_model_matches,
+    load_checkpoint,
+    load_model_state,
+)
+from ..models.placenet import PlaceNet, model_from_config, resolve_device
+from ..models.precision import autocast, check_precision, prepare_images, prepare_model
+from .checkpoint import save_checkpoint
 from .distributed import SINGLE, DistContext
 from .loss import triplet_loss
 from .mining import mine_query
@@ -69,6 +81,23 @@ class TrainSummary:
 
 def eval_method_for(fusion: str) -> str:
     return "single" if fusion == "none" else fusion
+
+
+def pin_threads(n: int) -> int:
+    """Fix every CPU thread count of a run to ``n`` and return it, so that CPU training is a function of the
+    inputs and ``n`` only (bit-identical from run to run at the same ``n``).
+
+    ``torch.set_num_threads`` also switches MKL's dynamic thread adjustment off (``mkl_set_dynamic(0)``;
+    left on when it is never called, MKL may change its thread count between calls, and with it the
+    summation order), faiss's k-means gets the same count in its own OpenMP runtime (it ignores torch's),
+    and torch and oneDNN are told to use deterministic kernels. Results still differ between thread counts:
+    oneDNN and MKL split reductions by thread, so 1 and 2 threads round differently.
+    """
+    torch.set_num_threads(n)
+    faiss.omp_set_num_threads(n)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.backends.mkldnn.deterministic = True
+    return n
 
 
 def split_train_val(root: Path, cfg: RunConfig, rng: np.random.Generator) -> tuple[DatasetSplit, DatasetSplit | None]:
@@ -119,12 +148,13 @@ class Trainer:
         self.progress = progress if dist.is_main else False
         t = cfg.train
         torch.manual_seed(t.seed)
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        if t.num_threads:
-            torch.set_num_threads(t.num_threads)
+        self.threads = pin_threads(t.num_threads or torch.get_num_threads())
         self.rng = np.random.default_rng(t.seed)
 
         self.train_split, self.val_split = split_train_val(self.root, cfg, self.rng)
+        self.dataset = DatasetStamp(self.train_split.manifest.name, self.train_split.manifest_sha256)
+        self.ckpt_dir = self.run_dir / CKPT_DIR
+        resume_from = self._check_resumable() if resume else None  # before the (slow) image loading
         self.targets: TrainingTargets = training_targets(self.train_split, cfg.data.pos_radius_m, cfg.data.neg_radius_m)
         if len(self.targets) == 0:
             raise UsageError(f"{self.root}: no training query has a database frame within data.pos_radius_m = "
@@ -134,30 +164,35 @@ class Trainer:
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
         self.device = dist.device_for(resolve_device(t.device))
-        self.model = build_placenet(cfg.model.layer, cfg.model.num_clusters, t.fusion,
-                                    "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
-        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
-                                          lr=t.lr, weight_decay=t.weight_decay)
+        check_precision(t.precision, self.device)
+        self.precision = t.precision
+        self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
+        prepare_model(self.model, t.precision)
+        scalars = {id(p) for p in self.model.scalar_parameters()}
+        groups = [{"params": [p for p in self.model.parameters() if p.requires_grad and id(p) not in scalars]}]
+        if scalars:  # srf-learned's gate, GeM's p: their own learning rate (see train.scalar_lr)
+            groups.append({"params": self.model.scalar_parameters(), "lr": t.scalar_lr, "weight_decay": 0.0})
+        self.optimizer = torch.optim.Adam(groups, lr=t.lr, weight_decay=t.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
         self.hardest = np.full((len(self.targets), t.num_negatives), -1, np.int64)
         self.epoch = 0
         self.best_recall = -1.0
         self.best_epoch = -1
         self.history: list[dict[str, Any]] = []
-        self.ckpt_dir = self.run_dir / CKPT_DIR
-        if resume:
-            self._resume()
+        if resume_from is not None:
+            self._resume(resume_from)
         else:
             if dist.is_main:
                 self.ckpt_dir.mkdir(parents=True, exist_ok=True)
                 write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
                 (self.run_dir / LOG_JSONL).write_text("")
+            self._log({"event": "start", "threads": self.threads, "torch": torch.__version__})
             if t.init_from:
                 ck = dist.on_main(load_checkpoint, t.init_from)
                 check_model_matches(ck, cfg)
-                load_model_state(self.model, ck)
+                load_model_state(self.model, ck, fusion_params="init")  # a fusion's own gate starts fresh
                 self._log({"event": "init_from", "checkpoint": str(t.init_from), "source_fusion": ck.config.train.fusion})
-            else:
+            elif cfg.model.aggregator == "netvlad":  # GeM needs no data-driven initialisation
                 alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
         if dist.active:
@@ -165,9 +200,17 @@ class Trainer:
             self._log(dist.describe(t.batch_size, t.lr))
 
     # --- state ----------------------------------------------------------------------------------------
-    def _resume(self) -> None:
+    def _check_resumable(self) -> Checkpoint:
+        """``last.pt``, checked against this run's dataset and config."""
         path = self.ckpt_dir / "last.pt"
         ck = self.dist.on_main(load_checkpoint, path)
+        if ck.dataset is None:
+            raise CheckpointError(f"{path}: records no dataset hash (written by an older covpr); start a new run")
+        if ck.dataset.manifest_sha256 != self.dataset.manifest_sha256:
+            raise CheckpointError(f"--data: {self.root} (dataset {self.dataset.name!r}, manifest sha256 "
+                                  f"{self.dataset.manifest_sha256[:12]}) is not the dataset this run was trained on "
+                                  f"({ck.dataset.name!r}, {ck.dataset.manifest_sha256[:12]}); resume with that "
+                                  "dataset or start a new run")
         a, b = dict(ck.config.__dict__), dict(self.cfg.__dict__)
         for section in ("model", "data", "train", "eval"):
             sa, sb = a[section].__dict__, b[section].__dict__
@@ -175,14 +218,21 @@ class Trainer:
                 if key != "epochs" and sa[key] != sb[key]:
                     raise CheckpointError(f"{path}: {section}.{key} is {sa[key]!r} in the run but {sb[key]!r} "
                                           "in the config; resume with the run's config.toml")
+        return ck
+
+    def _resume(self, ck: Checkpoint) -> None:
+        path = ck.path
         load_model_state(self.model, ck)
         st = ck.train_state
         if st is None:
             raise CheckpointError(f"{path}: holds no training state to resume from")
-        self.optimizer.load_state_dict(st["optimizer"])
-        self.scheduler.load_state_dict(st["scheduler"])
-        torch.set_rng_state(st["torch_rng"])
-        self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        try:  # the types were checked on loading; these fail when the contents do not fit this run
+            self.optimizer.load_state_dict(st["optimizer"])
+            self.scheduler.load_state_dict(st["scheduler"])
+            torch.set_rng_state(st["torch_rng"])
+            self.rng.bit_generator.state = json.loads(st["numpy_rng"])
+        except (KeyError, ValueError, TypeError, RuntimeError) as e:
+            raise CheckpointError(f"{path}: its training state does not fit this run ({type(e).__name__})") from None
         self.hardest = st["hardest"].numpy().copy()
         if self.hardest.shape != (len(self.targets), self.cfg.train.num_negatives):
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
@@ -210,19 +260,28 @@ class Trainer:
     # --- one epoch ------------------------------------------------------------------------------------
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ndb, D) database and (Qt, D) training-query descriptors (fused with the training fusion)."""
-        bs = self.cfg.eval.batch_size
-        db = self.dist.embed(self.model, self.images.database, bs)
+        bs, p = self.cfg.eval.batch_size, self.precision
+        db = self.dist.embed(self.model, self.images.database, bs, p)
         qidx = self.images.agent_index[torch.from_numpy(self.targets.query_index)]  # (Qt, N_max+1)
         if not self.multi:
-            q = self.dist.embed(self.model, self.images.agents[qidx[:, 0]], bs)
+            q = self.dist.embed(self.model, self.images.agents, bs, p, rows=qidx[:, 0])
         else:
             valid = qidx >= 0
-            flat = self.dist.embed(self.model, self.images.agents[qidx[valid]], bs)
+            flat = self.dist.embed(self.model, self.images.agents, bs, p, rows=qidx[valid])
             agents = torch.zeros(*qidx.shape, db.shape[1])
             agents[valid] = flat
             with torch.no_grad():
                 q = self.model.fuse_agents(agents, valid)
         return db.numpy(), q.numpy()
+
+    def gather_images(self, agent_rows: torch.Tensor, db_rows: torch.Tensor) -> torch.Tensor:
+        """(na,) agent rows + (nd,) database rows -> one (na + nd, 3, S, S) uint8 batch, gathered straight
+        into one buffer (no per-part copies and concatenation), in the precision's memory format."""
+        a, d = self.images.agents, self.images.database
+        out = torch.empty((len(agent_rows) + len(db_rows), *a.shape[1:]), dtype=torch.uint8)
+        torch.index_select(a, 0, agent_rows, out=out[:len(agent_rows)])
+        torch.index_select(d, 0, db_rows, out=out[len(agent_rows):])
+        return prepare_images(out, self.precision)
 
     def train_step(self, batch: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> dict[str, Any]:
         t = self.cfg.train
@@ -245,9 +304,10 @@ class Trainer:
             qrows = qrows[:, :1]
         valid = qrows >= 0  # (b, A)
         db_rows = torch.from_numpy(np.stack([np.concatenate([[m.positive], m.negatives]) for _, m in use]))  # (b, 1+M)
-        imgs = torch.cat([self.images.agents[qrows[valid]], self.images.database[db_rows.flatten()]])
-        desc = self.model(imgs)  # one batched forward of agents + positives + negatives
         na = int(valid.sum())
+        imgs = self.gather_images(qrows[valid], db_rows.flatten())
+        with autocast(self.precision, self.device):
+            desc = self.model(imgs).float()  # one batched forward of agents + positives + negatives
         valid = valid.to(desc.device)
         agents = desc.new_zeros(*valid.shape, desc.shape[1])
         agents[valid] = desc[:na]
@@ -277,12 +337,15 @@ class Trainer:
             order = order[: t.max_queries_per_epoch]
         start = time.perf_counter()
         db_cache, q_cache = self.refresh_cache()
+        cache_time = time.perf_counter() - start
         since, n_img, losses, viol, train_time = 0, 0, [], [], 0.0
         bar = tqdm(range(0, len(order), t.batch_size), desc=f"epoch {self.epoch + 1}/{t.epochs}",
                    disable=self.progress is False if self.progress is not None else None, leave=False)
         for s in bar:
             if since >= t.cache_refresh_queries:
+                t0 = time.perf_counter()
                 db_cache, q_cache = self.refresh_cache()
+                cache_time += time.perf_counter() - t0
                 since = 0
             batch = order[s:s + t.batch_size]
             t0 = time.perf_counter()
@@ -299,21 +362,24 @@ class Trainer:
         elapsed = time.perf_counter() - start
         self.epoch += 1
         r1 = self.dist.on_main(self.validate)
-        improved = math.isnan(r1) or r1 > self.best_recall
+        # a validated epoch improves on a better recall only; without validation (the dataset has none) best.pt
+        # follows the last epoch, and an epoch without validation never replaces a validated best
+        improved = r1 > self.best_recall if not math.isnan(r1) else self.best_recall < 0
         if improved:
             self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
         rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
                "violating_frac": float(np.mean(viol)) if viol else 0.0, "val_recall@1": None if math.isnan(r1) else r1,
-               "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9)}
+               "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9),
+               "cache_seconds": cache_time, "step_seconds": train_time}
         self.history.append(rec)
         self._log(rec)
         if not self.dist.is_main:
             return rec
         save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
-                        self.best_recall, self.best_epoch, self.history)
+                        self.best_recall, self.best_epoch, self.history, self.dataset)
         if improved:
             save_checkpoint(self.ckpt_dir / "best.pt", self.cfg, self.model, self.epoch, self.best_recall,
-                            self.best_epoch, self.history)
+                            self.best_epoch, self.history, self.dataset)
             if self.val_split is not None:
                 write_results(self.run_dir, self.last_val,
                               {"split": self.val_split.split, "train_fusion": self.cfg.train.fusion,
@@ -321,7 +387,7 @@ class Trainer:
                               title=f"validation, epoch {self.epoch}")
         # last.pt is written last: its presence means the epoch (and best.pt) is complete
         save_checkpoint(self.ckpt_dir / "last.pt", self.cfg, self.model, self.epoch, self.best_recall,
-                        self.best_epoch, self.history, self._train_state())
+                        self.best_epoch, self.history, self.dataset, self._train_state())
         return rec
 
     def run(self) -> TrainSummary:
