@@ -104,10 +104,28 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
     return True
 
 
+SCRATCH_PREFIX = "covpr-unit-"
+
+
+def _remove_orphan_scratch() -> None:
+    """Scratch folders of task processes that died (a killed worker never runs its cleanup)."""
+    for p in Path(tempfile.gettempdir()).glob(f"{SCRATCH_PREFIX}*-*"):
+        pid = p.name[len(SCRATCH_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+        except PermissionError:
+            pass  # another user's live process
+
+
 def _run_unit_on_worker(fn: Callable[..., dict[str, Any]], driver_out: str, *args: Any) -> tuple[dict, dict, str]:
     """Ray task body: ``fn(*args)`` with ``driver_out`` replaced by a scratch folder; returns (result,
     {relative path: bytes} of exactly the files the result lists, this worker's covpr version)."""
-    scratch = tempfile.mkdtemp(prefix="covpr-unit-")
+    _remove_orphan_scratch()
+    scratch = tempfile.mkdtemp(prefix=f"{SCRATCH_PREFIX}{os.getpid()}-")
     try:
         result = fn(*[scratch if a == driver_out else a for a in args])
         root = Path(scratch)

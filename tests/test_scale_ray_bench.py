@@ -24,7 +24,8 @@ def smoke_overrides(tmp: Path) -> list[str]:
     write_synthetic_dataset(tmp / "team", scenes={"test": 1}, queries_per_scene=8, max_collaborators=3,
                             max_distance_m=2.0, **syn)
     sets = {
-        "bench.fusions": '["srf"]', "bench.equal_training": "false", "bench.far_training": "false",
+        "bench.fusions": '["srf"]', "bench.methods": '["single", "reorder", "srf", "srf-cluster"]',
+        "bench.gem_fusions": "[]", "bench.share": "[]", "bench.equal_training": "false", "bench.far_training": "false",
         "bench.bootstrap": "200", "bench.qualitative": "2", "bench.failures": "2", "bench.shown": "2",
         "bench.workers": "1",
         "training.data": "{image_size = 32}",
