@@ -149,6 +149,8 @@ def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str)
 
 def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str, db: list[Pose]) -> dict[str, Any]:
     """Render database frames [start, stop) or query groups [start, stop) of one scene and write them."""
+    from .render.view import render_view
+
     db_xy = np.array([[p.x_m, p.y_m] for p in db]).reshape(-1, 2)
     _, renderer, placer = _scene_runtime(spec, unit, mesh_base_dir, db_xy)
     hashes: dict[str, str] = {}
@@ -157,7 +159,7 @@ def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str
     if unit.kind == "db":
         for k in range(unit.start, unit.stop):
             fid = f"{sid}_d{k:05d}"
-            res = renderer.render(db[k], depth=spec.depth)
+            res = render_view(renderer, db[k:k + 1], 0, depth=spec.depth)
             rgb = DATABASE_RGB.format(split=split, scene_id=sid, frame_id=fid)
             write_bytes(out, rgb, encode_rgb_png(res.rgb), hashes)
             depth = None

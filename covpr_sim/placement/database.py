@@ -48,7 +48,7 @@ def trajectory_poses(grid, spec: DatabaseSpec, camera: CameraSpec, rng: np.rando
         while length < spec.trajectory_length_m and guard < 20:
             guard += 1
             goal = cells[rng.integers(len(cells))]
-            seg = _shortest_path(grid, path[-1], grid.cell_to_world(goal[None])[0])
+            seg = shortest_path(grid, path[-1], grid.cell_to_world(goal[None])[0])
             for p in seg[1:]:
                 length += float(np.hypot(*(p - path[-1])))
                 path.append(p)
@@ -63,7 +63,7 @@ def trajectory_poses(grid, spec: DatabaseSpec, camera: CameraSpec, rng: np.rando
     return poses
 
 
-def _shortest_path(grid, a_xy: np.ndarray, b_xy: np.ndarray) -> list[np.ndarray]:
+def shortest_path(grid, a_xy: np.ndarray, b_xy: np.ndarray) -> list[np.ndarray]:
     """World points along a shortest free-space path from a to b (descending b's distance field)."""
     dist = grid.geodesic_from(np.asarray(b_xy, dtype=float))
     r, c = grid.world_to_cell(np.asarray(a_xy, dtype=float)[None])[0]

@@ -209,11 +209,12 @@ class GroupPlacer:
             if any(math.hypot(xy[0] - o.x_m, xy[1] - o.y_m) < min_sep for o in poses):
                 continue
             occluders.append((round(xy[0], 4), round(xy[1], 4), round(float(rng.uniform(-math.pi, math.pi)), 6)))
+        from ..render.view import Appearance, render_view
+
+        look = Appearance(app.light_scale, app.light_tint, variant == "moved", tuple(occluders))
         rgbs, depths = [], []
-        for k, p in enumerate(poses):
-            others = [o for j, o in enumerate(poses) if j != k] if spec.robots.bodies else []
-            res = self.renderer.render(p, robots=others, occluders=occluders, light_scale=app.light_scale,
-                                       light_tint=app.light_tint, variant=variant)
+        for k in range(len(poses)):
+            res = render_view(self.renderer, poses, k, look, bodies=spec.robots.bodies)
             rgbs.append(res.rgb)
             depths.append(res.depth_m)
         sees = sees_matrix(poses, depths, self.body_points, self.intr)

@@ -41,28 +41,36 @@ def visible_points(points_world: np.ndarray, pose: Pose, depth_m: np.ndarray, in
     return out
 
 
+def sees_row(
+    i: int, poses: Sequence[Pose], depth_m: np.ndarray, body_points: np.ndarray, intr: CameraIntrinsics,
+) -> tuple[bool, ...]:
+    """(N+1,) ``row[j]``: agent i's camera sees agent j's body (``row[i]`` is False).
+
+    depth_m : (H, W) float32 rendered from ``poses[i]`` with the other bodies drawn.
+    body_points : (P, 3) body surface samples in the robot frame (origin on the floor under the camera).
+    """
+    from ..render.renderer import floor_pose  # geometry of the drawn bodies: one definition
+
+    row = []
+    for j, p in enumerate(poses):
+        if j == i:
+            row.append(False)
+            continue
+        m = floor_pose(p.x_m, p.y_m, p.yaw_rad)
+        pts = body_points @ m[:3, :3].T + m[:3, 3]
+        row.append(bool(visible_points(pts, poses[i], depth_m, intr).sum() >= MIN_VISIBLE_POINTS))
+    return tuple(row)
+
+
 def sees_matrix(
     poses: Sequence[Pose], depths: Sequence[np.ndarray], body_points: np.ndarray, intr: CameraIntrinsics,
 ) -> tuple[tuple[bool, ...], ...]:
     """(N+1, N+1) ``sees[i][j]``: agent i's camera sees agent j's body in view and in line of sight.
 
     poses / depths : per agent, depth rendered from that agent with the other bodies drawn.
-    body_points : (P, 3) body surface samples in the robot frame (origin on the floor under the camera).
+    body_points : as in :func:`sees_row`.
     """
-    from ..render.renderer import floor_pose  # geometry of the drawn bodies: one definition
-
-    n = len(poses)
-    world_pts = []
-    for p in poses:
-        m = floor_pose(p.x_m, p.y_m, p.yaw_rad)
-        world_pts.append(body_points @ m[:3, :3].T + m[:3, 3])
-    return tuple(
-        tuple(
-            bool(i != j and visible_points(world_pts[j], poses[i], depths[i], intr).sum() >= MIN_VISIBLE_POINTS)
-            for j in range(n)
-        )
-        for i in range(n)
-    )
+    return tuple(sees_row(i, poses, depths[i], body_points, intr) for i in range(len(poses)))
 
 
 def overlap_fraction(

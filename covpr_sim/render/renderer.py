@@ -281,7 +281,8 @@ def merge_by_material(
 
 
 class Renderer:
-    """Render RGB, depth and instance ids of one scene from many poses.
+    """Render RGB, depth and instance ids of one scene from many poses (one GL context each; several may
+    be open in one thread, and closing one leaves the others working).
 
     scene      : a trimesh.Scene (node names become instance names) or a single Trimesh, world frame.
     intrinsics : the pinhole camera.
@@ -351,6 +352,7 @@ class Renderer:
         ]
         self._id_scene = None
         self._gl = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
+        Renderer._open += 1
 
     def add_variant(self, name: str, scene: trimesh.Scene | trimesh.Trimesh) -> None:
         """Add another version of the static scene (same frame), shown by ``render(variant=name)``."""
@@ -471,14 +473,39 @@ class Renderer:
 
     def close(self) -> None:
         if self._gl is not None:
-            self._gl.delete()
+            Renderer._open -= 1
+            if Renderer._open > 0:
+                _delete_keeping_display(self._gl)
+            else:
+                self._gl.delete()
             self._gl = None
+
+    _open = 0  # renderers with a live GL context in this process (they share one EGL display)
 
     def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _delete_keeping_display(gl: pyrender.OffscreenRenderer) -> None:
+    """Free one offscreen renderer's GL objects and context without ``eglTerminate``: pyrender terminates
+    the EGL display, which is shared by every context of the process, so the other renderers would die."""
+    plat = gl._platform
+    if getattr(plat, "_egl_display", None) is None or getattr(plat, "_egl_context", None) is None:
+        gl.delete()  # OSMesa (independent contexts) or nothing left to keep
+        return
+    from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext, eglMakeCurrent
+
+    if gl._renderer is not None:
+        plat.make_current()
+        gl._renderer.delete()
+        gl._renderer = None
+    eglMakeCurrent(plat._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+    eglDestroyContext(plat._egl_display, plat._egl_context)
+    plat._egl_context = plat._egl_display = None
+    gl._platform = None
 
 
 def _id_color(i: int) -> np.ndarray:
