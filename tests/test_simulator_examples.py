@@ -1,0 +1,52 @@
+"""The examples run at tiny size: a team drive with GIFs and a trace, and a custom query set that
+``covpr-sim validate`` accepts."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+pytestmark = [pytest.mark.gl, pytest.mark.e2e]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_example(name: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "examples" / name), *args], capture_output=True, text=True,
+                          timeout=300, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+def test_team_drive_writes_one_animation_per_robot_and_a_trace(tmp_path):
+    r = run_example("team_drive.py", "--tiny", "--scene", "apartment:0", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert "3 robots x" in r.stdout
+    for i in range(3):
+        ok, anim = cv2.imreadanimation(str(tmp_path / f"robot{i}.gif"))
+        assert ok and 2 <= len(anim.frames) <= 6
+        h, w = anim.frames[0].shape[:2]
+        assert h == 48 and w > 48  # the view beside the map
+    assert cv2.imread(str(tmp_path / "trace.png")) is not None
+
+
+def test_team_drive_bad_scene_exits_2(tmp_path):
+    r = run_example("team_drive.py", "--tiny", "--scene", "castle:1", "--out", str(tmp_path))
+    assert r.returncode == 2 and r.stderr.startswith("error: scene: 'castle:1'") and "Traceback" not in r.stderr
+
+
+def test_custom_queries_are_a_valid_dataset(tmp_path, cli):
+    from covpr_sim.records import read_manifest, read_split
+
+    out = tmp_path / "custom"
+    r = run_example("custom_queries.py", "--tiny", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    v = cli("covpr-sim", "validate", str(out))
+    assert v.returncode == 0, v.stdout + v.stderr
+    db, groups = read_split(out, "test")
+    assert read_manifest(out).counts["test"]["queries"] == len(groups) == 3 and len(db) == 12
+    for g in groups:
+        assert len(g.agents) == 3 and any(g.sees[0][1:])  # the script's rule: the ego sees a collaborator
+        assert all(1.0 <= d <= 3.0 for d in g.distance_m)
