@@ -66,24 +66,30 @@ def test_generator_bytes_are_unchanged_by_the_shared_render_view(datasets):
 
 
 def test_a_simulator_at_the_dataset_poses_sees_the_dataset_images(datasets):
+    """Groups without a light change or occluders (whose tint and positions the records do not keep),
+    moved furniture included: a Simulator with the spec's seed and appearance knobs builds the same moved
+    variant as the generator."""
     from covpr_sim import Simulator
     from covpr_sim.imageio import depth_to_mm, read_depth, read_rgb
     from covpr_sim.scene_asset import build_scene_asset
 
     spec, api, _ = datasets
     db, groups = read_split(api, "test")
-    plain = [g for g in groups if not (g.condition["moved"] or g.condition["occluder"] or g.condition["light_changed"])]
-    assert plain
+    plain = [g for g in groups if not (g.condition["occluder"] or g.condition["light_changed"])]
+    assert any(g.condition["moved"] for g in plain) and not all(g.condition["moved"] for g in plain)
     asset = build_scene_asset(spec, "test_000", 0)
     intr = spec.camera.intrinsics
-    with Simulator(asset, camera=intr, robots=2, robot_radius_m=spec.robots.radius_m) as sim:
+    with Simulator(asset, camera=intr, robots=2, seed=spec.seed, robot_radius_m=spec.robots.radius_m,
+                   appearance=spec.appearance) as sim:
         for g in plain:
+            sim.set_appearance()
             sim.set_poses([a.pose for a in g.agents])
+            sim.set_appearance(moved=g.condition["moved"])
             for k, agent in enumerate(g.agents):
                 obs = sim.observe(k)
-                assert np.array_equal(obs.rgb, read_rgb(api / agent.rgb))
+                assert np.array_equal(obs.rgb, read_rgb(api / agent.rgb)), (g.query_id, k)
                 assert np.array_equal(depth_to_mm(obs.depth_m), depth_to_mm(read_depth(api / agent.depth)))
-            assert tuple(j for j in range(2) if g.sees[0][j]) == sim.observe(0).sees
+                assert obs.sees == tuple(j for j in range(2) if g.sees[k][j])
     with Simulator(asset, camera=intr, robots=1, robot_radius_m=spec.robots.radius_m) as sim:
         for f in db[:3]:
             sim.robots[0].pose = f.pose
