@@ -258,3 +258,20 @@ def test_procedural_scene_by_name(tmp_path):
         s.set_appearance()
         assert np.array_equal(s.observe(0).rgb, before)
         assert all(m.rgb.shape == (64, 64, 3) for m in moved)
+
+
+def test_scan_as_a_folder_of_parts_or_a_list_of_files_with_its_table_moved(tmp_path):
+    from covpr_sim.spec import AppearanceSpec
+    from scan_meshes import parts_folder
+
+    folder = parts_folder(tmp_path / "living")  # Y-up OBJ parts: floor (textured), walls, a table
+    moves = AppearanceSpec(move_shift_m=0.5)
+    with Simulator(folder, camera=CAM, robots=2, seed=1, up_axis="y", appearance=moves) as a:
+        files = sorted(str(p) for p in folder.glob("*.obj"))
+        with Simulator(files, camera=CAM, robots=2, seed=1) as b:  # up axis found by "auto"
+            assert np.array_equal(a.free_space.free, b.free_space.free)  # the same scene, whichever form
+        a.set_poses([Pose(-2.0, -1.0, 1.0, math.atan2(1.5, 3.2)), Pose(-2.0, 1.2, 1.0, 0.0)])
+        still = a.observe(0).rgb
+        a.set_appearance(moved=True)  # the table (a separable object) moves; the free space follows it
+        assert a.free_space is not a.scene.free
+        assert not np.array_equal(a.observe(0).rgb, still)

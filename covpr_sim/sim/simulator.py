@@ -23,7 +23,7 @@ from ..records import CameraIntrinsics, Pose, derive_seed
 from ..spec import AppearanceSpec
 from .errors import SimulatorError
 from .motion import Disc, first_blocked, geodesic_path, move
-from .scene import dataset_spec, resolve_scene
+from .scene import resolve_scene
 
 ACTIONS = ("forward", "backward", "turn_left", "turn_right")
 FORWARD_STEP_M = 0.25
@@ -100,15 +100,17 @@ class Robot:
 class Simulator:
     """Robots in one scene: move them, render what each sees, know who sees whom.
 
-    scene           : "FAMILY:SEED" (e.g. "office:3"), a scan path (anything ``covpr-sim scene --mesh``
-                      takes), a ``scenes.SceneLayout`` or a ``SceneAsset`` (see :mod:`covpr_sim.sim.scene`).
+    scene           : "FAMILY:SEED" (e.g. "office:3"), a scan (a mesh file, a folder of parts or a list of
+                      files: what ``covpr-sim scene --mesh`` takes), a ``scenes.SceneLayout`` or a
+                      ``SceneAsset`` (see :mod:`covpr_sim.sim.scene`).
     camera          : every robot's camera (pinhole intrinsics).
     robots          : number of robots, 1..16; they start at random free poses drawn from ``seed``.
     seed            : seeds the start poses and the moved-furniture variant (not the scene layout: that is
                       the ":SEED" of ``scene``).
     camera_height_m, pitch_deg : camera height above the floor and pitch (degrees, positive looks up).
     robot_radius_m  : robot footprint radius; free space is computed for it.
-    up_axis         : the scan's up axis ("z", or "y" for glTF-style scans).
+    up_axis         : the scan's up axis: "auto" (try both, keep the plausible interior), "y" or "z".
+                      Cameras stand ``camera_height_m`` above the scan's main floor (z = 0), as in datasets.
     bodies          : draw the other robots' bodies in each view.
     instance        : also render instance ids in every observation (an extra pass).
     appearance      : the spec knobs that build the moved-furniture variant (``move_fraction``,
@@ -125,7 +127,7 @@ class Simulator:
         camera_height_m: float = 1.0,
         pitch_deg: float = 0.0,
         robot_radius_m: float = 0.25,
-        up_axis: str = "z",
+        up_axis: str = "auto",
         bodies: bool = True,
         instance: bool = False,
         appearance: AppearanceSpec | None = None,
@@ -140,7 +142,7 @@ class Simulator:
         _check(_finite(pitch_deg) and abs(pitch_deg) <= 60, "pitch_deg", "degrees in -60..60", pitch_deg)
         _check(_finite(robot_radius_m) and 0.05 <= robot_radius_m <= 1.0, "robot_radius_m", "metres in 0.05..1.0",
                robot_radius_m)
-        _check(up_axis in ("y", "z"), "up_axis", "'y' or 'z'", up_axis)
+        _check(up_axis in ("auto", "y", "z"), "up_axis", "'auto', 'y' or 'z'", up_axis)
         self.camera = camera
         self.camera_height_m = float(camera_height_m)
         self.pitch_rad = math.radians(pitch_deg)
@@ -149,11 +151,11 @@ class Simulator:
         appearance = AppearanceSpec() if appearance is None else appearance
         if not isinstance(appearance, AppearanceSpec):
             raise SimulatorError(f"appearance: expected a covpr_sim.spec.AppearanceSpec, got {type(appearance).__name__}")
-        self._move_spec = dataset_spec(seed=seed, robot_radius_m=self.robot_radius_m,
-                                       camera_height_m=self.camera_height_m,
-                                       appearance=dataclasses.replace(appearance, move_prob=1.0))
-        self.scene = resolve_scene(scene, seed=seed, robot_radius_m=self.robot_radius_m,
-                                   camera_height_m=self.camera_height_m, up_axis=up_axis, appearance=appearance)
+        self.scene, spec = resolve_scene(scene, seed=seed, robot_radius_m=self.robot_radius_m,
+                                         camera_height_m=self.camera_height_m, up_axis=up_axis,
+                                         appearance=appearance)
+        # the moved variant is built by the generator's function, from the same spec with moves switched on
+        self._move_spec = dataclasses.replace(spec, appearance=dataclasses.replace(spec.appearance, move_prob=1.0))
 
         from ..placement.queries import PERSON_RADIUS_M
         from ..render.renderer import PointLight, Renderer, RobotBody, body_sample_points
@@ -312,8 +314,8 @@ class Simulator:
 
         light_scale : factor on every light (the spec's ``appearance.light_scale``).
         tint        : (R, G, B) factor on the light colour (the spec draws 1 +- ``appearance.light_tint``).
-        moved       : show the scene with furniture moved (the spec's ``appearance.move_*``; procedural
-                      scenes only). Free space follows the moved furniture while it is shown.
+        moved       : show the scene with furniture (scans: separable objects) moved, the spec's
+                      ``appearance.move_*``. Free space follows the moved furniture while it is shown.
         occluders   : up to 8 person-sized occluders, (x_m, y_m) or (x_m, y_m, yaw_rad) each, standing in
                       free space; robots collide with them. :meth:`in_front` gives the spec's placement.
         """
@@ -425,13 +427,15 @@ class Simulator:
 
     def _moved_grid(self):
         if self._moved_free is None:
+            from scenes import SpecError
+
             from ..render.view import MOVED_VARIANT
             from ..scene_asset import moved_variant
 
-            mv = moved_variant(self.scene, self._move_spec)
-            if mv is None:
-                raise SimulatorError("moved: this scene has no furniture layout to move (scans and other "
-                                     "meshes without a layout support light changes and occluders only)")
+            try:
+                mv = moved_variant(self.scene, self._move_spec)
+            except SpecError as e:  # a scan with nothing separable to move
+                raise SimulatorError(f"moved: {e}") from None
             self.renderer.add_variant(MOVED_VARIANT, mv[0])
             self._moved_free = mv[1]
         return self._moved_free
