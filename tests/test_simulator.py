@@ -261,8 +261,9 @@ def test_procedural_scene_by_name(tmp_path):
 
 
 def test_scan_as_a_folder_of_parts_or_a_list_of_files_with_its_table_moved(tmp_path):
-    from covpr_sim.spec import AppearanceSpec
     from scan_meshes import parts_folder
+
+    from covpr_sim.spec import AppearanceSpec
 
     folder = parts_folder(tmp_path / "living")  # Y-up OBJ parts: floor (textured), walls, a table
     moves = AppearanceSpec(move_shift_m=0.5)
@@ -275,3 +276,29 @@ def test_scan_as_a_folder_of_parts_or_a_list_of_files_with_its_table_moved(tmp_p
         a.set_appearance(moved=True)  # the table (a separable object) moves; the free space follows it
         assert a.free_space is not a.scene.free
         assert not np.array_equal(a.observe(0).rgb, still)
+
+
+def test_leaving_out_bodies_outside_the_view_changes_no_pixel(fresh):
+    """render_view passes the renderer only the bodies that may be in view; all bodies drawn give the
+    same pixels, at the frustum's edges (a robot swept from 30 to 90 degrees, hfov/2 = 45) and at random."""
+    from covpr_sim.render.view import bodies_in_view, render_view
+
+    def same(poses, k):
+        full = fresh.renderer.render(poses[k], robots=[p for j, p in enumerate(poses) if j != k])
+        cut = render_view(fresh.renderer, poses, k)
+        return np.array_equal(full.rgb, cut.rgb) and np.array_equal(full.depth_m, cut.depth_m)
+
+    ego, far = Pose(-2.5, -1.0, 1.0, 0.0), list(fresh.poses[2:])
+    left_out = 0
+    for deg in np.arange(30.0, 90.1, 2.5):
+        t = math.radians(deg)
+        other = Pose(-2.5 + 1.2 * math.cos(t), -1.0 + 1.2 * math.sin(t), 1.0, 0.0)
+        poses = [ego, other, *far]
+        assert same(poses, 0), deg
+        left_out += 1 not in bodies_in_view(fresh.renderer, poses, 0)
+    assert left_out > 0  # the sweep does leave bodies out
+    rng = np.random.default_rng(11)
+    for _ in range(8):
+        for i in range(4):
+            fresh.place_random(i, rng)
+        assert all(same(fresh.poses, k) for k in range(4))

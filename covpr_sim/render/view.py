@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..records import Pose
-from .renderer import ROBOT_INSTANCE_BASE, Renderer, RenderResult
+from ..geometry import camera_from_world
+from ..records import CameraIntrinsics, Pose
+from .renderer import ROBOT_INSTANCE_BASE, Renderer, RenderResult, floor_pose
 
 MOVED_VARIANT = "moved"
 """Name of the renderer variant that shows the scene with furniture moved (``Renderer.add_variant``)."""
@@ -59,6 +60,36 @@ PLAIN = Appearance()
 """No change: database conditions."""
 
 
+def box_in_view(pose: Pose, intr: CameraIntrinsics, corners_world: np.ndarray, margin_m: float = 1e-3) -> bool:
+    """False only when a box (its 8 corners, (8, 3) world metres) lies wholly outside the camera's view
+    frustum: behind the near plane (0.05 m) or beyond one of the four side planes, with ``margin_m`` to
+    spare. True may include boxes just outside a corner of the frustum (the test is conservative)."""
+    c = camera_from_world(pose) @ np.c_[np.asarray(corners_world, dtype=np.float64), np.ones(len(corners_world))].T
+    x, y, z = c[0], c[1], c[2]  # forward, left, up
+    if (x < 0.05 - margin_m).all():
+        return False
+    a, b = math.radians(intr.hfov_deg) / 2, math.radians(intr.vfov_deg) / 2
+    sa, ca, sb, cb = math.sin(a), math.cos(a), math.sin(b), math.cos(b)
+    # signed distances to the left, right, top and bottom planes (inward normals, camera body frame)
+    for d in (x * sa - y * ca, x * sa + y * ca, x * sb - z * cb, x * sb + z * cb):
+        if (d < -margin_m).all():
+            return False
+    return True
+
+
+def bodies_in_view(renderer: Renderer, poses: Sequence[Pose], k: int) -> list[int]:
+    """Indices j != k of the robots whose bodies may appear in robot k's view (their bounding boxes)."""
+    lo, hi = renderer.robot_mesh.bounds
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    out = []
+    for j, p in enumerate(poses):
+        if j != k:
+            m = floor_pose(p.x_m, p.y_m, p.yaw_rad)
+            if box_in_view(poses[k], renderer.intrinsics, corners @ m[:3, :3].T + m[:3, 3]):
+                out.append(j)
+    return out
+
+
 def render_view(
     renderer: Renderer,
     poses: Sequence[Pose],
@@ -76,13 +107,16 @@ def render_view(
     depth, ids : also return depth (metres) / instance ids; robot j's body has id
                  ``ROBOT_INSTANCE_BASE + j`` (its index in ``poses``).
     """
-    others = [p for j, p in enumerate(poses) if j != k] if bodies else []
-    res = renderer.render(poses[k], depth=depth, ids=ids, robots=others, occluders=appearance.occluders,
-                          light_scale=appearance.light_scale, light_tint=appearance.tint,
-                          variant=appearance.variant)
-    if ids and others:
-        # the renderer numbers the bodies in the order passed (poses without k): shift those after k by one
-        inst = res.instance_id
-        after = inst >= ROBOT_INSTANCE_BASE + k
-        res = RenderResult(res.rgb, res.depth_m, np.where(after, inst + 1, inst).astype(inst.dtype, copy=False))
+    # bodies wholly outside the view frustum are left out: they would not draw a pixel, and each one costs
+    # pyrender a primitive's lighting setup, a visible share of a small frame
+    drawn = bodies_in_view(renderer, poses, k) if bodies and len(poses) > 1 else []
+    res = renderer.render(poses[k], depth=depth, ids=ids, robots=[poses[j] for j in drawn],
+                          occluders=appearance.occluders, light_scale=appearance.light_scale,
+                          light_tint=appearance.tint, variant=appearance.variant)
+    if ids and drawn:
+        # the renderer numbers bodies in the order passed: map them back to their robots' indices
+        inst = res.instance_id.copy()
+        robot = inst >= ROBOT_INSTANCE_BASE
+        inst[robot] = ROBOT_INSTANCE_BASE + np.asarray(drawn, dtype=inst.dtype)[inst[robot] - ROBOT_INSTANCE_BASE]
+        res = RenderResult(res.rgb, res.depth_m, inst)
     return res

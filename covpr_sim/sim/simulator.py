@@ -174,8 +174,12 @@ class Simulator:
         self._poses: list[Pose] = []
         self.robots: tuple[Robot, ...] = tuple(Robot(self, i) for i in range(robots))
         rng = np.random.default_rng(derive_seed(seed, "start"))
-        for i in range(robots):
-            self._poses.append(self._random_pose(i, rng))
+        try:
+            for i in range(robots):
+                self._poses.append(self._random_pose(i, rng))
+        except SimulatorError:
+            self.close()  # no GL context left behind by a refused construction
+            raise
 
     # -- state ----------------------------------------------------------------------------------------
     @property
