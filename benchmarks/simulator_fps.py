@@ -84,27 +84,47 @@ def main(argv: list[str] | None = None) -> dict:
                 mode = (m + f) % 3
                 total[mode] += run(mode)
         per_round.append(total)
-    sim.close()
+    # the API's own work per view, timed alone: which bodies may be in view, who sees whom from the depth
+    from covpr_sim.placement.visibility import sees_row
+    from covpr_sim.render.view import bodies_in_view
+
+    depth = renderer.render(sim.poses[0]).depth_m
+    drawn, t0 = [], time.perf_counter()
+    for _ in range(args.frames):
+        for k in range(sim.num_robots):
+            drawn.append(len(bodies_in_view(renderer, sim.poses, k)))
+            sees_row(k, sim.poses, depth, sim._body_points, sim.camera)
+    api_ms = (time.perf_counter() - t0) * 1e3 / len(drawn)
+    for _ in range(10 * args.frames):  # how many of the others are drawn at random poses
+        for i in range(sim.num_robots):
+            sim.place_random(i, rng)
+        drawn += [len(bodies_in_view(renderer, sim.poses, k)) for k in range(sim.num_robots)]
     views = args.frames * args.robots
     rates = {f"{n}_views_per_s": round(statistics.median(views / t[k] for t in per_round), 2)
              for k, n in enumerate(names)}
+    sim.close()
     ratios = {"observe_all_vs_bare": round(statistics.median(t[1] / t[0] for t in per_round), 3),
               "observe_all_vs_bare_no_bodies": round(statistics.median(t[2] / t[0] for t in per_round), 3)}
     result = {
         "benchmark": "simulator_fps",
         "machine": machine_info(),
         "config": {"scene": args.scene, "size": args.size, "robots": args.robots, "rounds": args.rounds,
-                   "frames": args.frames, "scene_build_s": round(build_s, 2)},
+                   "frames": args.frames, "scene_build_s": round(build_s, 2),
+                   "bodies_drawn_per_view": round(float(np.mean(drawn)), 3)},
         "rates": rates,
         "ratios": ratios,
+        "timings_ms": {"api_per_view": round(api_ms, 3)},
         "load_average_end": round(os.getloadavg()[0], 2),
     }
     print(markdown_table(
         ["scene", "size", "robots", "observe_all (views/s)", "bare (views/s)", "bare, no bodies (views/s)",
          "observe_all / bare", "observe_all / bare, no bodies"],
-        [[args.scene, f"{args.size}x{args.size}", args.robots, *rates.values(), *(f"{v:.3f}" for v in ratios.values())]]))
+        [[args.scene, f"{args.size}x{args.size}", args.robots, *rates.values(),
+          *(f"{v:.3f}" for v in ratios.values())]]))
     print(f"\nmedian of {args.rounds} rounds of {args.frames} interleaved calls; machine: {result['machine']} "
-          f"(shared: compare ratios, not rates); load average at the end: {result['load_average_end']}")
+          f"(shared: compare ratios, not rates); load average at the end: {result['load_average_end']}\n"
+          f"API work alone: {api_ms:.2f} ms per view; bodies drawn per view at random poses: "
+          f"{result['config']['bodies_drawn_per_view']} of {args.robots - 1}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
     return result

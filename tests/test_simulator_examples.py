@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -50,3 +51,15 @@ def test_custom_queries_are_a_valid_dataset(tmp_path, cli):
     for g in groups:
         assert len(g.agents) == 3 and any(g.sees[0][1:])  # the script's rule: the ego sees a collaborator
         assert all(1.0 <= d <= 3.0 for d in g.distance_m)
+
+
+def test_simulator_benchmark_writes_its_json(tmp_path):
+    out = tmp_path / "fps.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "simulator_fps.py"), "--scene", "apartment:0",
+                        "--size", "32", "--rounds", "1", "--frames", "2", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["benchmark"] == "simulator_fps" and "cores" in res["machine"]
+    assert set(res["ratios"]) == {"observe_all_vs_bare", "observe_all_vs_bare_no_bodies"}
+    assert all(v > 0 for v in (*res["ratios"].values(), *res["rates"].values()))

@@ -171,6 +171,7 @@ class Simulator:
         self._appearance = PLAIN
         self._free = self.scene.free
         self._moved_free = None
+        self._free_xy = None  # (grid, its free cell centres (F, 2)) for place_random
         self._poses: list[Pose] = []
         self.robots: tuple[Robot, ...] = tuple(Robot(self, i) for i in range(robots))
         rng = np.random.default_rng(derive_seed(seed, "start"))
@@ -417,7 +418,9 @@ class Simulator:
         return out
 
     def _random_pose(self, i: int, rng: np.random.Generator) -> Pose:
-        xy = self._free.free_xy()
+        if self._free_xy is None or self._free_xy[0] is not self._free:
+            self._free_xy = (self._free, self._free.free_xy())
+        xy = self._free_xy[1]
         ok = np.ones(len(xy), dtype=bool)
         for d in self._discs(i):
             ok &= np.hypot(xy[:, 0] - d.x_m, xy[:, 1] - d.y_m) >= d.radius_m + CLEARANCE_M
