@@ -233,3 +233,36 @@ def test_dataset_from_an_external_scan(tmp_path):
     from covpr_sim.validate import validate
 
     assert validate(tmp_path / "ds") == []
+
+
+def test_min_view_depth_holds_in_every_written_ego_depth_image(tmp_path):
+    """Front views: with queries.min_view_depth_m every ego view's median depth, read back from the written
+    16-bit depth PNG, is at least the bound, and condition.ego_view_depth_m records that median."""
+    from covpr_sim.generate import generate
+    from covpr_sim.imageio import read_depth
+    from covpr_sim.spec import load_spec
+
+    spec = load_spec(TINY, SMALL[1::2] + ["queries.min_view_depth_m=1.4", "queries.test=6"])
+    generate(spec, tmp_path / "ds", progress=False)
+    _, qs = read_split(tmp_path / "ds", "test")
+    assert len(qs) == 6
+    for g in qs:
+        d = read_depth(tmp_path / "ds" / g.agents[0].depth)
+        median = float(np.median(d[d > 0]))
+        assert median >= 1.4 - 1e-3, (g.query_id, median)
+        assert g.condition["ego_view_depth_m"] == pytest.approx(median, abs=2e-3)
+        assert isinstance(g.condition.get("same_room", True), bool)
+
+
+def test_heading_bins_label_and_turn_the_collaborator(tmp_path):
+    from covpr_sim.generate import generate
+    from covpr_sim.spec import load_spec
+
+    spec = load_spec(TINY, SMALL[1::2] + ["queries.heading_bins_deg=[0, 90, 180]", "queries.test=6",
+                                          "queries.heading_bin_halfwidth_deg=5"])
+    generate(spec, tmp_path / "ds", progress=False)
+    _, qs = read_split(tmp_path / "ds", "test")
+    assert [g.condition["heading_bin_deg"] for g in qs] == [0, 90, 180, 0, 90, 180]
+    for g in qs:
+        turn = abs(math.degrees(math.remainder(g.agents[1].pose.yaw_rad - g.agents[0].pose.yaw_rad, 2 * math.pi)))
+        assert abs(turn - g.condition["heading_bin_deg"]) <= 5 + 1e-3, (g.query_id, turn)

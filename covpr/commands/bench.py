@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from ..bench import RESULTS_JSON, merge_runs, rebuild_report, run_bench
+    from ..bench import RESULTS_JSON, run_bench
+    from ..bench_report import merge_runs, rebuild_report
     from ..errors import UsageError
 
     action = list(args.action)
