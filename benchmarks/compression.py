@@ -1,4 +1,4 @@
-"""Share codecs (covpr.evaluation.compression): fit time (one SVD), encode + decode time, bytes per message, the
+"""Share codecs (covpr.evaluation.compression): fit time (one PCA), encode + decode time, bytes per message, the
 round-trip cosine on synthetic low-rank unit descriptors, and what a 1 Mbit/s link carries at 10 Hz.
 
 The data are synthetic (a rank-``--rank`` subspace plus noise, like NetVLAD descriptors' fast-decaying
@@ -47,7 +47,7 @@ def main() -> None:
     test = descriptors(a.messages, a.dim, a.rank, rng, basis)
     specs = [t for t in SPECS if parse_share(t).pca_dim is None or parse_share(t).pca_dim < min(a.train, a.dim)]
     t0 = time.perf_counter()
-    codecs = fit_codecs(specs, train)  # one SVD for every PCA size, as the benchmark fits them
+    codecs = fit_codecs(specs, train)  # one PCA for every size, as the benchmark fits them
     fit_s = time.perf_counter() - t0
     rows = []
     for spec in specs:
@@ -62,7 +62,7 @@ def main() -> None:
                      f"{cos.mean():.4f}", f"{cos.min():.4f}", f"{b.per_robot_hz:.1f}", "yes" if b.fits else "no"])
     print(f"# Share codecs: {a.train} x {a.dim} training descriptors (rank {a.rank} + noise), {a.messages} messages\n")
     print(machine_info(with_torch=True) + " (shared machine: times are noisy)\n")
-    print(f"Fitting every codec (one SVD of the {a.train} x {a.dim} training descriptors): {fit_s:.1f} s\n")
+    print(f"Fitting every codec (one PCA of the {a.train} x {a.dim} training descriptors): {fit_s:.1f} s\n")
     print(markdown_table(["spec", "bytes/msg", "enc+dec us/msg", "mean cos", "min cos",
                           f"Hz per robot ({a.robots} robots, {a.link_bps / 1e6:g} Mbit/s)", "10 Hz fits"], rows))
 

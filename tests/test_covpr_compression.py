@@ -51,7 +51,7 @@ def test_grammar_rejects(bad):
 
 
 def test_pca_round_trip_error_equals_numpy_svd_optimum():
-    x = unit_rows(60, 40, seed=1).astype(np.float64)
+    x = unit_rows(60, 40, seed=1).astype(np.float64)  # more rows than columns: the scatter-matrix branch
     k = 12
     pca = fit_pca(x, k)
     rec = pca.reconstruct(pca.project(x))
@@ -64,6 +64,13 @@ def test_pca_round_trip_error_equals_numpy_svd_optimum():
     np.testing.assert_allclose(np.abs(pca.components @ vh[:k].T), np.eye(k), atol=1e-4)
     z = pca.project(x)
     np.testing.assert_allclose(np.cov(z, rowvar=False), np.eye(k), atol=1e-4)
+    # fewer rows than columns (as a database of 16,384-d NetVLAD descriptors): the Gram-matrix branch
+    wide = unit_rows(20, 50, seed=14).astype(np.float64)
+    p2 = fit_pca(wide, 6)
+    u2, s2, vh2 = np.linalg.svd(wide - wide.mean(0), full_matrices=False)
+    assert float(((p2.reconstruct(p2.project(wide)) - wide) ** 2).sum()) == pytest.approx(float((s2[6:] ** 2).sum()),
+                                                                                          rel=1e-4)
+    np.testing.assert_allclose(np.abs(p2.components @ vh2[:6].T), np.eye(6), atol=1e-4)
     with pytest.raises(UsageError, match="at most 40"):
         fit_pca(x, 41)
     with pytest.raises(UsageError, match="20 training descriptors of dimension 40 give at most 19"):

@@ -26,7 +26,7 @@ and ranking run unchanged on D-dimensional unit vectors: **fusion runs on the de
 descriptors**, against the full database. Because decoding returns to the original space, whitening changes
 only what the quantisers see (an equal variance per component); retrieval itself is not whitened.
 
-:func:`fit_codecs` fits several specs on one training database with one SVD; :func:`compress_collaborators`
+:func:`fit_codecs` fits several specs on one training database with one PCA; :func:`compress_collaborators`
 applies a codec to a split's :class:`~covpr.evaluation.descriptors.Descriptors` (the benchmark's entry point);
 :func:`message_bytes` gives a spec's size without fitting; :func:`team_budget` says how often every robot of a
 team can share on one link, :func:`link_budget` tabulates that per spec and team size.
@@ -115,21 +115,31 @@ class PCA:
 
 
 def fit_pca(x: np.ndarray, dim: int, name: str = "pca") -> PCA:
-    """PCA of ``x`` (M, D) float rows by a thin SVD of the centred data (torch, float64 when small).
-    ``dim`` must not exceed the rank bound ``min(M - 1, D)``."""
+    """PCA of ``x`` (M, D) float rows, exact, in float64: the eigendecomposition of the smaller of the Gram
+    matrix ``Xc Xc^T`` (M x M) and the scatter matrix ``Xc^T Xc`` (D x D) of the centred data (the same
+    components as a thin SVD, several times faster for descriptor-sized matrices). ``dim`` must not exceed
+    the rank bound ``min(M - 1, D)``."""
     x = np.asarray(x, np.float32)
     m, d = x.shape
     limit = min(m - 1, d)
     if dim > limit:
         raise UsageError(f"{name}: {dim} components asked for, but {m} training descriptors of dimension {d} "
                          f"give at most {limit}")
-    dtype = torch.float64 if m * d <= 20_000_000 else torch.float32
-    t = torch.from_numpy(x).to(dtype)
+    t = torch.from_numpy(x).to(torch.float64)
     mean = t.mean(0)
-    _, s, vh = torch.linalg.svd(t - mean, full_matrices=False)
-    std = s[:dim] / math.sqrt(max(m - 1, 1))
+    xc = t - mean
+    if m <= d:
+        lam, u = torch.linalg.eigh(xc @ xc.T)  # ascending
+        lam, u = lam.flip(0)[:dim].clamp(min=0.0), u.flip(1)[:, :dim]
+        sing = lam.sqrt()
+        comps = (xc.T @ u / sing.clamp(min=1e-12)).T  # (dim, D): V_k = Xc^T U_k / s_k
+    else:
+        lam, v = torch.linalg.eigh(xc.T @ xc)
+        lam, comps = lam.flip(0)[:dim].clamp(min=0.0), v.flip(1)[:, :dim].T
+        sing = lam.sqrt()
+    std = sing / math.sqrt(max(m - 1, 1))
     std = torch.clamp(std, min=max(float(std[0]) * 1e-6, 1e-12))  # a zero-variance component stays finite
-    return PCA(mean.numpy().astype(np.float32), vh[:dim].numpy().astype(np.float32), std.numpy().astype(np.float32))
+    return PCA(mean.numpy().astype(np.float32), comps.numpy().astype(np.float32), std.numpy().astype(np.float32))
 
 
 @dataclass(frozen=True, eq=False)
@@ -217,7 +227,7 @@ def fit_codec(spec: ShareSpec | str, train_db: np.ndarray, pca: PCA | None = Non
 
 
 def fit_codecs(specs: list[str] | tuple[str, ...], train_db: np.ndarray) -> dict[str, ShareCodec]:
-    """spec text -> fitted codec for every spec, sharing one SVD (the largest PCA asked for)."""
+    """spec text -> fitted codec for every spec, sharing one PCA (the largest asked for, truncated for the others)."""
     parsed = [parse_share(t) for t in specs]
     dims = [s.pca_dim for s in parsed if s.pca_dim is not None]
     base = fit_pca(train_db, max(dims), f"--share pca{max(dims)}") if dims else None
