@@ -24,11 +24,16 @@ demo: $(STAMP)
 	$(VENV)/bin/covpr bench --preset smoke --out $(DEMO_OUT)
 
 # Speed benchmarks (minutes each); they print Markdown tables with the machine they ran on.
+# Each script also takes --quick (under 3 minutes) and --json PATH (machine-readable rates and ratios).
 bench: $(STAMP)
 	$(PY) benchmarks/render_fps.py
 	$(PY) benchmarks/scene_build.py
 	$(PY) benchmarks/generate_throughput.py
 	$(PY) benchmarks/train_throughput.py
+	$(PY) benchmarks/retrieval.py
+	$(PY) benchmarks/simulator_fps.py
+	$(PY) benchmarks/scan_build.py
+	$(PY) benchmarks/compression.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

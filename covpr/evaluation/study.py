@@ -191,10 +191,14 @@ class Series:
 
 
 def headline_series(study: Study, dataset: str, methods: Sequence[str]) -> list[Series]:
+    """Each method with the model trained for it (:data:`HEADLINE_MODEL`). A method whose model the study
+    did not train at all is shown with the single-agent model (fusion at query time only); one whose model
+    was trained but not evaluated on ``dataset`` is left out rather than shown with another model."""
+    trained = {t for series in study.hits.values() for (t, _) in series}
     out = []
     for m in methods:
         t = HEADLINE_MODEL.get(m, "none")
-        if not study.has(dataset, t, m):
+        if t not in trained:
             t = "none"
         if study.has(dataset, t, m):
             out.append(Series(m, t, m))
@@ -213,7 +217,7 @@ def grouped(study: Study, rs: Resample, dataset: str, values: np.ndarray, series
     vals = list(order) if order is not None else sorted(set(present), key=lambda v: (str(type(v)), v))
     masks = [np.array([v is not None and v == x for v in values]) for x in vals]
     out: dict[str, Any] = {"values": [_clean(v) for v in vals], "n": [int(m.sum()) for m in masks],
-                           "recall": {}, "gain": {}}
+                           "trained": {s.label: s.trained for s in [baseline, *series]}, "recall": {}, "gain": {}}
     for s in [baseline, *[x for x in series if x != baseline]]:
         out["recall"][s.label] = {f"@{k}": [_est(recall_estimate(study.get(dataset, s.trained, s.method, k), rs, m))
                                             for m in masks] for k in ks}
