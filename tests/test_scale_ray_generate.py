@@ -17,8 +17,9 @@ from covpr_sim.records import MANIFEST_FILE
 pytestmark = [pytest.mark.gl, pytest.mark.e2e]
 REPO = Path(__file__).resolve().parents[1]
 TINY = str(REPO / "datasets" / "tiny.toml")
-# the tiny spec on one test scene: a scene unit, a database unit and two query units
-SETS = ["scenes.train=0", "queries.train=0", "queries.test=16", "database.spacing_m=2.0", "database.headings=2"]
+# the tiny spec on one test scene: a scene unit, a database unit and three query units (a kill after the
+# first leaves work undone however the other two are scheduled)
+SETS = ["scenes.train=0", "queries.train=0", "queries.test=24", "database.spacing_m=2.0", "database.headings=2"]
 
 
 def tree(root: Path) -> dict[str, bytes]:
@@ -50,7 +51,7 @@ def test_ray_equals_workers_1_byte_for_byte(serial, ray_cluster, tmp_path):
     from covpr_sim.spec import load_spec
 
     m = generate(load_spec(TINY, SETS), tmp_path / "ray", executor="ray", progress=False)
-    assert m.counts["test"]["queries"] == 16
+    assert m.counts["test"]["queries"] == 24
     assert tree(tmp_path / "ray") == tree(serial)
 
 
