@@ -511,8 +511,9 @@ class Bench:
                                                           e.batch_size)
         ids = [q.query_id for q in split.queries]
         rows: list[dict[str, Any]] = []
-        codecs = compression.fit_codecs(self.preset.bench.share, train_db)
-        for code in self.preset.bench.share:
+        codes = feasible_share_codes(self.preset.bench.share, *train_db.shape)
+        codecs = compression.fit_codecs(codes, train_db)
+        for code in codes:
             shared = compression.compress_collaborators(desc, codecs[code])
             ranked = rank_method(shared, spec.fusion, max(e.ks), model.num_clusters, e.reorder_depth,
                                  gate=model.gate_params())
@@ -674,6 +675,16 @@ class Bench:
         return qual, fails, [row(i, extra=True) for i in chosen]
 
 
+
+
+def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list[str]:
+    """The share codes whose PCA can be fit on ``num_train`` training descriptors of ``dim`` dimensions (at
+    most ``min(num_train - 1, dim)`` components); the others are left out of the curve and listed as not
+    evaluated in the report."""
+    from .evaluation.compression import parse_share
+
+    limit = min(num_train - 1, dim)
+    return [c for c in codes if (parse_share(c).pca_dim or 0) <= limit]
 
 
 def _model_from_checkpoint(ck):

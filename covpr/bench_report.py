@@ -75,6 +75,8 @@ def _message_budget(doc: dict[str, Any], meta: Mapping[str, Any]) -> None:
     c["descriptor_dim"] = dim
     c["bytes"] = {code: compression.message_bytes(code, dim) for code in c["codes"]}
     c["bytes"]["none"] = compression.message_bytes("none", dim)
+    c["not_evaluated"] = {code: "its PCA keeps more components than the training database has descriptors"
+                          for code in b["share"] if code not in c["codes"]}
     c["link"] = {"link_bit_s": b["link_bit_s"], "rate_hz": b["rate_hz"],
                  "rows": compression.link_budget(c["bytes"], b["link_bit_s"], b["rate_hz"], team_sizes=(2, 3, 5))}
 
@@ -187,10 +189,12 @@ def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = Non
     return doc
 
 
-def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, force: bool = False) -> Path:
+def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, force: bool = False,
+               data_root: str | os.PathLike | None = None) -> Path:
     """``covpr bench merge``: one report from finished runs of different seeds of the same study. Refuses
     runs whose preset (seeds aside), dataset specs, test groups or training recipes differ, or that repeat
-    a seed. The qualitative grids come from the first run when its datasets and evaluations are still there."""
+    a seed. The qualitative grids come from the first run when its evaluations and datasets (``data_root``,
+    default ``RUN/data``) are still there."""
     from .evaluation.study import sha256_file
 
     runs = [Path(r) for r in run_dirs]
@@ -252,7 +256,7 @@ def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, fo
     try:
         preset = from_mapping(BenchPreset, m0["preset_resolved"])
         b = Bench(preset, runs[0], progress=False)
-        b.data_root = runs[0] / "data"
+        b.data_root = Path(data_root) if data_root else runs[0] / "data"
         if all(b.data_dir(r).is_dir() for r in ("gibson_like",)) and (b.eval_dir(f"none_s{metas[0]['seeds'][0]}", "gibson_like") / RANKED_NPZ).is_file():
             grids = b
     except Exception:  # the grids are optional: a merge of committed files has no datasets to show

@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("bench merge: --out is required")
         if len(action) < 2:
             raise UsageError("bench merge: give the run folders to merge")
-        report = merge_runs(action[1:], args.out, force=args.force)
+        report = merge_runs(action[1:], args.out, force=args.force, data_root=args.data)
     elif action and action[0] == "rebuild":
         if len(action) != 2:
             raise UsageError("bench rebuild: give one merged folder")

@@ -238,6 +238,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         L += _table(["code", "bytes"] + [f"{m} R@{k}" for m in comp["recall"]] + [f"{m} gain" for m in comp["gain"]],
                     [[f"`{c_}`", str(comp["bytes"][c_])] + [fmt(comp["recall"][m].get(c_)) for m in comp["recall"]]
                      + [fmt(comp["gain"][m].get(c_), signed=True, p=True) for m in comp["gain"]] for c_ in codes]) + [""]
+        for code, why in (comp.get("not_evaluated") or {}).items():
+            L += [f"`{code}` was not evaluated: {why}.", ""]
         lk = comp.get("link")
         if lk:
             L += [f"Messages on a shared {lk['link_bit_s'] / 1e6:g} Mbit/s link at {lk['rate_hz']:g} Hz per robot:", ""]
