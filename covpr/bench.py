@@ -406,6 +406,7 @@ class Bench:
         from covpr_sim.generate import generate
         from covpr_sim.placement.queries import PlacementError
         from covpr_sim.spec import load_spec
+        from scenes.errors import SpecError
 
         entry = getattr(self.preset.datasets, role)
         path = spec_file(entry, self.specs_dir)
@@ -413,8 +414,8 @@ class Bench:
             spec = load_spec(path, _flatten(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
                                 mesh_base_dir=str(path.parent), progress=self.progress)
-        except (RecordsConfigError, SimUsageError, PlacementError) as e:
-            raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else e!r}") from None
+        except (RecordsConfigError, SimUsageError, PlacementError, SpecError) as e:
+            raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else repr(e)}") from None
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}
 
     # --- training -----------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """``covpr``: thin entry point. Each subcommand lives in :mod:`covpr.commands` as a module with
 ``add_parser(subparsers)`` and ``run(args) -> int``; this file only dispatches and maps errors to exit codes
-(0 success, 2 bad input: one line ``error: ...`` on stderr, no traceback)."""
+(0 success, 2 bad input or a file the system refused to read or write: one line ``error: ...`` on stderr,
+no traceback)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ import argparse
 import importlib
 import sys
 
+from covpr_sim.config_loader import ConfigError as LoaderConfigError
+from covpr_sim.errors import UsageError as SimUsageError
+from covpr_sim.errors import os_error_line
 from covpr_sim.records import RecordError
 
 from .errors import UsageError
@@ -38,8 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args) or 0)
-    except (UsageError, RecordError) as e:
+    except (UsageError, SimUsageError, RecordError, LoaderConfigError) as e:
         print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the environment said no (permission denied, disk full): one line, what and why
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

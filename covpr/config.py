@@ -12,6 +12,7 @@ about an hour), ``paper`` (the paper's settings, for a GPU); ``load_config("cpu"
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,9 +48,9 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         _choice("model.layer", self.layer, ("layer3", "layer4"))
-        _positive("model.num_clusters", self.num_clusters)
+        _positive("model.num_clusters", self.num_clusters, 1024)
         _choice("model.aggregator", self.aggregator, AGGREGATORS)
-        _positive("model.gem_dim", self.gem_dim)
+        _positive("model.gem_dim", self.gem_dim, 65536)
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,7 @@ class DataConfig:
     """Without a ``val`` split, this fraction of the train scenes (at least one) is held out for validation."""
 
     def __post_init__(self) -> None:
-        _positive("data.image_size", self.image_size)
+        _positive("data.image_size", self.image_size, MAX_IMAGE_SIZE)
         _positive("data.pos_radius_m", self.pos_radius_m)
         if self.neg_radius_m < self.pos_radius_m:
             raise ConfigError(f"data.neg_radius_m: must be >= data.pos_radius_m ({self.pos_radius_m}), "
@@ -118,12 +119,14 @@ class TrainConfig:
         _choice("train.fusion", self.fusion, FUSIONS)
         for f in ("epochs", "batch_size", "lr_step_epochs", "num_negatives", "neg_pool_size",
                   "cache_refresh_queries", "kmeans_images", "kmeans_features_per_image", "kmeans_iters"):
-            _positive(f"train.{f}", getattr(self, f))
+            _positive(f"train.{f}", getattr(self, f), TRAIN_CAPS.get(f))
         _positive("train.lr", self.lr)
         _positive("train.scalar_lr", self.scalar_lr)
         _positive("train.lr_gamma", self.lr_gamma)
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
+        if self.num_threads > 1024:
+            raise ConfigError(f"train.num_threads: must be at most 1024, got {self.num_threads}")
         for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
@@ -144,10 +147,10 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         _positive("eval.threshold_m", self.threshold_m)
-        _positive("eval.batch_size", self.batch_size)
-        _positive("eval.reorder_depth", self.reorder_depth)
-        if not self.ks or any(k <= 0 for k in self.ks):
-            raise ConfigError(f"eval.ks: expected positive integers, got {list(self.ks)}")
+        _positive("eval.batch_size", self.batch_size, 4096)
+        _positive("eval.reorder_depth", self.reorder_depth, 1_000_000)
+        if not self.ks or any(k <= 0 or k > 10_000 for k in self.ks):
+            raise ConfigError(f"eval.ks: expected integers in 1..10000, got {list(self.ks)}")
         for m in self.methods:
             _choice("eval.methods", m, EVAL_METHODS)
 
@@ -165,6 +168,52 @@ class RunConfig:
         if self.model.aggregator == "gem" and self.train.fusion == "srf-cluster":
             raise ConfigError("train.fusion: srf-cluster needs NetVLAD cluster blocks; model.aggregator = gem "
                               "has none (use srf, srf-learned or avg)")
+        if self.train.device == "cpu":  # activations live in this machine's memory: a lower bound must fit
+            s2 = self.data.image_size ** 2
+            step = TRAIN_BYTES_PER_PIXEL * s2 * self.train.batch_size * (2 + self.train.num_negatives)
+            check_fits("data.image_size", f"{self.data.image_size} px with train.batch_size = "
+                       f"{self.train.batch_size} and train.num_negatives = {self.train.num_negatives} "
+                       "(one training step)", step)
+            check_fits("data.image_size", f"{self.data.image_size} px with eval.batch_size = "
+                       f"{self.eval.batch_size} (one forward pass)", EVAL_BYTES_PER_PIXEL * s2 * self.eval.batch_size)
+
+
+# --- bounds on the size knobs --------------------------------------------------------------------------
+MAX_IMAGE_SIZE = 4096
+"""data.image_size cap (pixels); beyond it one image's activations alone are gigabytes."""
+TRAIN_CAPS = {"epochs": 100_000, "batch_size": 4096, "num_negatives": 1000, "neg_pool_size": 10_000_000,
+              "kmeans_images": 1_000_000, "kmeans_features_per_image": 100_000, "kmeans_iters": 10_000}
+TRAIN_BYTES_PER_PIXEL = 128
+"""Lower bound of the activations one training image keeps for the backward pass, bytes per input pixel
+(ResNet18's first stage alone stores 64 channels at 1/4 of the pixels, float32, before and after BN)."""
+EVAL_BYTES_PER_PIXEL = 64
+"""Lower bound of one image's forward pass without gradients (the first stage's output), bytes per pixel."""
+
+
+def memory_bytes() -> int:
+    """The memory this process can use: physical RAM, or the cgroup limit when that is lower."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(path).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return total
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB" if n < 2**40 else f"{n / 2**40:.3g} TiB"
+
+
+def check_fits(knob: str, what: str, need_bytes: float) -> None:
+    """A ConfigError naming ``knob`` when ``need_bytes`` (a lower bound of what ``what`` needs) exceeds the
+    memory of this machine, instead of a MemoryError (or the OOM killer) later."""
+    have = memory_bytes()
+    if need_bytes > have:
+        raise ConfigError(f"{knob}: {what} needs at least {_gib(need_bytes)} of memory; this machine has "
+                          f"{_gib(have)}")
 
 
 def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
@@ -172,9 +221,11 @@ def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
         raise ConfigError(f"{name}: expected one of {', '.join(allowed)}, got {value!r}")
 
 
-def _positive(name: str, value: Any) -> None:
+def _positive(name: str, value: Any, most: float | None = None) -> None:
     if not value > 0 or (isinstance(value, float) and not math.isfinite(value)):
         raise ConfigError(f"{name}: must be > 0, got {value!r}")
+    if most is not None and value > most:
+        raise ConfigError(f"{name}: must be at most {most}, got {value!r}")
 
 
 def config_from_dict(data: Mapping[str, Any]) -> RunConfig:

@@ -1,17 +1,19 @@
 """``covpr-sim``: thin entry point. Each subcommand lives in :mod:`covpr_sim.commands` as a module with
 ``add_parser(subparsers)`` and ``run(args) -> int``; this file only dispatches and maps errors to exit codes
-(0 success, 1 a check failed, 2 bad input: one line, no traceback)."""
+(0 success, 1 a check failed, 2 bad input or a file the system refused to read or write: one line, no
+traceback)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from scenes.errors import SpecError
 
 from .config_loader import ConfigError
-from .errors import UsageError
+from .errors import UsageError, os_error_line
 from .records import RecordError
 
 COMMANDS = ("scene", "render", "generate", "validate", "preview", "export")
@@ -36,12 +38,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+NUMBER_LIST_FLAGS = ("--pose",)
+"""Flags whose value is a comma-separated list of numbers that may start with '-' (``--pose -15,0,1,0``)."""
+_NUMBER_LIST = re.compile(r"-[0-9.][0-9.eE+\-]*(,[0-9.eE+\-]*)*")
+
+
+def glue_number_lists(argv: list[str]) -> list[str]:
+    """``--pose -15,0,1,0`` -> ``--pose=-15,0,1,0``: argparse would take the value for an unknown option."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in NUMBER_LIST_FLAGS and i + 1 < len(argv) and _NUMBER_LIST.fullmatch(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(glue_number_lists(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.run(args) or 0)
     except (UsageError, RecordError, ConfigError, SpecError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the environment said no (permission denied, disk full): one line, what and why
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

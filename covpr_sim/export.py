@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 
 from .errors import UsageError
+from .imageio import encode_jpeg, write_file
 from .records import Frame, read_manifest, read_split, resolve_in
 
 SCENE_OFFSET_M = 10_000.0
@@ -55,6 +56,6 @@ def export(root: str | os.PathLike, out: str | os.PathLike, fmt: str = "vg", for
                 img = cv2.imread(str(resolve_in(root, f.rgb)), cv2.IMREAD_COLOR)
                 if img is None:
                     raise UsageError(f"{f.rgb}: does not decode; run covpr-sim validate")
-                cv2.imwrite(str(folder / vg_name(f, scene_index[f.scene_id])), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                write_file(folder / vg_name(f, scene_index[f.scene_id]), encode_jpeg(img, 95))  # raises on failure
             counts[f"{split}/{kind}"] = len(frames)
     return counts

@@ -37,7 +37,7 @@ from .records import (
     derive_seed,
 )
 from .spec import DatasetSpec, spec_from_data
-from .writer import finish, load_unit, prepare_output, save_unit, write_bytes
+from .writer import finish, folder_state, load_unit, prepare_output, save_unit, write_bytes
 
 DB_CHUNK = 64
 QUERY_CHUNK = 8
@@ -194,6 +194,18 @@ def _worker_entry(spec_data: dict, unit: Unit, out: str, mesh_base_dir: str, db:
 # --- orchestration ---------------------------------------------------------------------------------------
 
 
+def _remove_new_output(out: Path, existed: bool) -> None:
+    """Remove what this run wrote into a folder that was empty (the folder too, if this run made it)."""
+    if not existed:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
 def generate(
     spec: DatasetSpec,
     out: str | os.PathLike,
@@ -212,7 +224,9 @@ def generate(
         raise UsageError(f"--workers: expected 1..64, got {workers}")
     out = Path(out)
     sha = spec.sha256()
-    fresh = not out.exists() or not any(out.iterdir())
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a folder")
+    existed, fresh = out.exists(), folder_state(out) == "empty"
     if prepare_output(out, sha, resume):
         from .records import read_manifest
 
@@ -228,27 +242,33 @@ def generate(
         results = {u.unit_id: r for u in units if (r := load_unit(out, u.unit_id)) is not None}
         todo = [u for u in units if u.unit_id not in results]
         bar = tqdm(total=len(units), initial=len(results), desc=desc, disable=not progress, unit="unit", leave=False)
-        if pool is None:
-            done = ((u, _worker_entry(data, u, str(out), mesh_base_dir, db_for(u))) for u in todo)
-        else:
-            futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, db_for(u)): u for u in todo}
-            done = ((futures[f], f.result()) for f in as_completed(futures))
-        for u, r in done:
-            save_unit(out, u.unit_id, r)
-            results[u.unit_id] = r
-            bar.update()
-        bar.close()
+        try:
+            if pool is None:
+                done = ((u, _worker_entry(data, u, str(out), mesh_base_dir, db_for(u))) for u in todo)
+            else:
+                futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, db_for(u)): u for u in todo}
+                done = ((futures[f], f.result()) for f in as_completed(futures))
+            for u, r in done:
+                save_unit(out, u.unit_id, r)
+                results[u.unit_id] = r
+                finished.append(u.unit_id)
+                bar.update()
+        finally:
+            bar.close()  # clears the bar, so an error message starts on its own line
         return results
 
+    finished: list[str] = []
     try:
         scenes = scene_units(spec)
         scene_res = run(scenes, "scenes", lambda u: None)
         db_of = {s.scene_id: scene_res[s.unit_id]["database"] for s in scenes}
         units = [u for s in scenes for u in render_units(spec, s, len(db_of[s.scene_id]))]
         render_res = run(units, "images", lambda u: db_of[u.scene_id])
-    except PlacementError:
-        if fresh:  # the spec cannot be met: leave nothing behind that a --resume could continue
-            shutil.rmtree(out, ignore_errors=True)
+    except BaseException as e:
+        # a failure before any unit finished (a bad scene family, an unwritable file, ^C), or a spec that cannot
+        # be met: leave nothing behind that looks resumable, so the corrected rerun starts clean
+        if fresh and (not finished or isinstance(e, PlacementError)):
+            _remove_new_output(out, existed)
         raise
     finally:
         if pool is not None:

@@ -1,6 +1,8 @@
 """Image files of the dataset format: RGB as 8-bit PNG, depth as 16-bit PNG in millimetres (0 = no hit).
 
 PNG bytes depend only on the pixels and the fixed compression level, so equal images give equal files.
+Every image is encoded in memory and written with plain file I/O, so a failed write (read-only folder, full
+disk) raises an OSError naming the file, never a silent ``False`` as ``cv2.imwrite`` returns.
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ def encode_rgb_png(rgb: np.ndarray) -> bytes:
     """rgb: (H, W, 3) uint8 -> PNG bytes."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    ok, buf = cv2.imencode(".png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-    assert ok
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    if not ok:
+        raise ValueError(f"rgb: OpenCV could not encode a {rgb.shape} image as PNG")
     return buf.tobytes()
 
 
@@ -32,23 +35,35 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
 
 
 def encode_depth_png(depth_m: np.ndarray) -> bytes:
+    """(H, W) float metres -> 16-bit PNG bytes (millimetres)."""
     ok, buf = cv2.imencode(".png", depth_to_mm(depth_m), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-    assert ok
+    if not ok:
+        raise ValueError(f"depth: OpenCV could not encode a {np.shape(depth_m)} depth map as PNG")
     return buf.tobytes()
 
 
-def _write(path: str | os.PathLike, data: bytes) -> None:
+def encode_jpeg(bgr: np.ndarray, quality: int = 95) -> bytes:
+    """(H, W, 3) uint8 BGR (OpenCV order, as cv2.imread returns) -> JPEG bytes (export only: never depth)."""
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError(f"image: OpenCV could not encode a {bgr.shape} image as JPEG")
+    return buf.tobytes()
+
+
+def write_file(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` (parent folders created); an error raises OSError naming the path."""
     os.makedirs(os.path.dirname(os.fspath(path)) or ".", exist_ok=True)
     with open(path, "wb") as f:
         f.write(data)
 
 
+
 def write_rgb_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    _write(path, encode_rgb_png(rgb))
+    write_file(path, encode_rgb_png(rgb))
 
 
 def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray) -> None:
-    _write(path, encode_depth_png(depth_m))
+    write_file(path, encode_depth_png(depth_m))
 
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:

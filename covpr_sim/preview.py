@@ -12,7 +12,16 @@ import cv2
 import numpy as np
 
 from .errors import UsageError
-from .records import FREE_SPACE_NPZ, SCENE_JSON, read_manifest, read_split, resolve_in
+from .imageio import encode_rgb_png
+from .records import (
+    FREE_SPACE_NPZ,
+    SCENE_JSON,
+    RecordError,
+    read_manifest,
+    read_split,
+    resolve_in,
+    write_atomic,
+)
 
 EGO, COLLAB, POSITIVE = (220, 40, 40), (40, 90, 230), (30, 170, 60)  # RGB
 
@@ -49,7 +58,10 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
     for g in chosen:
         tiles = []
         for a in g.agents:
-            img = cv2.imread(str(resolve_in(root, a.rgb)), cv2.IMREAD_COLOR)[..., ::-1]
+            img = cv2.imread(str(resolve_in(root, a.rgb)), cv2.IMREAD_COLOR)
+            if img is None:
+                raise RecordError(f"{a.rgb}: missing or does not decode; run covpr-sim validate")
+            img = img[..., ::-1]
             tile = cv2.resize(img, (tile_px, tile_px), interpolation=cv2.INTER_NEAREST)
             color = EGO if a.agent == 0 else COLLAB
             cv2.rectangle(tile, (0, 0), (tile_px - 1, tile_px - 1), color, 3)
@@ -89,5 +101,5 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
         rows.append(np.concatenate([views, m], axis=1))
     montage = np.concatenate(rows, axis=0)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), montage[..., ::-1])
+    write_atomic(out, encode_rgb_png(np.ascontiguousarray(montage)))  # raises on a read-only folder or a full disk
     return len(chosen)

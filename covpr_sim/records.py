@@ -32,6 +32,7 @@ On-disk layout (docs/architecture.md section 4)
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -421,14 +422,20 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
-    """Write to a temporary sibling, fsync, then rename: readers never see a half-written file."""
+    """Write to a temporary sibling, fsync, then rename: readers never see a half-written file, and a failed
+    write removes its temporary file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data.encode("utf-8") if isinstance(data, str) else data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk or a kill: leave no temporary file behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def derive_seed(seed: int, *keys: str | int) -> int:

@@ -66,6 +66,18 @@ class ScenesSpec:
         if self.family == "mesh":
             _check(len(self.meshes) == self.train + self.val + self.test, "scenes.meshes",
                    "one mesh path per scene (train + val + test)", list(self.meshes))
+        else:  # the family and its overrides are checked here, before any output exists
+            from scenes.errors import SpecError
+            from scenes.spec import load_preset
+
+            try:
+                load_preset(self.family, self.overrides)
+            except SpecError as e:
+                msg = str(e)
+                if msg.startswith("family:"):
+                    raise ConfigError(f"scenes.{msg} (or \"mesh\" with scenes.meshes)") from None
+                where = "scenes.overrides: " if msg.startswith("unknown key") else "scenes.overrides."
+                raise ConfigError(where + msg) from None
         _check(0.0 <= self.max_step_m <= 1.0, "scenes.max_step_m", "metres in 0..1", self.max_step_m)
         _check(self.storey is None or 0 <= self.storey <= 100, "scenes.storey", "a storey index >= 0 or unset",
                self.storey)

@@ -1,9 +1,9 @@
 """``covpr-sim validate``: is a dataset folder complete and intact? Returns a list of problems (empty = ok).
 
 Checks, in order: the manifest (format version, paths inside the folder, scene-disjoint splits); every
-listed file exists with its sha256 and nothing unlisted lies beside them; the JSON-lines records parse,
-their counts match the manifest and they point at listed images; every image decodes with the spec's
-size (depth: 16-bit); every camera stands in its scene's free space; query groups are well formed
+listed file exists as a regular file inside the folder (not a symbolic link) with its sha256, and nothing
+unlisted lies beside them; the JSON-lines records parse, their counts match the manifest and they point at
+listed images; every image decodes with the spec's size (depth: 16-bit); every camera stands in its scene's free space; query groups are well formed
 (team size, agent order, distances that match the poses, an ego positive within the positive radius).
 """
 
@@ -28,6 +28,16 @@ from .spec import spec_from_data
 MAX_PROBLEMS = 50
 
 
+def _linked(root: Path, rel: str) -> bool:
+    """Is ``root/rel`` or any folder on the way to it (below ``root``) a symbolic link?"""
+    p = root
+    for part in rel.split("/"):
+        p = p / part
+        if p.is_symlink():
+            return True
+    return False
+
+
 def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
     root = Path(root)
     try:
@@ -46,9 +56,13 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
         return [f"manifest.spec: {e}"]
 
     # files: listed ones exist and match; nothing unlisted
+    real_root = root.resolve()
     for rel, sha in manifest.files.items():
         p = root / rel
-        if not p.is_file():
+        if _linked(root, rel) or (p.exists() and not p.resolve().is_relative_to(real_root)):
+            if bad(f"{rel}: a symbolic link (dataset files must be regular files inside the dataset folder)"):
+                return problems
+        elif not p.is_file():
             if bad(f"{rel}: missing"):
                 return problems
         elif sha256_file(p) != sha:

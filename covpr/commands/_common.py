@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-from pathlib import Path
+from covpr_sim.commands._common import output_folder
 
 from ..errors import UsageError
 
+__all__ = ["check_device", "output_folder", "parse_methods"]
 
-def prepare_out(path: str, force: bool, flag: str = "--out") -> Path:
-    """Create ``path``; refuse a non-empty folder unless ``force`` (docs/architecture.md section 5)."""
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{flag}: {path!r} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise UsageError(f"{flag}: {path!r} is not empty; pass --force to overwrite")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+
+def check_device(name: str, flag: str = "--device") -> None:
+    """``--device cuda`` without a GPU is bad input named by its flag (not by a config key)."""
+    if name == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError(f"{flag}: 'cuda' was asked for but torch sees no GPU; use cpu or auto")
 
 
 def parse_methods(text: str, allowed: tuple[str, ...]) -> tuple[str, ...]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import EVAL_METHODS
-from ._common import parse_methods, prepare_out
+from ._common import check_device, output_folder, parse_methods
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -34,10 +34,11 @@ def run(args: argparse.Namespace) -> int:
     methods = parse_methods(args.methods, EVAL_METHODS)
     if args.share is not None:
         parse_share(args.share)  # bad grammar fails before anything is loaded or written
-    out = prepare_out(args.out, args.force)
-    res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
-                                    threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device,
-                                    share=args.share)
+    check_device(args.device)
+    with output_folder(args.out, args.force) as out:
+        res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
+                                        threshold_m=args.threshold_m, batch_size=args.batch_size,
+                                        device=args.device, share=args.share)
     best = ", ".join(f"{m} {r[1]:.3f}" for m, r in res.recall.items())
     shared = f" (collaborators share {args.share})" if args.share is not None else ""
     print(f"recall@1 on {res.num_queries} {args.split} queries{shared}: {best}; wrote {path}")

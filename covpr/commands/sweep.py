@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import EVAL_METHODS
-from ._common import parse_methods, prepare_out
+from ._common import check_device, output_folder, parse_methods
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +29,10 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation.sweep import sweep_checkpoint
 
     methods = parse_methods(args.methods, EVAL_METHODS)
-    out = prepare_out(args.out, args.force)
-    s, path = sweep_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
-                               threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device)
+    check_device(args.device)
+    with output_folder(args.out, args.force) as out:
+        s, path = sweep_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
+                                   threshold_m=args.threshold_m, batch_size=args.batch_size, device=args.device)
     g = s.distance
     gains = g.gain(s.baseline)
     best = max(gains, key=lambda m: float(gains[m][:, 0].mean())) if gains else None

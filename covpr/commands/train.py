@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import UsageError
-from ._common import prepare_out
+from ._common import output_folder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -27,16 +27,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.resume and args.force:
         raise UsageError("--resume and --force exclude each other")
+    progress = False if args.no_progress else None
     if args.resume:
         last = Path(args.out) / CKPT_DIR / "last.pt"
         if not last.is_file():
             raise UsageError(f"--resume: no {last} to continue from")
-        source = args.config
-        cfg = load_config(source, args.set)
+        cfg = load_config(args.config, args.set)
+        s = train(cfg, args.data, args.out, resume=True, progress=progress)
     else:
         cfg = load_config(args.config, args.set)
-        prepare_out(args.out, args.force)
-    s = train(cfg, args.data, args.out, resume=args.resume, progress=False if args.no_progress else None)
+        with output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file()):
+            s = train(cfg, args.data, args.out, progress=progress)
     r1 = "n/a" if s.best_recall_at_1 < 0 else f"{s.best_recall_at_1:.3f}"
     print(f"trained {s.epochs} epoch(s) on {s.train_queries} queries ({s.images_per_s:.1f} img/s); "
           f"best val recall@1 {r1} at epoch {s.best_epoch}; run in {args.out}")

@@ -16,6 +16,7 @@ import torch
 
 from covpr_sim.records import RecordError
 
+from ..config import check_fits
 from .reader import DatasetSplit
 
 
@@ -61,6 +62,9 @@ class SplitImages:
 
 
 def load_split_images(split: DatasetSplit, size: int, threads: int = 2) -> SplitImages:
+    """Decode every image of ``split``; refused up front (naming data.image_size) when the cache cannot fit."""
+    n = len(split.database) + sum(len(q.agents) for q in split.queries)
+    check_fits("data.image_size", f"caching {n} images of {split.split} at {size} px", 3 * size * size * n)
     db = load_images([split.image_path(f) for f in split.database], size, threads)
     paths: list[Path] = []
     index = torch.full((len(split.queries), split.max_agents), -1, dtype=torch.int64)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._common import output_folder
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a dataset to another codebase's folder layout")
@@ -16,7 +18,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..export import export
+    from ..records import read_manifest
 
-    counts = export(args.dir, args.out, args.format, force=args.force)
+    read_manifest(args.dir)  # a missing or incomplete dataset fails before --out is created
+    with output_folder(args.out, args.force) as out:  # a failed export leaves no partial output
+        counts = export(args.dir, out, args.format, force=True)
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0

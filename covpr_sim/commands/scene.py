@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..records import CameraIntrinsics, Pose
+from ._common import output_folder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -115,8 +116,12 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: {str(out)!r} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not args.force:
         raise UsageError(f"--out: {str(out)!r} is not empty; use --force to write into it")
+    if args.seed < 0:
+        raise UsageError(f"--seed: expected an integer >= 0, got {args.seed}")
     if not args.robot_radius > 0 or not args.resolution > 0:
         raise UsageError("--robot-radius and --resolution must be > 0")
+    if not 0 <= args.views <= 64:
+        raise UsageError(f"--views: expected 0..64, got {args.views}")
     ext = None
     if args.family is not None:
         spec = load_preset(args.family, _overrides(args.set))
@@ -164,13 +169,13 @@ def run(args: argparse.Namespace) -> int:
         if res:
             sheet = contact_sheet([v.rgb for v in res], [lab for _, lab in poses])
             n_views = len(res)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
-    (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
-    grid.save_npz(out / FREE_SPACE_NPZ)
-    write_png(out / TOPDOWN_PNG, render_topdown(layout, grid, lights=lights if ext is not None else ()).image)
-    if sheet is not None:
-        write_png(out / VIEWS_PNG, sheet)
+    with output_folder(args.out, args.force) as out:  # everything is computed: now write, all or nothing
+        (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
+        (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
+        grid.save_npz(out / FREE_SPACE_NPZ)
+        write_png(out / TOPDOWN_PNG, render_topdown(layout, grid, lights=lights if ext is not None else ()).image)
+        if sheet is not None:
+            write_png(out / VIEWS_PNG, sheet)
     tris = sum(len(g.faces) for g in scene.geometry.values())
     if layout is not None:
         what = f"{args.family} seed {args.seed}, {len(layout.rooms)} rooms"
