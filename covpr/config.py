@@ -108,9 +108,11 @@ class TrainConfig:
     kmeans_iters: int = 25
     seed: int = 0
     num_threads: int = 0
-    """torch intra-op threads; 0 = torch's default."""
+    """CPU threads of torch, MKL, oneDNN and faiss's k-means; 0 = torch's default. Results are bit-identical
+    between runs at the same count, not across counts."""
     device: str = "cpu"
-    """Where the network runs: "cpu" (bit-for-bit deterministic), "cuda", or "auto" (cuda when available)."""
+    """Where the network runs: "cpu" (bit-identical from run to run at the same num_threads), "cuda", or
+    "auto" (cuda when available)."""
     scalar_lr: float = 1e-3
     """Learning rate of the single-number parameters (srf-learned's gate a and b, GeM's p): Adam moves each
     parameter by about lr per step, so at train.lr they would barely change. Follows the same schedule."""

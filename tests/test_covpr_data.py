@@ -9,7 +9,7 @@ from synthetic_data import write_synthetic_dataset
 from covpr.data.ground_truth import training_targets, within_radius
 from covpr.data.reader import open_split
 from covpr.data.torch_data import load_split_images
-from covpr_sim.records import RecordError
+from covpr_sim.records import RecordError, sha256_file
 
 
 @pytest.fixture(scope="module")
@@ -65,12 +65,19 @@ def test_reader_rejects_bad_datasets(tiny, tmp_path):
     (bad / "manifest.json").write_text(json.dumps({**m, "files": {"../evil": "0"}}))
     with pytest.raises(RecordError, match="escapes"):
         open_split(bad, "train")
-    # a database line whose image path escapes the dataset folder
-    (bad / "manifest.json").write_text(json.dumps(m))
+    # a database line whose image path escapes the dataset folder (in a manifest that lists it faithfully)
     (bad / "train").mkdir()
     line = json.loads((tiny / "train" / "database.jsonl").read_text().splitlines()[0])
     line["rgb"] = "../../etc/passwd"
     (bad / "train" / "database.jsonl").write_text(json.dumps(line) + "\n")
     (bad / "train" / "queries.jsonl").write_text("")
+    files = {**m["files"], **{f"train/{n}.jsonl": sha256_file(bad / "train" / f"{n}.jsonl")
+                              for n in ("database", "queries")}}
+    counts = {**m["counts"], "train": {**m["counts"]["train"], "database": 1, "queries": 0}}
+    (bad / "manifest.json").write_text(json.dumps({**m, "files": files, "counts": counts}))
     with pytest.raises(RecordError, match="escapes"):
+        open_split(bad, "train")
+    # the same file without a faithful manifest: refused before any record is used, naming the file
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(RecordError, match="train/database.jsonl: sha256 differs"):
         open_split(bad, "train")

@@ -12,7 +12,7 @@ import trimesh
 from PIL import Image
 from scan_meshes import parts_folder, vertex_coloured_room
 
-from covpr_sim.records import ConfigError
+from covpr_sim.config_loader import ConfigError
 from covpr_sim.spec import load_spec, resolve_mesh
 from scenes import SpecError, load_external
 from scenes.external import mesh_files
