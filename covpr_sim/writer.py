@@ -91,6 +91,9 @@ def prepare_output(out: Path, spec_sha: str, resume: bool) -> bool:
         if (out / SPEC_STAMP).read_text().strip() != spec_sha:
             raise UsageError(f"--resume: {out} was started with another spec (or other --set values)")
         return False
+    if state == "foreign" and (out / MANIFEST_FILE).exists():
+        raise UsageError(f"--resume: {out} holds {MANIFEST_FILE} beside build leftovers ({PARTIAL_DIR} or "
+                         f"{TMP_MANIFEST}), which this writer never leaves; run covpr-sim validate")
     if state == "foreign":
         raise UsageError(f"--resume: {out} is not an interrupted covpr-sim dataset (no {SPEC_STAMP})")
     try:

@@ -89,7 +89,13 @@ def killed_in_cleanup(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ds(killed_in_cleanup):
     """The same dataset after ``--resume`` finished it (complete; copy it before damaging it)."""
+    from covpr.data.reader import open_split
+    from covpr_sim.records import RecordError
+
     state = writer.folder_state(killed_in_cleanup)
+    with pytest.raises(RecordError, match="incomplete"):  # covpr train refuses the folder until it is finished
+        open_split(killed_in_cleanup, "train")
+    assert sim_main(["validate", str(killed_in_cleanup)]) == 1
     assert sim_main(["generate", TINY_SPEC, "--out", str(killed_in_cleanup), "--resume", *SMALL]) == 0
     return killed_in_cleanup, state
 
@@ -257,6 +263,9 @@ def test_generate_out_is_a_file_or_unwritable(tmp_path, capsys):
 def test_scene_negative_seed_and_unwritable_out(tmp_path, capsys):
     assert sim_main(["scene", "--family", "apartment", "--seed", "-1", "--out", str(tmp_path / "s")]) == 2
     one_line_error(capsys, "--seed")
+    assert sim_main(["scene", "--family", "apartment", "--resolution", "1e-6", "--out", str(tmp_path / "s")]) == 2
+    one_line_error(capsys, "--resolution")
+    assert not (tmp_path / "s").exists()
     assert sim_main(["scene", "--family", "apartment", "--views", "0", "--out", UNWRITABLE]) == 2
     one_line_error(capsys, "cannot write into")
 

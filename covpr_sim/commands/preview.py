@@ -20,8 +20,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not str(args.out).lower().endswith(".png"):
         raise UsageError(f"--out: expected a .png path, got {args.out!r}")
-    if args.groups < 1:
-        raise UsageError(f"--groups: expected >= 1, got {args.groups}")
+    if not 1 <= args.groups <= 100:  # one 320-pixel row per group: 100 rows is already a 32k-pixel image
+        raise UsageError(f"--groups: expected 1..100, got {args.groups}")
     n = preview(args.dir, args.out, split=args.split, groups=args.groups)
     print(f"wrote {args.out} ({n} query groups)")
     return 0

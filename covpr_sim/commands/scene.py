@@ -118,8 +118,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: {str(out)!r} is not empty; use --force to write into it")
     if args.seed < 0:
         raise UsageError(f"--seed: expected an integer >= 0, got {args.seed}")
-    if not args.robot_radius > 0 or not args.resolution > 0:
-        raise UsageError("--robot-radius and --resolution must be > 0")
+    if not 0 < args.robot_radius <= 1.0:
+        raise UsageError(f"--robot-radius: expected metres in (0, 1], got {args.robot_radius}")
+    if not 0.01 <= args.resolution <= 1.0:  # finer cells than 1 cm make grids of billions of cells
+        raise UsageError(f"--resolution: expected metres in [0.01, 1], got {args.resolution}")
     if not 0 <= args.views <= 64:
         raise UsageError(f"--views: expected 0..64, got {args.views}")
     ext = None
