@@ -2,8 +2,8 @@
 
 Trains the same config twice on the same dataset (same seed, same data; only ``train.precision``
 differs), evaluates both checkpoints in fp32 on the test split (method ``single``) and reports R@1/5/10 of
-each, the paired R@1 difference (bf16 - fp32) with a 95 % paired-bootstrap interval over the test queries and
-the exact McNemar p-value, and the training rate of each run. Without ``--data`` a small dataset with the
+each, the paired R@1 difference (bf16 - fp32) with its 95 % paired-bootstrap interval over the test queries
+and exact McNemar p-value (``covpr.evaluation.stats``), and the training rate of each run. Without ``--data`` a small dataset with the
 smoke preset's sizes is generated first (``gibson_like`` at 64 px, 3 train / 1 test scenes; ``--quick``: fewer
 queries). Usage: .venv/bin/python benchmarks/precision_recall.py [--data DIR] [--quick] [--json PATH]
 """
@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -26,6 +25,7 @@ from common import add_result_args, machine_info, markdown_table, write_results_
 from covpr.config import load_config  # noqa: E402
 from covpr.data.reader import open_split  # noqa: E402
 from covpr.evaluation.evaluate import evaluate_model  # noqa: E402
+from covpr.evaluation.stats import Estimate, Resample, gain_estimate  # noqa: E402
 from covpr.training.trainer import Trainer  # noqa: E402
 
 
@@ -42,18 +42,9 @@ def generate_dataset(out: Path, quick: bool) -> Path:
     return out
 
 
-def paired_r1(h32: np.ndarray, h16: np.ndarray, seed: int = 0) -> tuple[float, tuple[float, float], float]:
-    """Per-query hits (Q,) bool of two runs -> (mean difference, 95 % paired bootstrap CI, McNemar p)."""
-    d = h16.astype(float) - h32.astype(float)
-    if d.std() == 0:
-        ci = (float(d.mean()), float(d.mean()))
-    else:
-        res = stats.bootstrap((d,), np.mean, n_resamples=10000, method="percentile",
-                              random_state=np.random.default_rng(seed))
-        ci = (float(res.confidence_interval.low), float(res.confidence_interval.high))
-    b, c = int((h16 & ~h32).sum()), int((h32 & ~h16).sum())
-    p = float(stats.binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0
-    return float(d.mean()), ci, p
+def paired_r1(h32: np.ndarray, h16: np.ndarray) -> Estimate:
+    """Per-query R@1 hits (Q,) of the two runs -> the paired gain bf16 - fp32 (project's stats module)."""
+    return gain_estimate(h16[None], h32[None], Resample.draw(1, len(h32)))
 
 
 def main() -> None:
@@ -82,7 +73,8 @@ def main() -> None:
             rows.append([prec, epochs, summary.train_queries, f"{summary.images_per_s:.1f}", f"{seconds:.0f}",
                          *(f"{res.recall['single'][k]:.3f}" for k in cfg.eval.ks)])
             rates[f"recall@1_{prec}"] = res.recall["single"][1]
-        diff, ci, p = paired_r1(hits["fp32"], hits["bf16"])
+        g = paired_r1(hits["fp32"], hits["bf16"])
+        diff, ci, p = g.value, g.ci95, g.p_value
     print(machine_info(with_torch=True))
     print(f"preset {args.preset}, single-agent, {len(hits['fp32'])} test queries; shared machine")
     print(markdown_table(["precision", "epochs", "train queries", "train img/s", "wall s", "R@1", "R@5", "R@10"], rows))

@@ -11,10 +11,9 @@ images to disk and return only records, so memory does not grow with the dataset
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from .records import (
     QueryGroup,
     derive_seed,
 )
+from .scheduler import AffinityPool, run_affine
 from .spec import DatasetSpec, spec_from_data
 from .writer import finish, load_unit, prepare_output, save_unit, write_bytes
 
@@ -101,28 +101,38 @@ def release_cache() -> None:
 atexit.register(release_cache)
 
 
-def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
-    """(asset, renderer, placer) of the unit's scene, kept for the next unit of the same scene."""
+def _scene_asset(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
+    """The unit's built scene, kept across units: a scene unit's build serves that scene's render units."""
+    from .scene_asset import build_scene_asset
+
     key = (spec.sha256(), unit.scene_id, mesh_base_dir)
     if _CACHE.get("key") != key:
         release_cache()
+        _CACHE.update(key=key, asset=build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir))
+    return _CACHE["asset"]
+
+
+def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
+    """(asset, renderer, placer) of the unit's scene, kept (with its GL context) for the next unit of it."""
+    asset = _scene_asset(spec, unit, mesh_base_dir)
+    if "placer" not in _CACHE:
+        if (half_built := _CACHE.pop("renderer", None)) is not None:
+            half_built.close()
         from .placement.queries import GroupPlacer
         from .render.renderer import PointLight, Renderer
-        from .scene_asset import build_scene_asset, moved_variant
+        from .scene_asset import moved_variant
 
-        asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
         lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in asset.lights]
         renderer = Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, camera_height_m=spec.camera.height_m,
                             robot_body=_robot_body(spec), max_robots=max(spec.robots.team_size),
                             max_occluders=max(spec.robots.team_size) if spec.appearance.occluder_prob > 0 else 0,
                             double_sided=asset.double_sided)
+        _CACHE["renderer"] = renderer  # registered at once, so release_cache closes it even if the rest fails
         moved = moved_variant(asset, spec)
         if moved is not None:
             renderer.add_variant("moved", moved[0])
-        placer = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer,
-                             layout=asset.layout)
-        _CACHE.update(key=key, asset=asset, renderer=renderer, placer=placer)
-    return _CACHE["asset"], _CACHE["renderer"], _CACHE["placer"]
+        _CACHE["placer"] = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer)
+    return asset, _CACHE["renderer"], _CACHE["placer"]
 
 
 def _robot_body(spec: DatasetSpec):
@@ -135,9 +145,9 @@ def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str)
     """Build the scene, write scene.json / scene.glb / free_space.npz, choose the database poses."""
     from .placement.database import grid_poses, trajectory_poses
     from .placement.queries import check_distance_feasible, free_extent_m
-    from .scene_asset import build_scene_asset, write_scene_files
+    from .scene_asset import write_scene_files
 
-    asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
+    asset = _scene_asset(spec, unit, mesh_base_dir)
     if getattr(spec.queries, unit.split) > 0:
         check_distance_feasible(spec, unit.scene_id, free_extent_m(asset.free))
     hashes: dict[str, str] = {}
@@ -148,11 +158,42 @@ def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str)
     return {"files": hashes, "database": [p.to_dict() for p in poses]}
 
 
+_ENCODER: list[ThreadPoolExecutor] = []
+
+
+def _encode_and_write(out: Path, rel: str, encode, image: np.ndarray) -> str:
+    """Encode one image, write it, return its sha256 (runs on the encoder thread)."""
+    one: dict[str, str] = {}
+    write_bytes(out, rel, encode(image), one)
+    return one[rel]
+
+
+class _ImageFiles:
+    """PNG encoding, hashing and writing on a thread while the next frame renders (OpenCV's encoder,
+    hashlib and file writes release the GIL). Encoder settings are the fixed ones of :mod:`.imageio`, and
+    files are recorded in submission order, so bytes and manifest are those of encoding inline."""
+
+    def __init__(self, out: Path, hashes: dict[str, str]) -> None:
+        if not _ENCODER:
+            _ENCODER.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="png"))
+        self.out, self.hashes, self.jobs = out, hashes, []
+
+    def put(self, rel: str, encode, image: np.ndarray) -> None:
+        self.jobs.append((rel, _ENCODER[0].submit(_encode_and_write, self.out, rel, encode, image)))
+
+    def drain(self) -> None:
+        """Wait for every file (re-raising an encoder error) and record the hashes in order."""
+        for rel, job in self.jobs:
+            self.hashes[rel] = job.result()
+        self.jobs = []
+
+
 def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str, db: list[Pose]) -> dict[str, Any]:
     """Render database frames [start, stop) or query groups [start, stop) of one scene and write them."""
     db_xy = np.array([[p.x_m, p.y_m] for p in db]).reshape(-1, 2)
     _, renderer, placer = _scene_runtime(spec, unit, mesh_base_dir, db_xy)
     hashes: dict[str, str] = {}
+    files = _ImageFiles(out, hashes)
     records: list[dict[str, Any]] = []
     sid, split = unit.scene_id, unit.split
     if unit.kind == "db":
@@ -160,11 +201,11 @@ def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str
             fid = f"{sid}_d{k:05d}"
             res = renderer.render(db[k], depth=spec.depth)
             rgb = DATABASE_RGB.format(split=split, scene_id=sid, frame_id=fid)
-            write_bytes(out, rgb, encode_rgb_png(res.rgb), hashes)
+            files.put(rgb, encode_rgb_png, res.rgb)
             depth = None
             if spec.depth:
                 depth = DATABASE_DEPTH.format(split=split, scene_id=sid, frame_id=fid)
-                write_bytes(out, depth, encode_depth_png(res.depth_m), hashes)
+                files.put(depth, encode_depth_png, res.depth_m)
             records.append(Frame(fid, sid, 0, db[k], rgb, depth).to_dict())
     else:
         for q in range(unit.start, unit.stop):
@@ -173,14 +214,15 @@ def run_render_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str
             agents = []
             for k, pose in enumerate(g.poses):
                 rgb = QUERY_RGB.format(split=split, scene_id=sid, query_id=qid, agent=k)
-                write_bytes(out, rgb, encode_rgb_png(g.rgb[k]), hashes)
+                files.put(rgb, encode_rgb_png, g.rgb[k])
                 depth = None
                 if spec.depth:
                     depth = QUERY_DEPTH.format(split=split, scene_id=sid, query_id=qid, agent=k)
-                    write_bytes(out, depth, encode_depth_png(g.depth[k]), hashes)
+                    files.put(depth, encode_depth_png, g.depth[k])
                 agents.append(Frame(f"{qid}_a{k}", sid, k, pose, rgb, depth))
             group = QueryGroup(qid, sid, tuple(agents), g.distance_m, g.geodesic_m, g.sees, g.overlap, g.condition)
             records.append(group.to_dict())
+    files.drain()
     return {"files": hashes, "records": records}
 
 
@@ -220,48 +262,58 @@ def generate(
     data = spec.to_data()
     from tqdm import tqdm
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+    pool = AffinityPool(workers) if workers > 1 else None
+    scenes = scene_units(spec)
+    results: dict[str, dict] = {}
+    db_of: dict[str, list[dict]] = {}
+    per_scene: dict[str, list[Unit]] = {}
+    bar = tqdm(total=len(scenes), desc="units", disable=not progress, unit="unit", leave=False)
 
-    def run(units: list[Unit], desc: str, db_for) -> dict[str, dict]:
-        """Run the units not finished yet (in parallel when a pool exists); return unit_id -> result.
-        On an error, pending units are cancelled by the pool shutdown below."""
-        results = {u.unit_id: r for u in units if (r := load_unit(out, u.unit_id)) is not None}
-        todo = [u for u in units if u.unit_id not in results]
-        bar = tqdm(total=len(units), initial=len(results), desc=desc, disable=not progress, unit="unit", leave=False)
-        if pool is None:
-            done = ((u, _worker_entry(data, u, str(out), mesh_base_dir, db_for(u))) for u in todo)
-        else:
-            futures = {pool.submit(_worker_entry, data, u, str(out), mesh_base_dir, db_for(u)): u for u in todo}
-            done = ((futures[f], f.result()) for f in as_completed(futures))
-        for u, r in done:
-            save_unit(out, u.unit_id, r)
+    def follow_ups(u: Unit, r: dict) -> list[Unit]:
+        """A finished (or resumed) scene unit yields its render units; render units yield nothing."""
+        if u.kind != "scene":
+            return []
+        db_of[u.scene_id] = r["database"]
+        per_scene[u.scene_id] = render_units(spec, u, len(r["database"]))
+        bar.total += len(per_scene[u.scene_id])
+        bar.refresh()
+        return per_scene[u.scene_id]
+
+    def cached(u: Unit) -> dict | None:
+        r = load_unit(out, u.unit_id)
+        if r is not None:
             results[u.unit_id] = r
             bar.update()
-        bar.close()
-        return results
+        return r
+
+    def done(u: Unit, r: dict) -> None:
+        save_unit(out, u.unit_id, r)
+        results[u.unit_id] = r
+        bar.update()
+
+    def call(u: Unit):
+        return _worker_entry, (data, u, str(out), mesh_base_dir, db_of.get(u.scene_id))
 
     try:
-        scenes = scene_units(spec)
-        scene_res = run(scenes, "scenes", lambda u: None)
-        db_of = {s.scene_id: scene_res[s.unit_id]["database"] for s in scenes}
-        units = [u for s in scenes for u in render_units(spec, s, len(db_of[s.scene_id]))]
-        render_res = run(units, "images", lambda u: db_of[u.scene_id])
+        run_affine(scenes, follow_ups, call, done, pool, cached)
     except PlacementError:
         if fresh:  # the spec cannot be met: leave nothing behind that a --resume could continue
             shutil.rmtree(out, ignore_errors=True)
         raise
     finally:
+        bar.close()
         if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.shutdown()
         release_cache()
+    units = [u for s in scenes for u in per_scene[s.scene_id]]
 
     files: dict[str, str] = {}
     database: dict[str, list[Frame]] = {}
     queries: dict[str, list[QueryGroup]] = {}
     for s in scenes:
-        files.update(scene_res[s.unit_id]["files"])
+        files.update(results[s.unit_id]["files"])
     for u in units:
-        r = render_res[u.unit_id]
+        r = results[u.unit_id]
         files.update(r["files"])
         if u.kind == "db":
             database.setdefault(u.split, []).extend(Frame.from_dict(d) for d in r["records"])

@@ -1,0 +1,127 @@
+"""Running generation units with scene affinity: a worker keeps to one scene while that scene has work.
+
+Building a scene (layout, mesh, free space, moved-furniture variant, renderer and its GL upload) costs
+about a second; rendering a unit of 8 query groups costs about as much. A shared work queue hands a
+scene's units to every worker in turn, so every worker builds every scene. Here each worker process has
+its own queue slot: it runs a scene's *scene unit*, then that scene's render units (which become known
+when the scene unit returns its database poses), and only when its scene has nothing left takes a scene
+no other worker holds, or finally helps the scene with the most units left. Each scene is then built
+about once per dataset instead of once per worker, and the serial path (``workers = 1``) runs scene by
+scene, reusing the scene unit's build for its render units.
+
+Scheduling decides only *where* a unit runs: every unit seeds its own generators from the spec, so the
+bytes written never depend on it (tests compare 1 and 2 workers and a resumed run with a clean one).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import deque
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any, Protocol
+
+
+class Task(Protocol):
+    """A unit as the scheduler sees it: ``unit_id`` (unique) and ``scene_id`` (the affinity key)."""
+
+    unit_id: str
+    scene_id: str
+
+
+class AffinityPool:
+    """``workers`` spawned processes, one single-process executor each (a GL context lives in one process)."""
+
+    def __init__(self, workers: int) -> None:
+        ctx = mp.get_context("spawn")
+        self.executors = [ProcessPoolExecutor(max_workers=1, mp_context=ctx) for _ in range(workers)]
+
+    def shutdown(self) -> None:
+        for ex in self.executors:
+            ex.shutdown(wait=True, cancel_futures=True)
+
+
+def run_affine(
+    first: Iterable[Task],
+    follow_ups: Callable[[Task, Any], list[Task]],
+    call: Callable[[Task], tuple[Callable[..., Any], tuple]],
+    done: Callable[[Task, Any], None],
+    pool: AffinityPool | None,
+    cached: Callable[[Task], Any | None] = lambda t: None,
+) -> None:
+    """Run ``first`` and, transitively, the units ``follow_ups(unit, result)`` returns (same scene first).
+
+    call(unit)   -> (function, args) to run it (in a worker when ``pool`` is given, else here).
+    done(unit, result) is called in the calling process as each unit finishes (any order).
+    cached(unit) -> a stored result (resumption): the unit is not run, its follow-ups are.
+    On an error the pending units are dropped and the error propagates.
+    """
+    queues: dict[str, deque[Task]] = {}
+    order: list[str] = []  # scenes in first-seen order: unclaimed scenes are taken in this order
+
+    def add(units: Iterable[Task]) -> None:
+        pending = deque(units)
+        while pending:
+            u = pending.popleft()
+            r = cached(u)
+            if r is not None:
+                pending.extend(follow_ups(u, r))
+                continue
+            if u.scene_id not in queues:
+                queues[u.scene_id] = deque()
+                order.append(u.scene_id)
+            queues[u.scene_id].append(u)
+
+    add(first)
+    if pool is None:
+        for sid in order:  # order grows as scene units add their render units (same scene id, same queue)
+            q = queues[sid]
+            while q:
+                u = q.popleft()
+                fn, args = call(u)
+                r = fn(*args)
+                done(u, r)
+                add(follow_ups(u, r))
+        return
+
+    n = len(pool.executors)
+    current: list[str | None] = [None] * n
+    running: dict[Future, tuple[int, Task]] = {}
+
+    def pick(w: int) -> Task | None:
+        own = current[w]
+        if own is not None and queues.get(own):
+            return queues[own].popleft()
+        held = {current[k] for k in range(n) if k != w}
+        for sid in order:
+            if queues[sid] and sid not in held:
+                current[w] = sid
+                return queues[sid].popleft()
+        busiest = max(order, key=lambda s: len(queues[s]), default=None)
+        if busiest is not None and queues[busiest]:
+            current[w] = busiest
+            return queues[busiest].pop()  # take from the far end: the holder keeps going in order
+        return None
+
+    def feed() -> None:
+        idle = [w for w in range(n) if w not in {k for k, _ in running.values()}]
+        for w in idle:
+            u = pick(w)
+            if u is None:
+                continue
+            fn, args = call(u)
+            running[pool.executors[w].submit(fn, *args)] = (w, u)
+
+    try:
+        feed()
+        while running:
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in finished:
+                _, u = running.pop(f)
+                r = f.result()
+                done(u, r)
+                add(follow_ups(u, r))
+            feed()
+    finally:
+        for f in running:
+            f.cancel()
