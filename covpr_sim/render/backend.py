@@ -9,6 +9,12 @@ and every module that touches pyrender calls it first. Order of preference:
 3. OSMesa, when ``libOSMesa`` loads.
 4. Otherwise :class:`GLUnavailableError` naming the Debian packages to install.
 
+With EGL, the device is chosen too (:func:`select_egl_device`): on a GPU machine the NVIDIA device
+(``EGL_NV_device_cuda``) whose CUDA ordinal is ``COVPR_CUDA_DEVICE`` (default 0), else the first NVIDIA
+one, else the first hardware device, else Mesa's software device (llvmpipe); an ``EGL_DEVICE_ID`` already
+set is respected. The choice is passed to pyrender through ``EGL_DEVICE_ID`` and described by
+:func:`gl_device_description` (printed by the benchmarks).
+
 The probe uses ctypes only, so choosing never imports OpenGL. A GL context belongs to the thread and
 process that made it: use one :class:`~covpr_sim.render.renderer.Renderer` per worker process (spawn).
 """
@@ -19,6 +25,8 @@ import ctypes
 import ctypes.util
 import os
 import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 PLATFORMS = ("egl", "osmesa")
 INSTALL_HINT = (
@@ -76,6 +84,100 @@ def _egl_works() -> bool:
         return False
 
 
+EGL_EXTENSIONS = 0x3055
+EGL_DRM_DEVICE_FILE_EXT = 0x3233
+EGL_CUDA_DEVICE_NV = 0x323A
+
+
+@dataclass(frozen=True)
+class EGLDeviceInfo:
+    """One EGL device as ``eglQueryDevicesEXT`` lists it: ``index`` (what ``EGL_DEVICE_ID`` selects),
+    its extension names, the CUDA ordinal for an NVIDIA device (else None) and its DRM file (or None)."""
+
+    index: int
+    extensions: tuple[str, ...] = ()
+    cuda_device: int | None = None
+    drm_file: str | None = None
+
+    @property
+    def is_nvidia(self) -> bool:
+        return "EGL_NV_device_cuda" in self.extensions
+
+    @property
+    def is_software(self) -> bool:
+        return "EGL_MESA_device_software" in self.extensions
+
+    def describe(self) -> str:
+        kind = (f"NVIDIA GPU (CUDA device {self.cuda_device})" if self.is_nvidia else
+                "Mesa software rasteriser (llvmpipe, CPU)" if self.is_software else
+                f"hardware device {self.drm_file or '?'}")
+        return f"EGL device {self.index}: {kind}"
+
+
+def select_egl_device(devices: Sequence[EGLDeviceInfo], env: Mapping[str, str]) -> EGLDeviceInfo | None:
+    """The device to render on (see the module docstring), or None to leave pyrender's default.
+
+    Pure: ``devices`` as probed, ``env`` the environment (``EGL_DEVICE_ID``, ``COVPR_CUDA_DEVICE``).
+    """
+    if not devices:
+        return None
+    if env.get("EGL_DEVICE_ID"):
+        want = int(env["EGL_DEVICE_ID"])
+        return next((d for d in devices if d.index == want), None)
+    nvidia = [d for d in devices if d.is_nvidia]
+    if nvidia:
+        cuda = int(env.get("COVPR_CUDA_DEVICE", "0") or 0)
+        return next((d for d in nvidia if d.cuda_device == cuda), nvidia[0])
+    hardware = [d for d in devices if not d.is_software]
+    return hardware[0] if hardware else devices[0]
+
+
+def probe_egl_devices() -> list[EGLDeviceInfo]:
+    """Every EGL device with its extensions and CUDA ordinal (ctypes only; [] when EGL cannot list them)."""
+    lib = _load(("EGL",))
+    if lib is None:
+        return []
+    try:
+        vp, i32 = ctypes.c_void_p, ctypes.c_int
+        lib.eglGetProcAddress.restype = vp
+        lib.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+        query = lib.eglGetProcAddress(b"eglQueryDevicesEXT")
+        query_string = lib.eglGetProcAddress(b"eglQueryDeviceStringEXT")
+        query_attrib = lib.eglGetProcAddress(b"eglQueryDeviceAttribEXT")
+        if not query:
+            return []
+        query_fn = ctypes.CFUNCTYPE(i32, i32, ctypes.POINTER(vp), ctypes.POINTER(i32))(query)
+        string_fn = ctypes.CFUNCTYPE(ctypes.c_char_p, vp, i32)(query_string) if query_string else None
+        attrib_fn = ctypes.CFUNCTYPE(i32, vp, i32, ctypes.POINTER(ctypes.c_long))(query_attrib) if query_attrib else None
+        n = i32()
+        if not query_fn(0, None, ctypes.byref(n)) or n.value < 1:
+            return []
+        devices = (vp * n.value)()
+        if not query_fn(n.value, devices, ctypes.byref(n)):
+            return []
+        out = []
+        for i in range(n.value):
+            ext = (string_fn(devices[i], EGL_EXTENSIONS) or b"").decode("ascii", "replace").split() if string_fn else []
+            drm = string_fn(devices[i], EGL_DRM_DEVICE_FILE_EXT) if string_fn and "EGL_EXT_device_drm" in ext else None
+            cuda = None
+            if attrib_fn and "EGL_NV_device_cuda" in ext:
+                v = ctypes.c_long()
+                if attrib_fn(devices[i], EGL_CUDA_DEVICE_NV, ctypes.byref(v)):
+                    cuda = int(v.value)
+            out.append(EGLDeviceInfo(i, tuple(ext), cuda, drm.decode("ascii", "replace") if drm else None))
+        return out
+    except (AttributeError, OSError, ValueError):
+        return []
+
+
+_CHOSEN: list[str] = []
+
+
+def gl_device_description() -> str:
+    """One line naming the GL platform and device this process renders with (after :func:`ensure_platform`)."""
+    return _CHOSEN[0] if _CHOSEN else f"GL platform {os.environ.get('PYOPENGL_PLATFORM', 'not chosen yet')}"
+
+
 def _osmesa_works() -> bool:
     return _load(("OSMesa",)) is not None
 
@@ -106,4 +208,13 @@ def ensure_platform() -> str:
         raise GLUnavailableError("OpenGL was imported before covpr_sim chose a platform; import covpr_sim.render first")
     platform = choose_platform()
     os.environ["PYOPENGL_PLATFORM"] = platform
+    line = f"GL platform {platform}"
+    if platform == "egl":
+        dev = select_egl_device(probe_egl_devices(), os.environ)
+        if dev is not None:
+            os.environ["EGL_DEVICE_ID"] = str(dev.index)
+            line += f", {dev.describe()}"
+    else:
+        line += " (software rendering on the CPU)"
+    _CHOSEN[:] = [line]
     return platform
