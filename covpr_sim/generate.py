@@ -131,7 +131,8 @@ def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.
         moved = moved_variant(asset, spec)
         if moved is not None:
             renderer.add_variant("moved", moved[0])
-        _CACHE["placer"] = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer)
+        _CACHE["placer"] = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer,
+                                       layout=asset.layout)
     return asset, _CACHE["renderer"], _CACHE["placer"]
 
 
