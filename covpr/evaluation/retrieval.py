@@ -95,7 +95,7 @@ def _machine_key() -> str:
     return f"{machine_info()} | faiss {faiss.__version__} | torch {torch.__version__} x{torch.get_num_threads()}"
 
 
-def measure_engines(db_rows: int = 32768, dim: int = 2048, queries: int = 512, k: int = 10) -> dict[str, float]:
+def measure_engines(db_rows: int = 16384, dim: int = 1024, queries: int = 256, k: int = 10) -> dict[str, float]:
     """Seconds per exact search of a random (db_rows, dim) database for each engine (best of 2 runs)."""
     rng = np.random.default_rng(0)
     db = rng.standard_normal((db_rows, dim), dtype=np.float32)
