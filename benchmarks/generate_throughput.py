@@ -6,12 +6,20 @@ query group) with one Renderer per scene and nothing else: no placement, no appe
 encoding, no checksums. "generator / bare" is the fraction of the bare rate the whole generator keeps.
 Peak memory is the largest resident set of any one process (the main process or a worker).
 
+``--compare-src DIR`` also runs the generator from another source tree (for example ``git archive main``
+unpacked into DIR) in the same run, and checks that both trees are byte-identical. ``--quick``: 2 scenes,
+40 query groups, 1 and 2 workers.
+
     python benchmarks/generate_throughput.py [--spec datasets/gibson_like.toml] [--workers 1,2] [--set k=v]
+        [--quick] [--json PATH] [--compare-src DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -19,16 +27,18 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, markdown_table  # noqa: E402
+from common import add_result_args, machine_info, markdown_table, write_results_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_generate(spec: str, out: Path, workers: int, overrides: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS MiB of the largest process) of one generate run in a fresh process."""
+def run_generate(spec: str, out: Path, workers: int, overrides: list[str], src: Path = REPO) -> tuple[float, float]:
+    """(wall seconds, peak RSS MiB of the largest process) of one generate run in a fresh process, with the
+    code of the source tree ``src``."""
     cmd = [sys.executable, "-c", _CHILD, spec, str(out), str(workers), *overrides]
+    env = {**os.environ, "PYTHONPATH": str(src)}
     t = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=src, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(proc.stderr)
@@ -45,6 +55,15 @@ generate(load_spec(spec, sets), out, workers=int(workers), progress=False)
 rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
 print(rss / 1024.0)
 """
+
+
+def tree_sha(root: Path) -> str:
+    """One sha256 over every file's relative path and bytes (byte-identity of two dataset trees)."""
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
 
 
 def bare_rate(root: Path) -> tuple[int, float]:
@@ -82,34 +101,55 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="spec override (repeatable)")
     ap.add_argument("--half", action="store_true", help="also run half the queries, to show memory does not grow")
+    ap.add_argument("--compare-src", default=None, metavar="DIR", help="also time this source tree's generator")
+    add_result_args(ap)
     args = ap.parse_args()
-    rows = []
+    sets = list(args.set)
+    if args.quick:
+        sets = ["scenes.train=1", "scenes.val=0", "scenes.test=1", "queries.train=20", "queries.test=20", *sets]
+    sources = [("this tree", REPO)] + ([("compare", Path(args.compare_src).resolve())] if args.compare_src else [])
+    rows, rates, digests = [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         bare = None
         sizes = [("full", [])]
         if args.half:
             from covpr_sim.spec import load_spec
 
-            s = load_spec(args.spec, args.set)
+            s = load_spec(args.spec, sets)
             sizes.append(("half", [f"queries.train={s.queries.train // 2}", f"queries.test={s.queries.test // 2}"]))
         for label, extra in sizes:
             for w in [int(x) for x in args.workers.split(",")]:
-                out = Path(tmp) / f"{label}_w{w}"
-                wall, rss = run_generate(args.spec, out, w, args.set + extra)
-                from covpr_sim.records import read_manifest
+                for name, src in sources:  # the two trees back to back, for a fair comparison
+                    out = Path(tmp) / f"{label}_w{w}_{name.replace(' ', '_')}"
+                    wall, rss = run_generate(args.spec, out, w, sets + extra, src)
+                    from covpr_sim.records import read_manifest
 
-                images = sum(c["images"] for c in read_manifest(out).counts.values())
-                if bare is None:
-                    bare = bare_rate(out)
-                rows.append([label, w, images, wall, images / wall, rss])
+                    images = sum(c["images"] for c in read_manifest(out).counts.values())
+                    if bare is None:
+                        bare = bare_rate(out)
+                    digests[(label, w, name)] = tree_sha(out)
+                    rows.append([label, name, w, images, wall, images / wall, rss])
+                    if label == "full":
+                        key = "" if name == "this tree" else "_compare"
+                        rates[f"generate_wall_s_{w}w{key}"], rates[f"generate_images_s_{w}w{key}"] = wall, images / wall
+                    shutil.rmtree(out)
     frames, fps = bare
-    print(f"\nspec: {args.spec} {' '.join(args.set)}; machine: {machine_info()}")
+    rates["bare_render_fps"] = fps
+    print(f"\nspec: {args.spec} {' '.join(sets)}; machine: {machine_info()}; load average {os.getloadavg()[0]:.1f} "
+          "(shared machine: compare rows of this run only)")
     print(f"bare renderer on the same scenes and poses: {frames} frames at {fps:.1f} frames/s (one process)\n")
-    print(markdown_table(["size", "workers", "images", "wall s", "images/s", "peak RSS MiB"],
-                         [r[:5] + [r[5]] for r in rows]))
-    w1 = [r for r in rows if r[1] == 1 and r[0] == "full"]
-    if w1:
-        print(f"\ngenerator (1 worker) / bare renderer: {w1[0][4] / fps:.2f}")
+    print(markdown_table(["size", "code", "workers", "images", "wall s", "images/s", "peak RSS MiB"], rows))
+    ratios = {}
+    if "generate_images_s_1w" in rates:
+        ratios["generator_vs_bare"] = rates["generate_images_s_1w"] / fps
+    for w in [int(x) for x in args.workers.split(",")]:
+        if f"generate_wall_s_{w}w_compare" in rates:
+            ratios[f"speedup_vs_compare_{w}w"] = rates[f"generate_wall_s_{w}w_compare"] / rates[f"generate_wall_s_{w}w"]
+    identical = len(set(digests.values())) == 1
+    print("\n" + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
+    print(f"all generated trees byte-identical: {identical}")
+    write_results_json(args.json, "generate_throughput", rates, ratios, spec=args.spec, overrides=sets,
+                       trees_identical=identical)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,12 @@ one GL context each), in the style of Habitat-sim's FPS table. Both loops render
 poses and the same lights in the same run; the ratio column is ours / bare, the median over rounds that
 alternate the two loops (robust to a busy machine).
 
+On a machine whose EGL device is an NVIDIA GPU the default grid is Habitat-sim's: 128 / 256 / 512 px with
+1 and N processes (N = CPU cores); the GL device in use is printed. ``--quick``: 200 px, 1 worker, 40
+frames, one round.
+
     python benchmarks/render_fps.py [--frames 200] [--sizes 128,200,256,512] [--workers 1,2] [--scene office]
+        [--quick] [--json PATH]
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, markdown_table  # noqa: E402
+from common import add_result_args, machine_info, markdown_table, write_results_json  # noqa: E402
 
 
 def build_scene(kind: str):
@@ -132,17 +137,34 @@ def measure(mode, size, scene_kind, frames, workers) -> float:
     return sum(rates)
 
 
+def gl_device() -> tuple[str, bool]:
+    """(description of the GL device this machine renders with, whether it is an NVIDIA GPU)."""
+    from covpr_sim.render.backend import ensure_platform, gl_device_description
+
+    ensure_platform()
+    line = gl_device_description()
+    return line, "NVIDIA" in line
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=200, help="frames per measurement (split across workers)")
-    ap.add_argument("--sizes", default="128,200,256,512")
-    ap.add_argument("--workers", default="1,2")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per cell (median reported)")
+    ap.add_argument("--frames", type=int, default=None, help="frames per measurement (split across workers)")
+    ap.add_argument("--sizes", default=None, help="default 128,200,256,512 (GPU: 128,256,512)")
+    ap.add_argument("--workers", default=None, help="default 1,2 (GPU: 1,N with N = CPU cores)")
+    ap.add_argument("--rounds", type=int, default=None, help="alternating rounds per cell (median reported)")
     ap.add_argument("--scene", default="office", help="a scenes family (office, apartment, hall) or 'box'")
+    add_result_args(ap)
     args = ap.parse_args()
-    rows = []
-    for w in [int(x) for x in args.workers.split(",")]:
-        for size in [int(x) for x in args.sizes.split(",")]:
+    device, gpu = gl_device()
+    print(device, flush=True)
+    frames = args.frames or (40 if args.quick else 200)
+    rounds = args.rounds or (1 if args.quick else 3)
+    sizes = args.sizes or ("200" if args.quick else "128,256,512" if gpu else "128,200,256,512")
+    workers = args.workers or ("1" if args.quick else f"1,{os.cpu_count() or 2}" if gpu else "1,2")
+    args.frames, args.rounds = frames, rounds
+    rows, rates, ratio_cells = [], {}, []
+    for w in [int(x) for x in workers.split(",")]:
+        for size in [int(x) for x in sizes.split(",")]:
             row = [w, f"{size}x{size}"]
             for ours, bare in (("ours", "bare"), ("ours+depth", "bare+depth")):
                 # alternate the two loops over several rounds; the median ratio resists a noisy machine
@@ -155,13 +177,21 @@ def main() -> None:
                     b_s.append(y if first == ours else x)
                 ratio = statistics.median(a / b for a, b in zip(a_s, b_s, strict=True))
                 row += [statistics.median(a_s), statistics.median(b_s), f"{ratio:.2f}"]
+                cell = f"{'rgbd' if 'depth' in ours else 'rgb'}_{w}w_{size}px"
+                rates[f"ours_fps_{cell}"], rates[f"bare_fps_{cell}"] = statistics.median(a_s), statistics.median(b_s)
+                ratio_cells.append((cell, ratio))
             rows.append(row)
             print(markdown_table(["workers", "size", "RGB ours", "RGB bare", "ratio",
                                   "RGB+D ours", "RGB+D bare", "ratio"], [row]).splitlines()[-1], flush=True)
     print(f"\nscene: {args.scene}; {args.frames} frames per measurement, median of {args.rounds} alternating rounds; "
-          f"machine: {machine_info()}; load average at the end: {os.getloadavg()[0]:.1f}\n")
+          f"machine: {machine_info()}; {device}; load average at the end: {os.getloadavg()[0]:.1f}\n")
     print(markdown_table(["workers", "size", "RGB ours (fps)", "RGB bare (fps)", "ratio",
                           "RGB+D ours (fps)", "RGB+D bare (fps)", "ratio"], rows))
+    ratios = {f"ours_vs_bare_pyrender_{c}": r for c, r in ratio_cells}
+    ratios["ours_vs_bare_pyrender"] = statistics.median(r for _, r in ratio_cells)  # over every cell
+    print(f"ours_vs_bare_pyrender (median over cells) {ratios['ours_vs_bare_pyrender']:.2f}")
+    write_results_json(args.json, "render_fps", rates, ratios, scene=args.scene, gl_device=device,
+                       frames=frames, rounds=rounds)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,12 @@
 """Scene build benchmark: per family, seconds to generate + mesh one scene (and GLB export), triangles,
 textures, free-space time, and render FPS at 200 x 200 versus a plain textured box room in the same run.
 
-Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60]
-Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room.
+Also the unlit ceiling of each family: a bare pyrender loop with ``RenderFlags.FLAT`` (textured triangles,
+no lighting) over the same merged scene from the same poses; ``procedural_vs_unlit`` = lit FPS / that.
+
+Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60] [--quick] [--json PATH]
+Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room and of
+the unlit ceiling.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, markdown_table, peak_rss_mib  # noqa: E402
+from common import add_result_args, machine_info, markdown_table, peak_rss_mib, write_results_json  # noqa: E402
 
 from scenes import FAMILIES, build_mesh, free_space, generate_layout, load_preset  # noqa: E402
 from scenes.mesh import export_glb  # noqa: E402
@@ -47,11 +51,37 @@ def fps(renderer, poses, frames: int) -> float:
     return frames / (time.perf_counter() - t)
 
 
+def unlit_fps(scene, intr, poses, frames: int) -> float:
+    """FPS of a bare pyrender loop with RenderFlags.FLAT over the merged scene (no lights at all)."""
+    import pyrender
+
+    from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
+
+    ps = pyrender.Scene(ambient_light=(1.0, 1.0, 1.0))
+    ps.add(pyrender.Mesh(merge_by_material(scene_items(scene))))
+    cam = ps.add(pyrender.PerspectiveCamera(yfov=math.radians(intr.vfov_deg), znear=0.05, zfar=200.0))
+    gl = pyrender.OffscreenRenderer(intr.width, intr.height)
+    try:
+        ps.set_pose(cam, _gl_camera_pose(poses[0]))
+        gl.render(ps, flags=pyrender.RenderFlags.FLAT)  # warm-up
+        t = time.perf_counter()
+        for k in range(frames):
+            ps.set_pose(cam, _gl_camera_pose(poses[k % len(poses)]))
+            gl.render(ps, flags=pyrender.RenderFlags.FLAT)
+        return frames / (time.perf_counter() - t)
+    finally:
+        gl.delete()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--seeds", type=int, default=None, help="default 3 (--quick: 1)")
+    ap.add_argument("--frames", type=int, default=None, help="default 60 (--quick: 30)")
+    add_result_args(ap)
     args = ap.parse_args()
+    args.seeds = args.seeds or (1 if args.quick else 3)
+    args.frames = args.frames or (30 if args.quick else 60)
+    rates, ratios = {}, {}
     from covpr_sim.records import CameraIntrinsics, Pose
     from covpr_sim.render.renderer import PointLight, Renderer
 
@@ -62,7 +92,9 @@ def main() -> int:
     box_lights = [PointLight((sx * 1.5, sy * 1.0, 2.3), (1, 1, 1), 4.0) for sx in (-1, 1) for sy in (-1, 1)]
     with Renderer(box, intr, lights=box_lights, robot_body=None) as r:
         box_fps = fps(r, [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)], args.frames)
-    rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%"])
+    rates["box_fps"] = box_fps
+    rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%",
+                 "-", "-"])
     for family in FAMILIES:
         gen, mesh, glb, fs, tris, fpss = [], [], [], [], [], []
         for seed in range(args.seeds):
@@ -87,17 +119,22 @@ def main() -> int:
                 pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lay.lights]
                 with Renderer(scene, intr, lights=pls, robot_body=None) as r:
                     fpss.append(fps(r, poses, args.frames))
+                flat = unlit_fps(scene, intr, poses, args.frames)
         rows.append([
             family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
             f"{np.mean(glb):.2f}", int(np.mean(tris)), int(scene.metadata["texture_count"]),
             "x".join(str(v) for v in scene.metadata["atlas_size_px"]), f"{np.mean(fs):.2f}", fpss[0],
-            f"{100 * fpss[0] / box_fps:.0f}%",
+            f"{100 * fpss[0] / box_fps:.0f}%", flat, f"{100 * fpss[0] / flat:.0f}%",
         ])
+        rates[f"{family}_fps"], rates[f"{family}_unlit_fps"] = fpss[0], flat
+        ratios[f"procedural_vs_box_{family}"] = fpss[0] / box_fps
+        ratios[f"procedural_vs_unlit_{family}"] = fpss[0] / flat
     headers = ["scene", "generate+mesh s", "glb export s", "triangles", "textures", "atlas px", "free space s",
-               "FPS 200x200", "vs box"]
+               "FPS 200x200", "vs box", "unlit FPS", "vs unlit"]
     print(f"machine: {machine_info()}")
     print(f"seeds per family: {args.seeds}; frames: {args.frames}; peak RSS {peak_rss_mib():.0f} MiB")
     print(markdown_table(headers, rows))
+    write_results_json(args.json, "scene_build", rates, ratios, seeds=args.seeds, frames=args.frames)
     return 0
 
 

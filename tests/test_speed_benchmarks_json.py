@@ -1,0 +1,40 @@
+"""``benchmarks/*.py --json PATH`` writes {"benchmark", "machine", "rates", "ratios"} with the named ratios
+(tiny sizes here; the real runs are the scripts themselves)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_benchmark(name: str, tmp_path: Path, *args: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "COVPR_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / f"{name}.py"), *args, "--json", str(out)],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert {"benchmark", "machine", "rates", "ratios"} <= set(doc) and doc["benchmark"] == name
+    assert all(isinstance(v, float) for v in [*doc["rates"].values(), *doc["ratios"].values()])
+    return doc
+
+
+def test_retrieval_json(tmp_path):
+    doc = run_benchmark("retrieval", tmp_path, "--db", "600", "--queries", "20", "--dim", "32")
+    assert {"torch_vs_faiss", "ivf_recall_of_exact_topk", "ivf_top1_agreement"} <= set(doc["ratios"])
+    assert 0.0 <= doc["ratios"]["ivf_recall_of_exact_topk"] <= 1.0
+    assert doc["exact_engine"] in ("faiss", "torch")
+
+
+@pytest.mark.gl
+def test_render_fps_json(tmp_path):
+    doc = run_benchmark("render_fps", tmp_path, "--scene", "box", "--sizes", "32", "--workers", "1",
+                        "--frames", "4", "--rounds", "1")
+    assert "ours_vs_bare_pyrender" in doc["ratios"] and doc["gl_device"].startswith("GL platform")
