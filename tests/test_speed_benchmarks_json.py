@@ -38,3 +38,8 @@ def test_render_fps_json(tmp_path):
     doc = run_benchmark("render_fps", tmp_path, "--scene", "box", "--sizes", "32", "--workers", "1",
                         "--frames", "4", "--rounds", "1")
     assert "ours_vs_bare_pyrender" in doc["ratios"] and doc["gl_device"].startswith("GL platform")
+
+
+def test_compression_json(tmp_path):
+    doc = run_benchmark("compression", tmp_path, "--train", "300", "--messages", "40", "--dim", "128", "--rank", "16")
+    assert "mean_cos_none" in doc["ratios"] and doc["ratios"]["mean_cos_none"] > 0.99
