@@ -10,10 +10,10 @@ from synthetic_data import write_synthetic_dataset
 
 from covpr.cli import main
 from covpr.config import ConfigError, config_from_dict
+from covpr.models.checkpoint import load_checkpoint
 from covpr.models.fusion import INITIAL_GATE, fuse
 from covpr.models.gem import GeM
 from covpr.models.placenet import PlaceNet, model_from_config
-from covpr.training.checkpoint import load_checkpoint
 
 
 def direct_gem(x, p, eps):
