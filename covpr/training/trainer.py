@@ -22,6 +22,10 @@ thread count (torch, MKL, oneDNN, faiss) is pinned to ``train.num_threads`` (0 =
 the log), so two runs with the same config, data and thread count give bit-identical weights; runs with
 different thread counts round differently (see :func:`pin_threads`). A run records the sha256 of its
 dataset's manifest and ``--resume`` refuses another dataset.
+
+Data-parallel (``torchrun --nproc-per-node N -m covpr train ...``): the same loop on every rank with small
+hooks (``self.dist``) that shard the cache embedding and each step's queries, sum gradients, and let rank 0
+alone write; see :mod:`covpr.training.distributed`. In one process the hooks are identities.
 """
 
 from __future__ import annotations
@@ -46,7 +50,6 @@ from ..data.ground_truth import TrainingTargets, training_targets
 from ..data.reader import DatasetSplit, available_splits, open_split
 from ..data.torch_data import SplitImages, load_split_images
 from ..errors import CheckpointError, UsageError
-from ..evaluation.descriptors import embed
 from ..evaluation.evaluate import evaluate_model, write_results
 from ..models.checkpoint import (
     Checkpoint,
@@ -58,6 +61,7 @@ from ..models.checkpoint import (
 from ..models.placenet import PlaceNet, model_from_config, resolve_device
 from ..models.precision import autocast, check_precision, prepare_images, prepare_model
 from .checkpoint import save_checkpoint
+from .distributed import SINGLE, DistContext
 from .loss import triplet_loss
 from .mining import mine_query
 
@@ -136,11 +140,12 @@ class Trainer:
     """Holds the model, optimiser, data and mining state of one run; :meth:`run` trains to the last epoch."""
 
     def __init__(self, cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike,
-                 resume: bool = False, progress: bool | None = None) -> None:
+                 resume: bool = False, progress: bool | None = None, dist: DistContext = SINGLE) -> None:
         self.cfg = cfg
+        self.dist = dist  # data-parallel hooks (training/distributed.py); identities in one process
         self.root = Path(data_root)
         self.run_dir = Path(run_dir)
-        self.progress = progress
+        self.progress = progress if dist.is_main else False
         t = cfg.train
         torch.manual_seed(t.seed)
         self.threads = pin_threads(t.num_threads or torch.get_num_threads())
@@ -158,7 +163,7 @@ class Trainer:
         self.images: SplitImages = load_split_images(self.train_split, size)
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
-        self.device = resolve_device(t.device)
+        self.device = dist.device_for(resolve_device(t.device))
         check_precision(t.precision, self.device)
         self.precision = t.precision
         self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
@@ -177,24 +182,28 @@ class Trainer:
         if resume_from is not None:
             self._resume(resume_from)
         else:
-            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-            write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
-            (self.run_dir / LOG_JSONL).write_text("")
+            if dist.is_main:
+                self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+                write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
+                (self.run_dir / LOG_JSONL).write_text("")
             self._log({"event": "start", "threads": self.threads, "torch": torch.__version__})
             if t.init_from:
-                ck = load_checkpoint(t.init_from)
+                ck = dist.on_main(load_checkpoint, t.init_from)
                 check_model_matches(ck, cfg)
                 load_model_state(self.model, ck, fusion_params="init")  # a fusion's own gate starts fresh
                 self._log({"event": "init_from", "checkpoint": str(t.init_from), "source_fusion": ck.config.train.fusion})
             elif cfg.model.aggregator == "netvlad":  # GeM needs no data-driven initialisation
                 alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
+        if dist.active:
+            dist.broadcast_model(self.model)
+            self._log(dist.describe(t.batch_size, t.lr))
 
     # --- state ----------------------------------------------------------------------------------------
     def _check_resumable(self) -> Checkpoint:
         """``last.pt``, checked against this run's dataset and config."""
         path = self.ckpt_dir / "last.pt"
-        ck = load_checkpoint(path)
+        ck = self.dist.on_main(load_checkpoint, path)
         if ck.dataset is None:
             raise CheckpointError(f"{path}: records no dataset hash (written by an older covpr); start a new run")
         if ck.dataset.manifest_sha256 != self.dataset.manifest_sha256:
@@ -229,10 +238,11 @@ class Trainer:
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
         self.epoch, self.best_recall, self.best_epoch, self.history = ck.epoch, ck.best_recall, ck.best_epoch, ck.history
         log = self.run_dir / LOG_JSONL
-        keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
-            if log.is_file() else []
-        log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
-        write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
+        if self.dist.is_main:
+            keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
+                if log.is_file() else []
+            log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
+            write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
         self._log({"event": "resume", "epoch": self.epoch})
 
     def _train_state(self) -> dict[str, Any]:
@@ -242,6 +252,8 @@ class Trainer:
 
     def _log(self, rec: dict[str, Any], epoch: int | None = None) -> None:
         """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training)."""
+        if not self.dist.is_main:
+            return
         with open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
             f.write(json.dumps({"epoch": self.epoch if epoch is None else epoch, **rec}) + "\n")
 
@@ -249,13 +261,13 @@ class Trainer:
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
         """(Ndb, D) database and (Qt, D) training-query descriptors (fused with the training fusion)."""
         bs, p = self.cfg.eval.batch_size, self.precision
-        db = embed(self.model, self.images.database, bs, p)
+        db = self.dist.embed(self.model, self.images.database, bs, p)
         qidx = self.images.agent_index[torch.from_numpy(self.targets.query_index)]  # (Qt, N_max+1)
         if not self.multi:
-            q = embed(self.model, self.images.agents, bs, p, rows=qidx[:, 0])
+            q = self.dist.embed(self.model, self.images.agents, bs, p, rows=qidx[:, 0])
         else:
             valid = qidx >= 0
-            flat = embed(self.model, self.images.agents, bs, p, rows=qidx[valid])
+            flat = self.dist.embed(self.model, self.images.agents, bs, p, rows=qidx[valid])
             agents = torch.zeros(*qidx.shape, db.shape[1])
             agents[valid] = flat
             with torch.no_grad():
@@ -285,6 +297,7 @@ class Trainer:
         use = [(i, m) for i, m in mined if m.any_violating]  # NetVLAD: queries without a violation are skipped
         if not use:
             return {**stats, "loss": 0.0, "images": 0}
+        use, weight = self.dist.share(use)  # this rank's slice and its share of the global batch
         b = len(use)
         qrows = self.images.agent_index[torch.from_numpy(self.targets.query_index[[i for i, _ in use]])]
         if not self.multi:
@@ -300,11 +313,12 @@ class Trainer:
         agents[valid] = desc[:na]
         query = self.model.fuse_agents(agents, valid) if self.multi else agents[:, 0]
         rest = desc[na:].reshape(b, 1 + t.num_negatives, -1)
-        loss = triplet_loss(query, rest[:, 0], rest[:, 1:], t.margin)
+        loss = self.dist.scale(triplet_loss(query, rest[:, 0], rest[:, 1:], t.margin), weight)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        loss_sum, n_img = self.dist.reduce_step(self.model, weight, float(loss.detach()), len(imgs) * (weight > 0))
         self.optimizer.step()
-        return {**stats, "loss": float(loss.detach()), "images": len(imgs)}
+        return {**stats, "loss": loss_sum, "images": int(n_img)}
 
     def validate(self) -> float:
         if self.val_split is None:
@@ -347,7 +361,7 @@ class Trainer:
         self.scheduler.step()
         elapsed = time.perf_counter() - start
         self.epoch += 1
-        r1 = self.validate()
+        r1 = self.dist.on_main(self.validate)
         # a validated epoch improves on a better recall only; without validation (the dataset has none) best.pt
         # follows the last epoch, and an epoch without validation never replaces a validated best
         improved = r1 > self.best_recall if not math.isnan(r1) else self.best_recall < 0
@@ -359,6 +373,8 @@ class Trainer:
                "cache_seconds": cache_time, "step_seconds": train_time}
         self.history.append(rec)
         self._log(rec)
+        if not self.dist.is_main:
+            return rec
         save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
                         self.best_recall, self.best_epoch, self.history, self.dataset)
         if improved:
@@ -383,6 +399,7 @@ class Trainer:
 
 
 def train(cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike, resume: bool = False,
-          progress: bool | None = None) -> TrainSummary:
-    """Train ``cfg`` on ``data_root`` into ``run_dir`` (see the module docstring for the folder layout)."""
-    return Trainer(cfg, data_root, run_dir, resume=resume, progress=progress).run()
+          progress: bool | None = None, dist: DistContext = SINGLE) -> TrainSummary:
+    """Train ``cfg`` on ``data_root`` into ``run_dir`` (see the module docstring for the folder layout);
+    ``dist``: this process's rank in a torchrun data-parallel run (:mod:`covpr.training.distributed`)."""
+    return Trainer(cfg, data_root, run_dir, resume=resume, progress=progress, dist=dist).run()
