@@ -188,8 +188,10 @@ def test_two_same_thread_training_runs_are_bit_identical(syn, run_a, tmp_path):
     r = run_cli("covpr", "train", "smoke", "--data", str(syn), "--out", str(b), *TINY_TRAIN)
     assert r.returncode == 0, r.stderr
     assert _weights_sha(run_a) == _weights_sha(b)
-    strip = lambda p: [{k: v for k, v in json.loads(x).items() if k not in ("seconds", "images_per_s")}  # noqa: E731
-                       for x in (p / "log.jsonl").read_text().splitlines()]
+    def strip(p):  # wall-clock fields (seconds, *_seconds, images_per_s) differ from run to run
+        return [{k: v for k, v in json.loads(x).items() if not (k.endswith("seconds") or k == "images_per_s")}
+                for x in (p / "log.jsonl").read_text().splitlines()]
+
     assert strip(run_a) == strip(b)
     assert [e for e in strip(b) if e["event"] == "start"][0]["threads"] == 2
 
