@@ -349,7 +349,8 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], doc: Mapping[str, An
         # error reduction > 50%  <=>  mean(h_srf - 0.5 h_single - 0.5) > 0
         v = srf - 0.5 * single - 0.5
         e = Estimate(float(v.mean(axis=1).mean()), _ci(rs.mean(v)), v.shape[1], tuple(v.mean(axis=1)))
-        red_reps = rs.mean(srf - single) / rs.mean(1.0 - single)
+        with np.errstate(divide="ignore", invalid="ignore"):  # a replicate of only correct groups: no error
+            red_reps = rs.mean(srf - single) / rs.mean(1.0 - single)
         red = float((srf - single).mean() / max(1e-9, (1.0 - single).mean()))
         out.append(_claim("collaboration (SRF) reduces the error by more than 50% (Gibson)",
                           f"error@{k} reduction {100 * red:+.0f}% [{100 * _ci(red_reps)[0]:+.0f}%, "
