@@ -163,13 +163,17 @@ def rebuild_report(folder: Path) -> Path:
     metas = sorted((folder / "runs").glob("study_*.json"), key=lambda p: int(p.stem.split("_")[1]))
     if not metas or not (folder / PER_QUERY_DIR).is_dir():
         raise UsageError(f"bench rebuild: {folder} holds no runs/study_*.json and per_query/ (is it a merged folder?)")
-    finish_report(folder, [], metas=[json.loads(p.read_text()) for p in metas])
+    previous = json.loads((folder / RESULTS_JSON).read_text()) if (folder / RESULTS_JSON).is_file() else {}
+    finish_report(folder, [], metas=[json.loads(p.read_text()) for p in metas], previous=previous)
     return folder / REPORT_MD
 
 
 def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = None,
-                  metas: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
-    """results.json, plots and report.md of ``out`` from ``out/per_query`` and the runs' study.json."""
+                  metas: Sequence[dict[str, Any]] | None = None,
+                  previous: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """results.json, plots and report.md of ``out`` from ``out/per_query`` and the runs' study.json.
+    Without ``grids`` (no datasets at hand), the qualitative and failure grids of a ``previous`` results
+    document are kept when their images are still there (a rebuild of a committed folder)."""
     from .evaluation.report import render_report
 
     metas = list(metas) if metas is not None else _metas(run_dirs)
@@ -184,6 +188,12 @@ def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = Non
                              title="failure cases: fusion wrong at R@1 (green = correct, red = wrong)")
         doc["plots"].update(qualitative=f"{PLOTS_DIR}/qualitative.png", failures=f"{PLOTS_DIR}/failures.png")
         doc["failures"] = fails
+    elif previous:
+        kept = {k: v for k, v in (previous.get("plots") or {}).items()
+                if k in ("qualitative", "failures") and (out / v).is_file()}
+        if kept:
+            doc["plots"].update(kept)
+            doc["failures"] = previous.get("failures") or []
     write_atomic(out / RESULTS_JSON, json.dumps(doc, indent=2) + "\n")
     write_atomic(out / REPORT_MD, render_report(doc))
     return doc
