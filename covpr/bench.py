@@ -418,6 +418,7 @@ class Bench:
         from covpr_sim.generate import generate
         from covpr_sim.placement.queries import PlacementError
         from covpr_sim.spec import load_spec
+        from scenes.errors import SpecError
 
         entry = getattr(self.preset.datasets, role)
         path = spec_file(entry, self.specs_dir)
@@ -425,8 +426,8 @@ class Bench:
             spec = load_spec(path, _flatten(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
                                 mesh_base_dir=str(path.parent), progress=self.progress, executor=self.executor)
-        except (RecordsConfigError, SimUsageError, PlacementError) as e:
-            raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else e!r}") from None
+        except (RecordsConfigError, SimUsageError, PlacementError, SpecError) as e:
+            raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else repr(e)}") from None
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}
 
     # --- training -----------------------------------------------------------------------------------
@@ -512,8 +513,9 @@ class Bench:
                                                           e.batch_size)
         ids = [q.query_id for q in split.queries]
         rows: list[dict[str, Any]] = []
-        codecs = compression.fit_codecs(self.preset.bench.share, train_db)
-        for code in self.preset.bench.share:
+        codes = feasible_share_codes(self.preset.bench.share, *train_db.shape)
+        codecs = compression.fit_codecs(codes, train_db)
+        for code in codes:
             shared = compression.compress_collaborators(desc, codecs[code])
             ranked = rank_method(shared, spec.fusion, max(e.ks), model.num_clusters, e.reorder_depth,
                                  gate=model.gate_params())
@@ -675,6 +677,16 @@ class Bench:
         return qual, fails, [row(i, extra=True) for i in chosen]
 
 
+
+
+def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list[str]:
+    """The share codes whose PCA can be fit on ``num_train`` training descriptors of ``dim`` dimensions (at
+    most ``min(num_train - 1, dim)`` components); the others are left out of the curve and listed as not
+    evaluated in the report."""
+    from .evaluation.compression import parse_share
+
+    limit = min(num_train - 1, dim)
+    return [c for c in codes if (parse_share(c).pca_dim or 0) <= limit]
 
 
 def _model_from_checkpoint(ck):

@@ -75,6 +75,8 @@ def _message_budget(doc: dict[str, Any], meta: Mapping[str, Any]) -> None:
     c["descriptor_dim"] = dim
     c["bytes"] = {code: compression.message_bytes(code, dim) for code in c["codes"]}
     c["bytes"]["none"] = compression.message_bytes("none", dim)
+    c["not_evaluated"] = {code: "its PCA keeps more components than the training database has descriptors"
+                          for code in b["share"] if code not in c["codes"]}
     c["link"] = {"link_bit_s": b["link_bit_s"], "rate_hz": b["rate_hz"],
                  "rows": compression.link_budget(c["bytes"], b["link_bit_s"], b["rate_hz"], team_sizes=(2, 3, 5))}
 
@@ -161,13 +163,17 @@ def rebuild_report(folder: Path) -> Path:
     metas = sorted((folder / "runs").glob("study_*.json"), key=lambda p: int(p.stem.split("_")[1]))
     if not metas or not (folder / PER_QUERY_DIR).is_dir():
         raise UsageError(f"bench rebuild: {folder} holds no runs/study_*.json and per_query/ (is it a merged folder?)")
-    finish_report(folder, [], metas=[json.loads(p.read_text()) for p in metas])
+    previous = json.loads((folder / RESULTS_JSON).read_text()) if (folder / RESULTS_JSON).is_file() else {}
+    finish_report(folder, [], metas=[json.loads(p.read_text()) for p in metas], previous=previous)
     return folder / REPORT_MD
 
 
 def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = None,
-                  metas: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
-    """results.json, plots and report.md of ``out`` from ``out/per_query`` and the runs' study.json."""
+                  metas: Sequence[dict[str, Any]] | None = None,
+                  previous: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """results.json, plots and report.md of ``out`` from ``out/per_query`` and the runs' study.json.
+    Without ``grids`` (no datasets at hand), the qualitative and failure grids of a ``previous`` results
+    document are kept when their images are still there (a rebuild of a committed folder)."""
     from .evaluation.report import render_report
 
     metas = list(metas) if metas is not None else _metas(run_dirs)
@@ -182,15 +188,23 @@ def finish_report(out: Path, run_dirs: Sequence[Path], grids: Bench | None = Non
                              title="failure cases: fusion wrong at R@1 (green = correct, red = wrong)")
         doc["plots"].update(qualitative=f"{PLOTS_DIR}/qualitative.png", failures=f"{PLOTS_DIR}/failures.png")
         doc["failures"] = fails
+    elif previous:
+        kept = {k: v for k, v in (previous.get("plots") or {}).items()
+                if k in ("qualitative", "failures") and (out / v).is_file()}
+        if kept:
+            doc["plots"].update(kept)
+            doc["failures"] = previous.get("failures") or []
     write_atomic(out / RESULTS_JSON, json.dumps(doc, indent=2) + "\n")
     write_atomic(out / REPORT_MD, render_report(doc))
     return doc
 
 
-def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, force: bool = False) -> Path:
+def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, force: bool = False,
+               data_root: str | os.PathLike | None = None) -> Path:
     """``covpr bench merge``: one report from finished runs of different seeds of the same study. Refuses
     runs whose preset (seeds aside), dataset specs, test groups or training recipes differ, or that repeat
-    a seed. The qualitative grids come from the first run when its datasets and evaluations are still there."""
+    a seed. The qualitative grids come from the first run when its evaluations and datasets (``data_root``,
+    default ``RUN/data``) are still there."""
     from .evaluation.study import sha256_file
 
     runs = [Path(r) for r in run_dirs]
@@ -252,7 +266,7 @@ def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, fo
     try:
         preset = from_mapping(BenchPreset, m0["preset_resolved"])
         b = Bench(preset, runs[0], progress=False)
-        b.data_root = runs[0] / "data"
+        b.data_root = Path(data_root) if data_root else runs[0] / "data"
         if all(b.data_dir(r).is_dir() for r in ("gibson_like",)) and (b.eval_dir(f"none_s{metas[0]['seeds'][0]}", "gibson_like") / RANKED_NPZ).is_file():
             grids = b
     except Exception:  # the grids are optional: a merge of committed files has no datasets to show

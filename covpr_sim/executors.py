@@ -19,14 +19,13 @@ nodes have the same covpr version installed (checked per unit).
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
 import os
 import shutil
 import socket
 import tempfile
 import threading
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, InvalidStateError, ProcessPoolExecutor
+from concurrent.futures import Executor, Future, InvalidStateError
 from pathlib import Path
 from typing import Any
 
@@ -61,16 +60,33 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
                          "one with `ray start --head` or omit --address for a local cluster") from None
 
 
-def open_pool(executor: str, workers: int, out: Path, address: str | None = None) -> Executor | None:
-    """The pool that runs the units of a dataset written to ``out``; None = run them in this process.
+class RaySlots:
+    """The scheduler's pool interface (``executors``, ``shutdown``) over one :class:`RayUnitPool`: ``slots``
+    units in flight at a time; Ray places them on the cluster (scene affinity is the local pool's concern)."""
+
+    def __init__(self, pool: RayUnitPool, slots: int) -> None:
+        self.pool = pool
+        self.executors = [pool] * max(1, slots)
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def open_pool(executor: str, workers: int, out: Path, address: str | None = None):
+    """The pool that runs the units of a dataset written to ``out`` (:class:`covpr_sim.scheduler.AffinityPool`
+    or :class:`RaySlots`); None = run them in this process.
 
     executor : "local" (``workers`` spawn processes, one GL context each; 1 = this process) or "ray".
     address  : Ray only; None starts a local cluster, "auto" or "HOST:PORT" joins a running one.
     """
+    from .scheduler import AffinityPool
+
     check_executor(executor, address)
     if executor == "local":
-        return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
-    return RayUnitPool(out, address=address, num_cpus=workers if workers > 1 else None)
+        return AffinityPool(workers) if workers > 1 else None
+    pool = RayUnitPool(out, address=address, num_cpus=workers if workers > 1 else None)
+    slots = workers if workers > 1 else int(pool._ray.cluster_resources().get("CPU", 2))
+    return RaySlots(pool, slots)
 
 
 def import_ray():

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import UsageError
-from ._common import prepare_out
+from ._common import output_folder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -22,31 +22,37 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def _check_out(args: argparse.Namespace) -> None:
+def _check_resume(args: argparse.Namespace) -> None:
     from ..training.trainer import CKPT_DIR
 
-    if args.resume:
-        last = Path(args.out) / CKPT_DIR / "last.pt"
-        if not last.is_file():
-            raise UsageError(f"--resume: no {last} to continue from")
-    else:
-        prepare_out(args.out, args.force)
+    last = Path(args.out) / CKPT_DIR / "last.pt"
+    if not last.is_file():
+        raise UsageError(f"--resume: no {last} to continue from")
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+
     from ..config import load_config
     from ..models.placenet import resolve_device
     from ..training.distributed import init_from_env
-    from ..training.trainer import train
+    from ..training.trainer import CKPT_DIR, train
 
     if args.resume and args.force:
         raise UsageError("--resume and --force exclude each other")
+    progress = False if args.no_progress else None
     cfg = load_config(args.config, args.set)
     dist = init_from_env(resolve_device(cfg.train.device))  # one process unless started by torchrun
     try:
-        dist.on_main(_check_out, args)  # only rank 0 touches the run folder
-        s = train(cfg, args.data, args.out, resume=args.resume, progress=False if args.no_progress else None,
-                  dist=dist)
+        if args.resume:
+            dist.on_main(_check_resume, args)  # only rank 0 touches the run folder
+            s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
+        else:
+            # rank 0 owns the output folder: a failure before the first epoch removes what it created
+            folder = output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file()) \
+                if dist.is_main else contextlib.nullcontext()
+            with folder:
+                s = train(cfg, args.data, args.out, progress=progress, dist=dist)
     except BaseException:
         dist.close(wait=False)  # torchrun then stops the other ranks
         raise
