@@ -64,7 +64,7 @@ def bare_rate(root: Path) -> tuple[int, float]:
     """(frames, frames per second) rendering every pose of the dataset with bare Renderers."""
     from covpr_sim.generate import _robot_body
     from covpr_sim.records import read_manifest, read_split
-    from covpr_sim.render.renderer import PointLight, Renderer
+    from covpr_sim.render.renderer import Renderer, point_lights
     from covpr_sim.scene_asset import build_scene_asset
     from covpr_sim.spec import spec_from_data
 
@@ -77,7 +77,7 @@ def bare_rate(root: Path) -> tuple[int, float]:
             asset = build_scene_asset(spec, sid, index)
             index += 1
             poses = [f.pose for f in db if f.scene_id == sid] + [a.pose for g in qs if g.scene_id == sid for a in g.agents]
-            lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in asset.lights]
+            lights = point_lights(asset.lights)
             with Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, robot_body=_robot_body(spec),
                           camera_height_m=spec.camera.height_m) as r:
                 r.render(poses[0])

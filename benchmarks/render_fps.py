@@ -1,4 +1,4 @@
-"""Render throughput: covpr's Renderer against a bare pyrender loop over the same merged meshes.
+"""Render throughput: covpr's Renderer against a bare pyrender loop over the same merged, baked meshes.
 
 Frames per second for RGB and RGB+depth at several resolutions, with 1 and 2 worker processes (spawn,
 one GL context each), in the style of Habitat-sim's FPS table. Both loops render the same scene, the same
@@ -97,26 +97,23 @@ def _worker(mode, size, scene_kind, frames, offset, barrier, out):
     else:
         import numpy as np
 
+        from covpr_sim.render.lighting import Lighting
         from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
 
         pyrender = importlib.import_module("pyrender")  # only after covpr_sim.render has chosen the GL platform
 
-        ps_scene = pyrender.Scene(ambient_light=(0.45,) * 3)
-        ps_scene.add(pyrender.Mesh(merge_by_material(scene_items(scene))))
+        # the same work as ours: the same baked primitives drawn unlit (FLAT)
+        ps_scene = pyrender.Scene()
+        ps_scene.add(pyrender.Mesh(merge_by_material(scene_items(scene), lighting=Lighting(lights))))
         cam = ps_scene.add(pyrender.PerspectiveCamera(yfov=math.radians(intr.vfov_deg), znear=0.05, zfar=200.0))
-        ps_scene.add(pyrender.DirectionalLight(intensity=1.6), parent_node=cam)
-        for lt in lights[:4]:
-            m = np.eye(4)
-            m[:3, 3] = lt.position_m
-            ps_scene.add(pyrender.PointLight(color=np.asarray(lt.color), intensity=lt.intensity), pose=m)
         gl = pyrender.OffscreenRenderer(size, size)
         ps_scene.set_pose(cam, _gl_camera_pose(ps[0]))
-        gl.render(ps_scene)
+        gl.render(ps_scene, flags=pyrender.RenderFlags.FLAT)
         barrier.wait()
         t = time.perf_counter()
         for p in ps:
             ps_scene.set_pose(cam, _gl_camera_pose(p))
-            color, depth = gl.render(ps_scene)
+            color, depth = gl.render(ps_scene, flags=pyrender.RenderFlags.FLAT)
             _ = color.sum() if mode == "bare" else depth.sum()
         dt = time.perf_counter() - t
         gl.delete()

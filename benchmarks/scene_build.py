@@ -83,7 +83,7 @@ def main() -> int:
     args.frames = args.frames or (30 if args.quick else 60)
     rates, ratios = {}, {}
     from covpr_sim.records import CameraIntrinsics, Pose
-    from covpr_sim.render.renderer import PointLight, Renderer
+    from covpr_sim.render.renderer import PointLight, Renderer, point_lights
 
     intr = CameraIntrinsics(200, 200, 90.0)
     rows = []
@@ -116,7 +116,7 @@ def main() -> int:
                 xy = grid.free_xy()
                 pick = xy[np.linspace(0, len(xy) - 1, 16).astype(int)]
                 poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
-                pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lay.lights]
+                pls = point_lights(lay.lights)
                 with Renderer(scene, intr, lights=pls, robot_body=None) as r:
                     fpss.append(fps(r, poses, args.frames))
                 flat = unlit_fps(scene, intr, poses, args.frames)

@@ -121,10 +121,10 @@ def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.
         if (half_built := _CACHE.pop("renderer", None)) is not None:
             half_built.close()
         from .placement.queries import GroupPlacer
-        from .render.renderer import PointLight, Renderer
+        from .render.renderer import Renderer, point_lights
         from .scene_asset import moved_variant
 
-        lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in asset.lights]
+        lights = point_lights(asset.lights)
         renderer = Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, camera_height_m=spec.camera.height_m,
                             robot_body=_robot_body(spec), max_robots=max(spec.robots.team_size),
                             max_occluders=max(spec.robots.team_size) if spec.appearance.occluder_prob > 0 else 0,

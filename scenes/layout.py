@@ -126,12 +126,15 @@ class FurnitureItem:
 @dataclass(frozen=True)
 class Light:
     """A ceiling point light. position_m: (3,) world metres; color: RGB in [0, 1]; intensity: pyrender units
-    (tuned for the renderer's ambient 0.45 + headlight 1.6 + the 4 nearest point lights)."""
+    (tuned for the renderer's baked lighting: ambient 0.45 + fill 1.6, :mod:`covpr_sim.render.lighting`).
+    zone: the (xmin, ymin, xmax, ymax) rectangle, metres, whose surfaces it lights (its room out to the walls'
+    outer faces, so light does not pass through walls); None = no zone (scans: the 4 nearest lights)."""
 
     position_m: tuple[float, float, float]
     color: tuple[float, float, float]
     intensity: float
     room_id: int
+    zone: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)

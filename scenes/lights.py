@@ -2,8 +2,8 @@
 per ~4 m), on a regular grid 0.3 m below the ceiling. Each room has its own colour temperature and
 brightness (spread by ``distinctiveness``), so rooms differ in light as real ones do.
 
-pyrender draws at most 4 point lights, so the renderer keeps the 4 lights nearest the camera each frame,
-plus ambient (0.45) and a camera headlight (1.6). Intensities are scaled with ceiling height squared; with
+The renderer bakes them into vertex colours (:mod:`covpr_sim.render.lighting`): each light reaches the
+surfaces of its own room (``Light.zone``), plus ambient (0.45) and a fixed fill light (1.6). Intensities are scaled with ceiling height squared; with
 the presets' ``light_intensity`` a lit wall 2-3 m away renders at mid-grey to light values.
 """
 
@@ -45,10 +45,12 @@ def room_lights(room: Room, spec: SceneSpec, rng: np.random.Generator, base_kelv
     color = kelvin_to_rgb(kelvin)
     scale = spec.light_intensity * (spec.ceiling_height_m / 2.6) ** 2 * float(rng.uniform(1 - 0.25 * spread, 1 + 0.15 * spread))
     z = round(spec.ceiling_height_m - 0.3, 4)
+    h = spec.wall_thickness_m / 2
+    zone = tuple(round(v, 4) for v in (room.rect[0] - h, room.rect[1] - h, room.rect[2] + h, room.rect[3] + h))
     out = []
     for j in range(ny):
         for i in range(nx):
             x = x0 + w * (i + 0.5) / nx
             y = y0 + d * (j + 0.5) / ny
-            out.append(Light((round(x, 4), round(y, 4), z), color, round(scale, 4), room.room_id))
+            out.append(Light((round(x, 4), round(y, 4), z), color, round(scale, 4), room.room_id, zone))
     return out

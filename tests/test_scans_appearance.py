@@ -66,14 +66,14 @@ def test_default_lights_follow_the_room_rule(tmp_path):
 @pytest.mark.gl
 def test_a_vertex_coloured_scan_renders_lit(tmp_path):
     from covpr_sim.records import CameraIntrinsics, Pose
-    from covpr_sim.render.renderer import PointLight, Renderer
+    from covpr_sim.render.renderer import Renderer, point_lights
 
     vertex_coloured_room().export(tmp_path / "room.ply")
     ext = load_external(tmp_path / "room.ply")
     pose = Pose(-2.0, -1.0, 1.0, 0.5, -0.3)  # look across the room and down at the red floor
     lit, dark = [], []
     for lights, out in ((ext.lights, lit), ((), dark)):
-        pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lights]
+        pls = point_lights(lights)
         with Renderer(ext.mesh, CameraIntrinsics(48, 48, 90.0), lights=pls, robot_body=None, double_sided=True) as r:
             out.append(r.render(pose).rgb.astype(np.float64))
     lit, dark = lit[0], dark[0]

@@ -15,14 +15,14 @@ pytestmark = pytest.mark.gl
 @pytest.fixture(scope="module")
 def rendered():
     from covpr_sim.records import CameraIntrinsics, Pose
-    from covpr_sim.render.renderer import PointLight, Renderer
+    from covpr_sim.render.renderer import Renderer, point_lights
 
     lay = generate_layout(load_preset("apartment", {"texture_size_px": 64}), np.random.default_rng(11))
     grid = free_space(lay, 0.25)
     xy = grid.free_xy()
     ids = lay.rooms_at(xy)
     rooms = sorted({int(i) for i in ids if i >= 0}, key=lambda r: -lay.rooms[r].area_m2)[:2]
-    lights = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lay.lights]
+    lights = point_lights(lay.lights)
     out = {}
     with Renderer(build_mesh(lay), CameraIntrinsics(96, 96, 90.0), lights=lights, robot_body=None) as r:
         for rid in rooms:

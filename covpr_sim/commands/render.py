@@ -55,9 +55,9 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"{flag}: expected a .png path, got {path!r}")
     view = read_scene(args.mesh, up_axis=args.up_axis, light_intensity=args.light_intensity)
 
-    from ..render.renderer import PointLight, Renderer
+    from ..render.renderer import Renderer, point_lights
 
-    lights = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in view.lights]
+    lights = point_lights(view.lights)
     with Renderer(view.mesh, intr, lights=lights, robot_body=None, double_sided=args.double_sided) as r:
         res = r.render(pose, depth=args.depth is not None)
     write_rgb_png(args.out, res.rgb)

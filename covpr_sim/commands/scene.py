@@ -154,10 +154,10 @@ def run(args: argparse.Namespace) -> int:
         scene_json = scan_json(ext, None, n_objects)
     sheet, n_views = None, 0
     if args.views > 0:
-        from ..render.renderer import PointLight, Renderer
+        from ..render.renderer import Renderer, point_lights
 
         poses = view_poses(grid, layout, args.views)
-        pls = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in lights]
+        pls = point_lights(lights)
         intr = CameraIntrinsics(320, 240, 90.0)
         with Renderer(scene, intr, lights=pls, robot_body=None, double_sided=double_sided) as r:
             res = [r.render(p, depth=True) for p, _ in poses]

@@ -6,10 +6,11 @@ along its -Z axis with +Y up; :func:`_gl_camera_pose` is the only place that kno
 Speed: the scene's geometries are merged into one pyrender primitive per distinct material (texture image
 and colour factor), so a frame costs a handful of draw calls whatever the number of objects.
 
-Lighting (pyrender allows at most 4 lights of each type): a uniform ambient term, a dim directional
-headlight that follows the camera (gives walls at different angles different shades), and the 4 scene
-point lights nearest to the camera, re-chosen each frame. ``light_scale`` / ``light_tint`` scale all of it
-for appearance change at query time.
+Lighting is baked into vertex colours when a scene is loaded (:mod:`.lighting`: ambient, a fixed fill
+light and every point light of the surface's room, Lambertian, no shadows), and frames are drawn unlit
+(``RenderFlags.FLAT``): per-fragment lighting cost about 4x the unlit rate on CPU rasterisers.
+``light_scale`` / ``light_tint`` (appearance change at query time) become a per-frame colour factor, and
+moving bodies (robots, people) take the point light of where they stand as a per-frame factor too.
 
 Variants: :meth:`Renderer.add_variant` adds another version of the static scene (for example with
 furniture moved, for appearance change at query time) to the same GL context; ``render(variant=...)``
@@ -34,25 +35,18 @@ import numpy as np
 from ..geometry import rotation_world_from_body
 from ..records import CameraIntrinsics, Pose
 from .backend import ensure_platform
+from .lighting import Lighting, PointLight, frame_gain, point_lights, to_display
+
+__all__ = ["PointLight", "point_lights", "Renderer", "RenderResult", "RobotBody", "PersonBody"]
 
 ensure_platform()
 
 import pyrender  # noqa: E402  (must follow ensure_platform)
 import trimesh  # noqa: E402
 
-MAX_POINT_LIGHTS = 4
 ROBOT_INSTANCE_BASE = 1 << 16
 _PARKED = np.diag([1.0, 1.0, 1.0, 1.0])
 _PARKED[2, 3] = -1.0e4  # initial pose of dynamic nodes; unused ones are also hidden (is_visible)
-
-
-@dataclass(frozen=True)
-class PointLight:
-    """A light in the scene. position_m: (3,) world metres; color: (3,) in [0, 1]; intensity in pyrender units."""
-
-    position_m: tuple[float, float, float]
-    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    intensity: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -252,9 +246,14 @@ def _material_key(mesh: trimesh.Trimesh, cache: dict[int, str]) -> tuple:
 
 
 def merge_by_material(
-    items: Sequence[tuple[str, trimesh.Trimesh, np.ndarray]], double_sided: bool = False
+    items: Sequence[tuple[str, trimesh.Trimesh, np.ndarray]], double_sided: bool = False,
+    lighting: Lighting | None = None, point_lights: bool = True,
 ) -> list[pyrender.Primitive]:
-    """One pyrender primitive per distinct material, in a deterministic order."""
+    """One pyrender primitive per distinct material, in a deterministic order.
+
+    lighting: bake it into vertex colours for unlit drawing (normals dropped; material factors and vertex
+    colours raised to 1/2.2, see :mod:`.lighting`); None = plain textured triangles with normals.
+    point_lights: with ``lighting``, include the point lights (False for moving bodies)."""
     groups: dict[tuple, list[dict[str, np.ndarray]]] = {}
     materials: dict[tuple, object] = {}
     cache: dict[int, str] = {}
@@ -272,6 +271,15 @@ def merge_by_material(
             img = _image_of(materials[key])
             tex = pyrender.Texture(source=img, source_channels="RGBA", sampler=pyrender.Sampler())
         factor = key[-1] if key[0] in ("tex", "factor") else (1.0, 1.0, 1.0, 1.0)
+        if lighting is not None:
+            gain = to_display(lighting.irradiance(merged["positions"], merged.pop("normals"), point_lights))
+            if "color_0" in merged:
+                c = merged["color_0"]
+                gain = to_display(c[:, :3]) * gain
+                merged["color_0"] = np.concatenate([gain, c[:, 3:]], axis=1)
+            else:
+                merged["color_0"] = np.concatenate([gain, np.ones((len(gain), 1), np.float32)], axis=1)
+            factor = tuple(np.r_[to_display(np.asarray(factor[:3])), factor[3]].round(6))
         mat = pyrender.MetallicRoughnessMaterial(
             baseColorFactor=factor, baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=0.9,
             doubleSided=double_sided,
@@ -286,7 +294,8 @@ class Renderer:
 
     scene      : a trimesh.Scene (node names become instance names) or a single Trimesh, world frame.
     intrinsics : the pinhole camera.
-    lights     : scene point lights; the 4 nearest to the camera are used per frame.
+    lights     : scene point lights, baked into the static scene (:mod:`.lighting`).
+    ambient, fill_intensity : the ambient term and the fixed fill light of the baking.
     robot_body : body drawn for the robot poses passed to :meth:`render`; ``None`` draws no bodies.
     max_occluders : person-sized occluder slots (``render(occluders=...)``); 0 = none.
     camera_height_m : height of the camera above the floor on a robot (sets the mast length).
@@ -300,7 +309,7 @@ class Renderer:
         *,
         lights: Sequence[PointLight] = (),
         ambient: float = 0.45,
-        headlight_intensity: float = 1.6,
+        fill_intensity: float = 1.6,
         robot_body: RobotBody | None = RobotBody(),
         camera_height_m: float = 1.0,
         max_robots: int = 8,
@@ -316,49 +325,46 @@ class Renderer:
         if not self._items:
             raise ValueError("scene: no triangle geometry to render")
         self.instance_names = tuple(item[0] for item in self._items)
-        self._lights = tuple(lights)
-        self._light_xyz = np.array([lt.position_m for lt in self._lights], dtype=np.float64).reshape(-1, 3)
-        self._ambient = float(ambient)
-        self._headlight = float(headlight_intensity)
+        self.lighting = Lighting(lights, ambient, fill_intensity, double_sided)
         self._double_sided = double_sided
         self._flags = pyrender.RenderFlags.SKIP_CULL_FACES if double_sided else pyrender.RenderFlags.NONE
+        self._tinted: list[tuple[object, np.ndarray]] = []  # (static material, its baked factor)
 
-        self._scene = OrderedScene(bg_color=(*background, 1.0), ambient_light=(ambient,) * 3)
-        self._variants = {"default": self._scene.add(pyrender.Mesh(merge_by_material(self._items, double_sided)))}
+        self._scene = OrderedScene(bg_color=(*background, 1.0))
+        self._variants = {"default": self._scene.add(pyrender.Mesh(self._static_prims(self._items)))}
         self._variant = "default"
         yfov = math.radians(intrinsics.vfov_deg)
         camera = pyrender.PerspectiveCamera(
             yfov=yfov, aspectRatio=intrinsics.width / intrinsics.height, znear=znear, zfar=zfar
         )
         self._camera = self._scene.add(camera, pose=np.eye(4))
-        self._head = self._scene.add(
-            pyrender.DirectionalLight(color=np.ones(3), intensity=self._headlight), pose=np.eye(4),
-            parent_node=self._camera,
-        )
-        self._point_nodes = [
-            self._scene.add(pyrender.PointLight(color=np.ones(3), intensity=0.0), pose=_PARKED.copy())
-            for _ in range(min(MAX_POINT_LIGHTS, len(self._lights)))
-        ]
         self._robot_nodes = []
         self.robot_mesh: trimesh.Trimesh | None = None
         if robot_body is not None:
             self.robot_mesh = robot_body.mesh(camera_height_m)
             for _ in range(max_robots):  # a primitive binds to one mesh: build one per robot
-                prims = merge_by_material([("robot", self.robot_mesh, np.eye(4))])
-                self._robot_nodes.append(self._scene.add(pyrender.Mesh(prims), pose=_PARKED.copy()))
-        self._occluder_nodes = [
-            self._scene.add(pyrender.Mesh(merge_by_material([("person", person_body.mesh(k), np.eye(4))])), pose=_PARKED.copy())
-            for k in range(max_occluders)
-        ]
+                self._robot_nodes.append(self._scene.add(self._body(self.robot_mesh), pose=_PARKED.copy()))
+        self._occluder_nodes = [self._scene.add(self._body(person_body.mesh(k)), pose=_PARKED.copy())
+                                for k in range(max_occluders)]
         self._id_scene = None
         self._gl = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
         Renderer._open += 1
+
+    def _static_prims(self, items) -> list[pyrender.Primitive]:
+        prims = merge_by_material(items, self._double_sided, self.lighting)
+        self._tinted += [(p.material, np.array(p.material.baseColorFactor, np.float64)) for p in prims]
+        return prims
+
+    def _body(self, mesh: trimesh.Trimesh) -> pyrender.Mesh:
+        """A moving body: shaded by ambient + fill in its own frame; point light is a per-frame factor."""
+        return pyrender.Mesh(merge_by_material([("body", mesh, np.eye(4))], lighting=self.lighting,
+                                               point_lights=False))
 
     def add_variant(self, name: str, scene: trimesh.Scene | trimesh.Trimesh) -> None:
         """Add another version of the static scene (same frame), shown by ``render(variant=name)``."""
         if name in self._variants:
             raise ValueError(f"variant {name!r} exists already")
-        node = self._scene.add(pyrender.Mesh(merge_by_material(scene_items(scene), self._double_sided)))
+        node = self._scene.add(pyrender.Mesh(self._static_prims(scene_items(scene))))
         node.mesh.is_visible = False
         self._variants[name] = node
 
@@ -372,21 +378,17 @@ class Renderer:
         self._variant = name
 
     # -- lighting ----------------------------------------------------------------------------------------
-    def _set_lights(self, pose: Pose, scale: float, tint: np.ndarray) -> None:
-        self._scene.ambient_light = np.clip(self._ambient * scale * tint, 0, None)
-        self._head.light.intensity = self._headlight * scale
-        self._head.light.color = tint
-        if not self._point_nodes:
-            return
-        d2 = ((self._light_xyz - np.asarray(pose.position)) ** 2).sum(axis=1)
-        nearest = np.argsort(d2, kind="stable")[: len(self._point_nodes)]
-        for node, idx in zip(self._point_nodes, nearest, strict=False):
-            lt = self._lights[int(idx)]
-            m = np.eye(4)
-            m[:3, 3] = lt.position_m
-            self._scene.set_pose(node, m)
-            node.light.color = np.asarray(lt.color, dtype=np.float64) * tint
-            node.light.intensity = lt.intensity * scale
+    def _set_gain(self, scale: float, tint, robots: Sequence[Pose], occluders) -> None:
+        """Per-frame colour factors: appearance change on everything, local point light on moving bodies."""
+        g = np.r_[frame_gain(scale, tint), 1.0]
+        for mat, base in self._tinted:
+            mat.baseColorFactor = base * g
+        bodies = [(self._robot_nodes[k], (p.x_m, p.y_m, 1.0)) for k, p in enumerate(robots)]
+        bodies += [(self._occluder_nodes[k], (x, y, 1.0)) for k, (x, y, _) in enumerate(occluders)]
+        for node, xyz in bodies:
+            f = np.r_[g[:3] * self.lighting.body_gain(xyz), 1.0]
+            for prim in node.mesh.primitives:
+                prim.material.baseColorFactor = f
 
     def _place_dynamic(self, robots: Sequence[Pose], occluders: Sequence[tuple[float, float, float]]) -> None:
         if robots and not self._robot_nodes:
@@ -426,10 +428,10 @@ class Renderer:
         variant   : which version of the static scene to show (:meth:`add_variant`).
         """
         self._scene.set_pose(self._camera, _gl_camera_pose(pose))
-        self._set_lights(pose, float(light_scale), np.asarray(light_tint, dtype=np.float64))
         self._place_dynamic(robots, occluders)
+        self._set_gain(light_scale, light_tint, robots, occluders)
         self._show_variant(variant)
-        color, z = self._gl.render(self._scene, flags=self._flags)
+        color, z = self._gl.render(self._scene, flags=self._flags | pyrender.RenderFlags.FLAT)
         rgb = np.ascontiguousarray(color[..., :3])
         inst = self._render_ids(pose, robots) if ids else None
         return RenderResult(rgb=rgb, depth_m=z.astype(np.float32, copy=False) if depth else None, instance_id=inst)
@@ -467,7 +469,8 @@ class Renderer:
             node.mesh.is_visible = k < len(robots)
             if k < len(robots):
                 s.set_pose(node, _robot_pose(robots[k]))
-        color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG, seg_node_map=seg)
+        color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG,
+                                   seg_node_map=seg)
         c = color[..., :3].astype(np.int32)
         return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
 

@@ -158,10 +158,10 @@ class Simulator:
         self._move_spec = dataclasses.replace(spec, appearance=dataclasses.replace(spec.appearance, move_prob=1.0))
 
         from ..placement.queries import PERSON_RADIUS_M
-        from ..render.renderer import PointLight, Renderer, RobotBody, body_sample_points
+        from ..render.renderer import Renderer, RobotBody, body_sample_points, point_lights
         from ..render.view import PLAIN
 
-        lights = [PointLight(tuple(lt.position_m), tuple(lt.color), float(lt.intensity)) for lt in self.scene.lights]
+        lights = point_lights(self.scene.lights)
         self.renderer = Renderer(self.scene.mesh, camera, lights=lights, camera_height_m=self.camera_height_m,
                                  robot_body=RobotBody(radius_m=min(self.robot_radius_m, 0.5)),
                                  max_robots=max(robots - 1, 1), max_occluders=MAX_OCCLUDERS,
