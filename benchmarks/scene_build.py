@@ -83,6 +83,7 @@ def main() -> int:
     args.frames = args.frames or (30 if args.quick else 60)
     rates, ratios = {}, {}
     from covpr_sim.records import CameraIntrinsics, Pose
+    from covpr_sim.render.culling import cells_from_layout
     from covpr_sim.render.renderer import PointLight, Renderer, point_lights
 
     intr = CameraIntrinsics(200, 200, 90.0)
@@ -117,7 +118,7 @@ def main() -> int:
                 pick = xy[np.linspace(0, len(xy) - 1, 16).astype(int)]
                 poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
                 pls = point_lights(lay.lights)
-                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
+                with Renderer(scene, intr, lights=pls, robot_body=None, cells=cells_from_layout(lay)) as r:
                     fpss.append(fps(r, poses, args.frames))
                 flat = unlit_fps(scene, intr, poses, args.frames)
         rows.append([

@@ -128,7 +128,7 @@ def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.
         renderer = Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, camera_height_m=spec.camera.height_m,
                             robot_body=_robot_body(spec), max_robots=max(spec.robots.team_size),
                             max_occluders=max(spec.robots.team_size) if spec.appearance.occluder_prob > 0 else 0,
-                            double_sided=asset.double_sided)
+                            double_sided=asset.double_sided, cells=asset.cells)
         _CACHE["renderer"] = renderer  # registered at once, so release_cache closes it even if the rest fails
         moved = moved_variant(asset, spec)
         if moved is not None:

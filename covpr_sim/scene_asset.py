@@ -38,6 +38,15 @@ class SceneAsset:
     objects: tuple = ()
     sources: tuple = ()
 
+    @property
+    def cells(self):
+        """Rooms and doors for the renderer's portal culling (procedural scenes), or None (scans)."""
+        if self.layout is None:
+            return None
+        from .render.culling import cells_from_layout
+
+        return cells_from_layout(self.layout)
+
 
 def build_scene_asset(spec: DatasetSpec, scene_id: str, index: int, mesh_base_dir: str = ".") -> SceneAsset:
     """Build scene ``index`` (in train, val, test order) of the spec; seeded by the spec seed and scene id.

@@ -62,6 +62,22 @@ class Atlas:
         return self.entries[("a", aid)]
 
 
+_ATLASES: dict[tuple, Atlas] = {}
+_ATLASES_KEPT = 2
+
+
+def atlas_for(layout: SceneLayout) -> Atlas:
+    """The layout's atlas, reused while the same materials and artworks come again: a scene's variant with
+    furniture moved (appearance change) has the same surfaces, and textures are most of a build's time."""
+    key = (layout.spec.texture_size_px, tuple(layout.materials), tuple(layout.artworks))
+    atlas = _ATLASES.get(key)
+    if atlas is None:
+        while len(_ATLASES) >= _ATLASES_KEPT:
+            _ATLASES.pop(next(iter(_ATLASES)))
+        atlas = _ATLASES[key] = Atlas(layout)
+    return atlas
+
+
 class Builder:
     """Accumulates textured quads and triangles for one node."""
 
@@ -264,8 +280,8 @@ def _door_node(layout: SceneLayout, atlas: Atlas, door) -> trimesh.Trimesh | Non
         R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     X, Y = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
     e = SEAM_M  # reveal faces reach under the floor and behind the trim, closing corner cracks
-    b.quads((-hw, t / 2, 0), -Y, Z, -e, t + e, -e, dh + e, fe, None)  # left jamb faces +x
-    b.quads((hw, -t / 2, 0), Y, Z, -e, t + e, -e, dh + e, fe, None)  # right jamb faces -x
+    b.quads((-hw, -t / 2, 0), Y, Z, -e, t + e, -e, dh + e, fe, None)  # left jamb faces +x (Y x Z)
+    b.quads((hw, t / 2, 0), -Y, Z, -e, t + e, -e, dh + e, fe, None)  # right jamb faces -x
     b.quads((-hw, t / 2, dh), X, -Y, -e, 2 * hw + e, -e, t + e, fe, None)  # lintel underside faces -z
     b.quads((0, 0, 0.001), X, Y, -hw - SEAM_M, hw + SEAM_M, -t / 2 - SEAM_M, t / 2 + SEAM_M, floor_e, floor_tile)
     cw, cd = 0.07, 0.02
@@ -437,7 +453,7 @@ def _exterior(layout: SceneLayout, atlas: Atlas) -> trimesh.Trimesh | None:
 
 def build_mesh(layout: SceneLayout) -> trimesh.Scene:
     """The building as a trimesh.Scene in world coordinates (identity node transforms), deterministic."""
-    atlas = Atlas(layout)
+    atlas = atlas_for(layout)
     nodes: dict[str, trimesh.Trimesh | None] = {}
     for room in layout.rooms:
         for part, m in _room_nodes(layout, atlas, room).items():

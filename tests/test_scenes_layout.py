@@ -54,6 +54,20 @@ def test_same_seed_byte_identical_json_and_glb():
     assert export_glb(build_mesh(c)) == ga
 
 
+def test_atlas_cache_gives_the_bytes_of_a_cold_build():
+    """build_mesh reuses the atlas of a layout with the same surfaces (a moved-furniture variant)."""
+    from scenes import mesh as scene_mesh
+    from scenes.furniture import perturb_layout
+
+    a = _layout("office", 3)
+    warm = export_glb(build_mesh(a))
+    moved = perturb_layout(a, np.random.default_rng(0), 1.0, 0.5, 0.3)
+    assert moved.furniture != a.furniture
+    assert scene_mesh.atlas_for(moved) is scene_mesh.atlas_for(a)
+    scene_mesh._ATLASES.clear()
+    assert export_glb(build_mesh(a)) == warm
+
+
 def test_different_seeds_differ(layouts):
     for f in FAMILIES:
         texts = {layouts[(f, s)].to_json() for s in range(3)}

@@ -35,6 +35,7 @@ import numpy as np
 from ..geometry import rotation_world_from_body
 from ..records import CameraIntrinsics, Pose
 from .backend import ensure_platform
+from .culling import Cells, triangle_cells, visible_cells
 from .lighting import Lighting, PointLight, frame_gain, point_lights, to_display
 
 __all__ = ["PointLight", "point_lights", "Renderer", "RenderResult", "RobotBody", "PersonBody"]
@@ -300,6 +301,8 @@ class Renderer:
     max_occluders : person-sized occluder slots (``render(occluders=...)``); 0 = none.
     camera_height_m : height of the camera above the floor on a robot (sets the mast length).
     double_sided : draw back faces too (for external scans whose walls are single-sided).
+    cells      : rooms and door openings for portal culling (:mod:`.culling`; procedural buildings:
+                 ``cells_from_layout(layout)``); None draws every triangle. Pixels are the same either way.
     """
 
     def __init__(
@@ -319,8 +322,11 @@ class Renderer:
         znear: float = 0.05,
         zfar: float = 200.0,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        cells: Cells | None = None,
     ) -> None:
         self.intrinsics = intrinsics
+        self.cells = cells
+        self._culled: dict[str, list[_CulledPrimitive]] = {}  # variant -> its static primitives, when culling
         self._items = scene_items(scene)
         if not self._items:
             raise ValueError("scene: no triangle geometry to render")
@@ -331,7 +337,7 @@ class Renderer:
         self._tinted: list[tuple[object, np.ndarray]] = []  # (static material, its baked factor)
 
         self._scene = OrderedScene(bg_color=(*background, 1.0))
-        self._variants = {"default": self._scene.add(pyrender.Mesh(self._static_prims(self._items)))}
+        self._variants = {"default": self._scene.add(pyrender.Mesh(self._static_prims(self._items, "default")))}
         self._variant = "default"
         yfov = math.radians(intrinsics.vfov_deg)
         camera = pyrender.PerspectiveCamera(
@@ -349,9 +355,24 @@ class Renderer:
         self._id_scene = None
         self._gl = pyrender.OffscreenRenderer(intrinsics.width, intrinsics.height)
         Renderer._open += 1
+        self._visible: np.ndarray | None = None  # this frame's visible cells (None = all)
+        if cells is not None:
+            draw_list = self._gl._renderer._sorted_mesh_nodes
 
-    def _static_prims(self, items) -> list[pyrender.Primitive]:
+            def cull_then_draw(scene):  # called by pyrender inside render(), with the GL context current
+                if scene is self._scene:
+                    for cp in self._culled.get(self._variant, ()):
+                        cp.show(self._visible)
+                return draw_list(scene)
+
+            self._gl._renderer._sorted_mesh_nodes = cull_then_draw
+
+    def _static_prims(self, items, variant: str) -> list[pyrender.Primitive]:
         prims = merge_by_material(items, self._double_sided, self.lighting)
+        if self.cells is not None:
+            culled = [_CulledPrimitive(p, self.cells) for p in prims]
+            self._culled[variant] = culled
+            prims = [cp.primitive for cp in culled]
         self._tinted += [(p.material, np.array(p.material.baseColorFactor, np.float64)) for p in prims]
         return prims
 
@@ -364,7 +385,7 @@ class Renderer:
         """Add another version of the static scene (same frame), shown by ``render(variant=name)``."""
         if name in self._variants:
             raise ValueError(f"variant {name!r} exists already")
-        node = self._scene.add(pyrender.Mesh(self._static_prims(scene_items(scene))))
+        node = self._scene.add(pyrender.Mesh(self._static_prims(scene_items(scene), name)))
         node.mesh.is_visible = False
         self._variants[name] = node
 
@@ -431,6 +452,7 @@ class Renderer:
         self._place_dynamic(robots, occluders)
         self._set_gain(light_scale, light_tint, robots, occluders)
         self._show_variant(variant)
+        self._cull_for(pose)
         color, z = self._gl.render(self._scene, flags=self._flags | pyrender.RenderFlags.FLAT)
         rgb = np.ascontiguousarray(color[..., :3])
         inst = self._render_ids(pose, robots) if ids else None
@@ -444,8 +466,13 @@ class Renderer:
         self._scene.set_pose(self._camera, _gl_camera_pose(pose))
         self._place_dynamic(robots, occluders)
         self._show_variant(variant)
+        self._cull_for(pose)
         z = self._gl.render(self._scene, flags=self._flags | pyrender.RenderFlags.DEPTH_ONLY)
         return z.astype(np.float32, copy=False)
+
+    def _cull_for(self, pose: Pose) -> None:
+        if self.cells is not None:
+            self._visible = visible_cells(self.cells, pose, self.intrinsics, self._camera.camera.znear)
 
     def _render_ids(self, pose: Pose, robots: Sequence[Pose]) -> np.ndarray:
         """Instance ids by a segmentation pass over an un-merged copy of the scene (built on first use)."""
@@ -490,6 +517,43 @@ class Renderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _CulledPrimitive:
+    """A static primitive drawn through an index buffer that holds, each frame, only the triangles of the
+    visible cells, in their original order (so depth ties resolve as when drawing everything)."""
+
+    def __init__(self, prim: pyrender.Primitive, cells: Cells) -> None:
+        kw = {"positions": prim.positions, "color_0": prim.color_0, "texcoord_0": prim.texcoord_0,
+              "normals": prim.normals, "material": prim.material}
+        n = len(prim.positions) // 3
+        self.triangles = np.arange(3 * n, dtype=np.uint32).reshape(n, 3)
+        self.primitive = pyrender.Primitive(**{k: v for k, v in kw.items() if v is not None},
+                                            indices=self.triangles, mode=pyrender.constants.GLTF.TRIANGLES)
+        member = triangle_cells(cells, prim.positions)  # (T, C)
+        groups, self.group_of = np.unique(member, axis=0, return_inverse=True)
+        self.group_of = self.group_of.ravel()
+        self.groups = groups  # (G, C); an all-False row: the triangles in no cell, always drawn
+        self._shown: bytes | None = None
+
+    def show(self, visible: np.ndarray | None) -> None:
+        """Upload the triangles of the visible cells (all of them for None) to the element buffer."""
+        keep = np.ones(len(self.groups), bool) if visible is None else \
+            (self.groups[:, visible].any(axis=1) | ~self.groups.any(axis=1))
+        key = keep.tobytes()
+        if key == self._shown:
+            return
+        idx = np.ascontiguousarray(self.triangles[keep[self.group_of]].ravel())
+        prim = self.primitive
+        from OpenGL.GL import GL_ELEMENT_ARRAY_BUFFER, glBindBuffer, glBindVertexArray, glBufferSubData
+
+        glBindVertexArray(prim._vaid)
+        glBindBuffer(GL_ELEMENT_ARRAY_BUFFER, prim._buffers[-1])  # pyrender's last buffer: the elements
+        if idx.size:
+            glBufferSubData(GL_ELEMENT_ARRAY_BUFFER, 0, idx.nbytes, idx)
+        glBindVertexArray(0)
+        prim._indices = idx  # pyrender draws ``indices.size`` elements
+        self._shown = key
 
 
 def _delete_keeping_display(gl: pyrender.OffscreenRenderer) -> None:

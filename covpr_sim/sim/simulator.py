@@ -165,7 +165,7 @@ class Simulator:
         self.renderer = Renderer(self.scene.mesh, camera, lights=lights, camera_height_m=self.camera_height_m,
                                  robot_body=RobotBody(radius_m=min(self.robot_radius_m, 0.5)),
                                  max_robots=max(robots - 1, 1), max_occluders=MAX_OCCLUDERS,
-                                 double_sided=self.scene.double_sided)
+                                 double_sided=self.scene.double_sided, cells=self.scene.cells)
         self._person_radius_m = PERSON_RADIUS_M
         self._body_points = body_sample_points(self.renderer.robot_mesh)
         self._appearance = PLAIN
