@@ -95,7 +95,6 @@ def _worker(mode, size, scene_kind, frames, offset, barrier, out):
         dt = time.perf_counter() - t
         r.close()
     else:
-        import numpy as np
 
         from covpr_sim.render.lighting import Lighting
         from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
