@@ -109,16 +109,17 @@ class OccupancyGrid:
         g = csr_matrix((np.r_[wts, wts], (np.r_[r, c], np.r_[c, r])), shape=(n, n))
         return g, index
 
-    def geodesic_from(self, xy) -> np.ndarray:
+    def geodesic_from(self, xy, limit_m: float = np.inf) -> np.ndarray:
         """Path distance (metres) from the point xy (2,) to every cell: (H, W) float64, inf where unreachable
         or not free. The start is the cell holding xy (or, if that is not free, the nearest free cell within
-        half a metre); all inf if there is none."""
+        half a metre); all inf if there is none. limit_m: stop at this distance (cells farther are inf; the
+        others get the same values as without a limit), much faster for short ranges."""
         out = np.full(self.free.shape, np.inf)
         start = self._start_cell(np.asarray(xy, dtype=np.float64).reshape(2))
         if start is None:
             return out
         g, index = self._graph
-        d = dijkstra(g, directed=False, indices=int(index[start]))
+        d = dijkstra(g, directed=False, indices=int(index[start]), limit=limit_m)
         out[self.free] = d
         return out
 

@@ -221,6 +221,10 @@ def test_grid_geodesic_and_files(tmp_path, layouts, grids):
     w = OccupancyGrid(free, np.zeros(2), 0.1)
     dd = w.geodesic_from(np.array([2.0, 0.55]))
     assert dd[5, 40] > 6.0 and np.isfinite(dd[5, 40])
+    # a limited search gives exactly the same distances up to the limit, inf beyond
+    lim = w.geodesic_from(np.array([2.0, 0.55]), limit_m=2.5)
+    near = dd <= 2.5
+    assert near.sum() > 100 and np.array_equal(lim[near], dd[near]) and np.isinf(lim[~near]).all()
     # files: exact keys, byte-stable, round trip
     lay = layouts[("apartment", 0)]
     grid = grids[("apartment", 0)]

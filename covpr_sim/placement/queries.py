@@ -28,6 +28,7 @@ from .visibility import MIN_VISIBLE_POINTS, overlap_fraction, sees_matrix, visib
 
 CLEARANCE_M = 0.05
 PERSON_RADIUS_M = 0.22
+GEODESIC_MARGIN_M = 1.0  # path-distance search beyond the group's range, metres (values within it are exact)
 
 
 class PlacementError(ValueError):
@@ -126,7 +127,8 @@ class GroupPlacer:
             exy = self.cell_xy[ego_idx[rng.integers(len(ego_idx))]]
             ego = Pose(round(float(exy[0]), 4), round(float(exy[1]), 4), spec.camera.height_m,
                        round(float(rng.uniform(-math.pi, math.pi)), 6), pitch)
-            geo = self.grid.geodesic_from(exy[None])  if team > 1 else None
+            # the distance range needs short paths only; a collaborator farther by path is looked up in full below
+            geo = self.grid.geodesic_from(exy[None], limit_m=hi + GEODESIC_MARGIN_M) if team > 1 else None
             poses = [ego] if team == 1 else self._collaborators(ego, team - 1, lo, hi, geo, grid_q, variant, rng,
                                                                  heading_bin)
             if poses is None:
@@ -139,6 +141,8 @@ class GroupPlacer:
                 continue
             dist = tuple(round(math.hypot(p.x_m - ego.x_m, p.y_m - ego.y_m), 6) for p in poses[1:])
             geod = tuple(self._geodesic_at(geo, p) for p in poses[1:])
+            if any(math.isinf(v) for v in geod):
+                geod = tuple(self._geodesic_at(self.grid.geodesic_from(exy[None]), p) for p in poses[1:])
             cond = {"team_size": team, "light_scale": app.light_scale, "light_changed": app.light_changed,
                     "moved": app.moved, "occluders": group[2], "occluder": group[2] > 0}
             if bin_m is not None:
