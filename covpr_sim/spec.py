@@ -56,7 +56,7 @@ class ScenesSpec:
     storey with at least half the walkable area of the largest)."""
     scan_light_intensity: float = 4.0
     """Scans: intensity (pyrender units, as the presets' light_intensity) of the default ceiling lights,
-    one per ~12 m^2 of free space 0.3 m below the ceiling; 0 = ambient and headlight only."""
+    one per ~12 m^2 of free space 0.3 m below the ceiling; 0 = ambient and fill light only."""
 
     def __post_init__(self) -> None:
         for split in ("train", "val", "test"):

@@ -3,7 +3,7 @@ plaster, ceiling tiles, fabric and flat colours. Every tiling texture is seamles
 filtering white noise in the Fourier domain), so one atlas cell repeats across a wall or floor.
 
 ``texture(material, size_px) -> (size, size, 3) uint8 RGB``; the same material record gives the same pixels.
-Albedos are kept moderate (mostly 0.25..0.75) because the renderer adds ambient, headlight and point lights
+Albedos are kept moderate (mostly 0.25..0.75) because the renderer adds ambient, fill and point lights
 without tone mapping.
 """
 

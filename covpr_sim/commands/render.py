@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--up-axis", choices=("auto", "y", "z"), default="auto",
                    help="the mesh's up axis; auto: the one giving a plausible interior, else the format's (glTF: y)")
     p.add_argument("--light-intensity", type=float, default=4.0,
-                   help="intensity of the default ceiling lights added to interiors (0 = ambient and headlight)")
+                   help="intensity of the default ceiling lights added to interiors (0 = ambient and fill light)")
     p.add_argument("--double-sided", action="store_true", help="draw back faces (single-sided scans)")
     p.set_defaults(run=run)
 

@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--storey", type=int, default=None, help="scans: storey to use (0 = lowest; default: the rule "
                    "in docs/scenes.md)")
     p.add_argument("--light-intensity", type=float, default=4.0,
-                   help="scans: intensity of the default ceiling lights (0 = ambient and headlight only)")
+                   help="scans: intensity of the default ceiling lights (0 = ambient and fill light only)")
     p.add_argument("--robot-radius", type=float, default=0.25, help="robot radius for free space, metres")
     p.add_argument("--resolution", type=float, default=0.05, help="free-space cell size, metres")
     p.add_argument("--out", required=True, help="output folder (must be empty unless --force)")
