@@ -3,6 +3,9 @@ textures, free-space time, and render FPS at 200 x 200 versus a plain textured b
 
 Also the unlit ceiling of each family: a bare pyrender loop with ``RenderFlags.FLAT`` (textured triangles,
 no lighting) over the same merged scene from the same poses; ``procedural_vs_unlit`` = lit FPS / that.
+The renderer bakes its lighting and culls rooms hidden behind walls (``culling_speedup`` = FPS with portal
+culling / FPS drawing every triangle, same renderer, same poses), and the same scene at 100 x 100
+(``fps_100px_vs_200px``) shows whether a frame's cost is in its pixels or in its triangles.
 
 Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60] [--quick] [--json PATH]
 Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room and of
@@ -95,7 +98,7 @@ def main() -> int:
         box_fps = fps(r, [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)], args.frames)
     rates["box_fps"] = box_fps
     rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%",
-                 "-", "-"])
+                 "-", "-", "-", "-"])
     for family in FAMILIES:
         gen, mesh, glb, fs, tris, fpss = [], [], [], [], [], []
         for seed in range(args.seeds):
@@ -120,18 +123,26 @@ def main() -> int:
                 pls = point_lights(lay.lights)
                 with Renderer(scene, intr, lights=pls, robot_body=None, cells=cells_from_layout(lay)) as r:
                     fpss.append(fps(r, poses, args.frames))
+                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
+                    uncut = fps(r, poses, args.frames)
+                with Renderer(scene, CameraIntrinsics(100, 100, 90.0), lights=pls, robot_body=None,
+                              cells=cells_from_layout(lay)) as r:
+                    small = fps(r, poses, args.frames)
                 flat = unlit_fps(scene, intr, poses, args.frames)
         rows.append([
             family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
             f"{np.mean(glb):.2f}", int(np.mean(tris)), int(scene.metadata["texture_count"]),
             "x".join(str(v) for v in scene.metadata["atlas_size_px"]), f"{np.mean(fs):.2f}", fpss[0],
-            f"{100 * fpss[0] / box_fps:.0f}%", flat, f"{100 * fpss[0] / flat:.0f}%",
+            f"{100 * fpss[0] / box_fps:.0f}%", flat, f"{100 * fpss[0] / flat:.0f}%", uncut, small,
         ])
         rates[f"{family}_fps"], rates[f"{family}_unlit_fps"] = fpss[0], flat
+        rates[f"{family}_no_culling_fps"], rates[f"{family}_100px_fps"] = uncut, small
+        ratios[f"culling_speedup_{family}"] = fpss[0] / uncut
+        ratios[f"fps_100px_vs_200px_{family}"] = small / fpss[0]
         ratios[f"procedural_vs_box_{family}"] = fpss[0] / box_fps
         ratios[f"procedural_vs_unlit_{family}"] = fpss[0] / flat
     headers = ["scene", "generate+mesh s", "glb export s", "triangles", "textures", "atlas px", "free space s",
-               "FPS 200x200", "vs box", "unlit FPS", "vs unlit"]
+               "FPS 200x200", "vs box", "unlit FPS", "vs unlit", "no culling FPS", "FPS 100x100"]
     print(f"machine: {machine_info()}")
     print(f"seeds per family: {args.seeds}; frames: {args.frames}; peak RSS {peak_rss_mib():.0f} MiB")
     print(markdown_table(headers, rows))

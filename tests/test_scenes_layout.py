@@ -256,3 +256,19 @@ def test_lights_and_art(layouts):
     texts = {office.artworks[it.art].text for it in signs}
     assert len(texts) == len(signs) > 5  # one sign per office door, each with its own number
     assert all(it.cls in WALL_MOUNTED for it in signs)
+
+
+def test_door_jambs_face_the_opening(layouts):
+    """The reveal faces of every door opening point into the opening (a camera in the doorway sees them;
+    inverted, they are culled and the camera sees into the hollow wall)."""
+    lay = layouts[("office", 0)]
+    scene = build_mesh(lay)
+    for door in lay.doors:
+        mesh = scene.geometry[f"door_{door.door_id:03d}"]
+        along = 0 if door.axis == "x" else 1  # the wall runs along this world axis
+        c = np.asarray(door.center_xy)[along]
+        centres, normals = mesh.triangles_center, mesh.face_normals
+        jamb = (np.abs(np.abs(centres[:, along] - c) - door.width_m / 2) < 1e-6) & (np.abs(normals[:, along]) > 0.99)
+        assert jamb.sum() >= 4
+        towards = np.sign(c - centres[jamb, along])
+        assert np.array_equal(np.sign(normals[jamb, along]), towards)
