@@ -4,7 +4,10 @@ Poses follow :mod:`covpr_sim.records` (Z up, yaw CCW from +X). Internally pyrend
 along its -Z axis with +Y up; :func:`_gl_camera_pose` is the only place that knows this.
 
 Speed: the scene's geometries are merged into one pyrender primitive per distinct material (texture image
-and colour factor), so a frame costs a handful of draw calls whatever the number of objects.
+and colour factor), so a frame costs a handful of draw calls whatever the number of objects. With ``cells``
+(procedural buildings) each frame draws only the triangles of the rooms visible through door openings
+(:mod:`.culling`), through the primitives' index buffers: a CPU rasteriser pays for every triangle in view,
+hidden or not, and pyrender pays about 0.3 ms per extra draw call, so culling works inside the primitives.
 
 Lighting is baked into vertex colours when a scene is loaded (:mod:`.lighting`: ambient, a fixed fill
 light and every point light of the surface's room, Lambertian, no shadows), and frames are drawn unlit
@@ -496,8 +499,7 @@ class Renderer:
             node.mesh.is_visible = k < len(robots)
             if k < len(robots):
                 s.set_pose(node, _robot_pose(robots[k]))
-        color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG,
-                                   seg_node_map=seg)
+        color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG, seg_node_map=seg)
         c = color[..., :3].astype(np.int32)
         return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
 
