@@ -126,17 +126,24 @@ def _render_centre_depth(x: float) -> float:
 
 
 def test_pixels_are_identical_across_processes():
-    """pyrender iterates sets of nodes; our OrderedScene makes light and draw order (so pixels) stable."""
+    """pyrender iterates sets of nodes; our OrderedScene makes draw order (so pixels) stable. Also across
+    llvmpipe's thread counts (the renderer's default is LP_NUM_THREADS=0)."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    with ctx.Pool(2) as pool:
-        a, b = pool.map(_render_hashes, [0, 1])
-    assert a == b
+    hashes = []
+    for threads in ("", "", "2"):  # a fresh process each: Mesa reads LP_NUM_THREADS once
+        with ctx.Pool(1) as pool:
+            hashes.append(pool.apply(_render_hashes, (threads,)))
+    assert hashes[0] == hashes[1] == hashes[2]
 
 
-def _render_hashes(_: int) -> list[str]:
+def _render_hashes(lp_threads: str) -> list[str]:
     import hashlib
+    import os
+
+    if lp_threads:
+        os.environ["LP_NUM_THREADS"] = lp_threads
 
     from covpr_sim.render.renderer import PointLight, Renderer
 

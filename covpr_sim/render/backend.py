@@ -15,6 +15,11 @@ one, else the first hardware device, else Mesa's software device (llvmpipe); an 
 set is respected. The choice is passed to pyrender through ``EGL_DEVICE_ID`` and described by
 :func:`gl_device_description` (printed by the benchmarks).
 
+Mesa's llvmpipe (CPU rendering) gets ``LP_NUM_THREADS=0`` unless it is set already: its rasteriser
+threads cost more than they give on small frames with thousands of triangles, and the generator runs one
+rendering process per core anyway (measured by ``benchmarks/generate_throughput.py`` with and without).
+Pixels do not depend on it (tested).
+
 The probe uses ctypes only, so choosing never imports OpenGL. A GL context belongs to the thread and
 process that made it: use one :class:`~covpr_sim.render.renderer.Renderer` per worker process (spawn).
 """
@@ -206,6 +211,7 @@ def ensure_platform() -> str:
         return current
     if "OpenGL" in sys.modules and not current:
         raise GLUnavailableError("OpenGL was imported before covpr_sim chose a platform; import covpr_sim.render first")
+    os.environ.setdefault("LP_NUM_THREADS", "0")  # read by Mesa when the probe below opens a display
     platform = choose_platform()
     os.environ["PYOPENGL_PLATFORM"] = platform
     line = f"GL platform {platform}"
