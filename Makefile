@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= out/demo
 
-.PHONY: setup test test-all demo bench lint clean
+.PHONY: setup test test-scale demo bench lint clean
 
 $(STAMP): pyproject.toml scripts/bootstrap.sh
 	VENV=$(VENV) ./scripts/bootstrap.sh
@@ -12,7 +12,11 @@ $(STAMP): pyproject.toml scripts/bootstrap.sh
 setup: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow"
+
+# The scale-out tests (a local Ray cluster, torchrun with 2 processes): about 2 more minutes; CI runs them too.
+test-scale: $(STAMP)
+	$(PY) -m pytest -q -m slow
 
 # Lint the whole tree with the ruff version pinned in pyproject's dev extra (.ci/run runs it before the tests).
 lint: $(STAMP)

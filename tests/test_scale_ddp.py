@@ -37,6 +37,7 @@ def data(tmp_path_factory):
                                    size=32, queries_per_scene=8)
 
 
+@pytest.mark.slow
 def test_first_step_gradients_equal_one_process_on_the_whole_batch(data, tmp_path):
     from ddp_first_step import first_step_gradients
 
@@ -54,6 +55,7 @@ def test_first_step_gradients_equal_one_process_on_the_whole_batch(data, tmp_pat
     assert scale > 1e-3 and worst <= 1e-4, (worst, scale)
 
 
+@pytest.mark.slow
 def test_torchrun_train_writes_once_and_resumes(data, tmp_path):
     run = tmp_path / "run"
     r = torchrun("-m", "covpr", "train", "smoke", "--data", str(data), "--out", str(run), "--no-progress", *sets())

@@ -52,6 +52,7 @@ def results(path: Path):
     return strip(json.loads((path / "results.json").read_text()))
 
 
+@pytest.mark.slow
 def test_ray_stages_give_the_local_results(tmp_path, capsys):
     sets = smoke_overrides(tmp_path)
     local, ray = tmp_path / "local", tmp_path / "ray"

@@ -55,6 +55,7 @@ def test_ray_equals_workers_1_byte_for_byte(serial, ray_cluster, tmp_path):
     assert tree(tmp_path / "ray") == tree(serial)
 
 
+@pytest.mark.slow
 def test_killed_ray_run_resumed_equals_clean_run(serial, ray_cluster, tmp_path):
     from covpr_sim.generate import generate
     from covpr_sim.spec import load_spec
