@@ -54,6 +54,20 @@ def test_same_seed_byte_identical_json_and_glb():
     assert export_glb(build_mesh(c)) == ga
 
 
+def test_atlas_cache_gives_the_bytes_of_a_cold_build():
+    """build_mesh reuses the atlas of a layout with the same surfaces (a moved-furniture variant)."""
+    from scenes import mesh as scene_mesh
+    from scenes.furniture import perturb_layout
+
+    a = _layout("office", 3)
+    warm = export_glb(build_mesh(a))
+    moved = perturb_layout(a, np.random.default_rng(0), 1.0, 0.5, 0.3)
+    assert moved.furniture != a.furniture
+    assert scene_mesh.atlas_for(moved) is scene_mesh.atlas_for(a)
+    scene_mesh._ATLASES.clear()
+    assert export_glb(build_mesh(a)) == warm
+
+
 def test_different_seeds_differ(layouts):
     for f in FAMILIES:
         texts = {layouts[(f, s)].to_json() for s in range(3)}
@@ -207,6 +221,10 @@ def test_grid_geodesic_and_files(tmp_path, layouts, grids):
     w = OccupancyGrid(free, np.zeros(2), 0.1)
     dd = w.geodesic_from(np.array([2.0, 0.55]))
     assert dd[5, 40] > 6.0 and np.isfinite(dd[5, 40])
+    # a limited search gives exactly the same distances up to the limit, inf beyond
+    lim = w.geodesic_from(np.array([2.0, 0.55]), limit_m=2.5)
+    near = dd <= 2.5
+    assert near.sum() > 100 and np.array_equal(lim[near], dd[near]) and np.isinf(lim[~near]).all()
     # files: exact keys, byte-stable, round trip
     lay = layouts[("apartment", 0)]
     grid = grids[("apartment", 0)]
@@ -238,3 +256,19 @@ def test_lights_and_art(layouts):
     texts = {office.artworks[it.art].text for it in signs}
     assert len(texts) == len(signs) > 5  # one sign per office door, each with its own number
     assert all(it.cls in WALL_MOUNTED for it in signs)
+
+
+def test_door_jambs_face_the_opening(layouts):
+    """The reveal faces of every door opening point into the opening (a camera in the doorway sees them;
+    inverted, they are culled and the camera sees into the hollow wall)."""
+    lay = layouts[("office", 0)]
+    scene = build_mesh(lay)
+    for door in lay.doors:
+        mesh = scene.geometry[f"door_{door.door_id:03d}"]
+        along = 0 if door.axis == "x" else 1  # the wall runs along this world axis
+        c = np.asarray(door.center_xy)[along]
+        centres, normals = mesh.triangles_center, mesh.face_normals
+        jamb = (np.abs(np.abs(centres[:, along] - c) - door.width_m / 2) < 1e-6) & (np.abs(normals[:, along]) > 0.99)
+        assert jamb.sum() >= 4
+        towards = np.sign(c - centres[jamb, along])
+        assert np.array_equal(np.sign(normals[jamb, along]), towards)

@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--up-axis", choices=("auto", "y", "z"), default="auto",
                    help="the mesh's up axis; auto: the one giving a plausible interior, else the format's (glTF: y)")
     p.add_argument("--light-intensity", type=float, default=4.0,
-                   help="intensity of the default ceiling lights added to interiors (0 = ambient and headlight)")
+                   help="intensity of the default ceiling lights added to interiors (0 = ambient and fill light)")
     p.add_argument("--double-sided", action="store_true", help="draw back faces (single-sided scans)")
     p.set_defaults(run=run)
 
@@ -55,9 +55,9 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"{flag}: expected a .png path, got {path!r}")
     view = read_scene(args.mesh, up_axis=args.up_axis, light_intensity=args.light_intensity)
 
-    from ..render.renderer import PointLight, Renderer
+    from ..render.renderer import Renderer, point_lights
 
-    lights = [PointLight(lt.position_m, lt.color, lt.intensity) for lt in view.lights]
+    lights = point_lights(view.lights)
     with Renderer(view.mesh, intr, lights=lights, robot_body=None, double_sided=args.double_sided) as r:
         res = r.render(pose, depth=args.depth is not None)
     write_rgb_png(args.out, res.rgb)
