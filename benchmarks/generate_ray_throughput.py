@@ -25,6 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, markdown_table  # noqa: E402
+from generate_throughput import bare_rate  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,35 +59,6 @@ generate(load_spec(spec, sets), out, workers=int(workers), progress=False, execu
 rss = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
 print(startup, rss / 1024.0)
 """
-
-
-def bare_rate(root: Path) -> tuple[int, float]:
-    """(frames, frames per second) rendering every pose of the dataset with bare Renderers."""
-    from covpr_sim.generate import _robot_body
-    from covpr_sim.records import read_manifest, read_split
-    from covpr_sim.render.renderer import Renderer, point_lights
-    from covpr_sim.scene_asset import build_scene_asset
-    from covpr_sim.spec import spec_from_data
-
-    m = read_manifest(root)
-    spec = spec_from_data(dict(m.spec))
-    frames, seconds, index = 0, 0.0, 0
-    for split, scene_ids in m.splits.items():
-        db, qs = read_split(root, split)
-        for sid in scene_ids:
-            asset = build_scene_asset(spec, sid, index)
-            index += 1
-            poses = [f.pose for f in db if f.scene_id == sid] + [a.pose for g in qs if g.scene_id == sid for a in g.agents]
-            lights = point_lights(asset.lights)
-            with Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, robot_body=_robot_body(spec),
-                          camera_height_m=spec.camera.height_m) as r:
-                r.render(poses[0])
-                t = time.perf_counter()
-                for p in poses:
-                    r.render(p, depth=spec.depth)
-                seconds += time.perf_counter() - t
-            frames += len(poses)
-    return frames, frames / seconds
 
 
 def main() -> None:

@@ -67,7 +67,8 @@ def tree_sha(root: Path) -> str:
 
 
 def bare_rate(root: Path) -> tuple[int, float]:
-    """(frames, frames per second) rendering every pose of the dataset with bare Renderers."""
+    """(frames, frames per second) rendering every pose of the dataset with bare Renderers (the generator's
+    renderer settings, portal culling included; also used by generate_ray_throughput.py)."""
     from covpr_sim.generate import _robot_body
     from covpr_sim.records import read_manifest, read_split
     from covpr_sim.render.renderer import Renderer, point_lights
@@ -85,7 +86,8 @@ def bare_rate(root: Path) -> tuple[int, float]:
             poses = [f.pose for f in db if f.scene_id == sid] + [a.pose for g in qs if g.scene_id == sid for a in g.agents]
             lights = point_lights(asset.lights)
             with Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, robot_body=_robot_body(spec),
-                          camera_height_m=spec.camera.height_m) as r:
+                          camera_height_m=spec.camera.height_m, double_sided=asset.double_sided,
+                          cells=asset.cells) as r:
                 r.render(poses[0])
                 t = time.perf_counter()
                 for p in poses:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -35,6 +36,15 @@ class Cells:
 
     rects: np.ndarray
     portals: tuple[tuple[int, int, np.ndarray], ...]
+
+    @cached_property
+    def doors_of(self) -> dict[int, list[tuple[int, int]]]:
+        """cell -> [(portal index, the cell on its other side)]."""
+        out: dict[int, list[tuple[int, int]]] = {}
+        for k, (a, b, _) in enumerate(self.portals):
+            out.setdefault(a, []).append((k, b))
+            out.setdefault(b, []).append((k, a))
+        return out
 
     def containing(self, xy: np.ndarray, tol: float = 1e-6) -> np.ndarray:
         """(N, 2) points -> (N, C) bool: which cells contain each point."""
@@ -81,10 +91,6 @@ def visible_cells(cells: Cells, pose: Pose, intr: CameraIntrinsics, znear_m: flo
     if not len(start):
         return None
     seen = np.zeros(len(cells.rects), bool)
-    by_cell: dict[int, list[tuple[int, int]]] = {}
-    for k, (a, b, _) in enumerate(cells.portals):
-        by_cell.setdefault(a, []).append((k, b))
-        by_cell.setdefault(b, []).append((k, a))
     spans = {}
     for k, (_, _, corners) in enumerate(cells.portals):
         lo_xy, hi_xy = corners.min(0) - 0.01, corners.max(0) + 0.01
@@ -105,7 +111,7 @@ def visible_cells(cells: Cells, pose: Pose, intr: CameraIntrinsics, znear_m: flo
             return None
         if depth >= MAX_DEPTH:
             return None
-        for k, nxt in by_cell.get(cell, ()):
+        for k, nxt in cells.doors_of.get(cell, ()):
             if k == came:
                 continue
             span = spans[k]

@@ -114,8 +114,8 @@ class Lighting:
         if not len(self.lights):
             return e
         d2 = np.maximum(((self._xyz - p) ** 2).sum(1), 1e-6)
-        inside = np.array([z[0] <= p[0, 0] <= z[2] and z[1] <= p[0, 1] <= z[3] for z in self._zones])
-        reach = self._zoned & inside
+        z = self._zones
+        reach = self._zoned & (z[:, 0] <= p[0, 0]) & (p[0, 0] <= z[:, 2]) & (z[:, 1] <= p[0, 1]) & (p[0, 1] <= z[:, 3])
         unzoned = np.nonzero(~self._zoned)[0]
         if len(unzoned):
             reach[unzoned[np.argsort(d2[unzoned], kind="stable")[:NEAREST_UNZONED]]] = True

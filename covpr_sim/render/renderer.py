@@ -47,6 +47,7 @@ ensure_platform()
 
 import pyrender  # noqa: E402  (must follow ensure_platform)
 import trimesh  # noqa: E402
+from OpenGL.GL import GL_ELEMENT_ARRAY_BUFFER, glBindBuffer, glBindVertexArray, glBufferSubData  # noqa: E402
 
 ROBOT_INSTANCE_BASE = 1 << 16
 _PARKED = np.diag([1.0, 1.0, 1.0, 1.0])
@@ -547,8 +548,6 @@ class _CulledPrimitive:
             return
         idx = np.ascontiguousarray(self.triangles[keep[self.group_of]].ravel())
         prim = self.primitive
-        from OpenGL.GL import GL_ELEMENT_ARRAY_BUFFER, glBindBuffer, glBindVertexArray, glBufferSubData
-
         glBindVertexArray(prim._vaid)
         glBindBuffer(GL_ELEMENT_ARRAY_BUFFER, prim._buffers[-1])  # pyrender's last buffer: the elements
         if idx.size:
