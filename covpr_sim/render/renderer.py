@@ -7,7 +7,7 @@ Speed: the scene's geometries are merged into one pyrender primitive per distinc
 and colour factor), so a frame costs a handful of draw calls whatever the number of objects. With ``cells``
 (procedural buildings) each frame draws only the triangles of the rooms visible through door openings
 (:mod:`.culling`), through the primitives' index buffers: a CPU rasteriser pays for every triangle in view,
-hidden or not, and pyrender pays about 0.3 ms per extra draw call, so culling works inside the primitives.
+hidden or not, and pyrender pays for every extra draw call in Python, so culling works inside the primitives.
 
 Lighting is baked into vertex colours when a scene is loaded (:mod:`.lighting`: ambient, a fixed fill
 light and every point light of the surface's room, Lambertian, no shadows), and frames are drawn unlit
