@@ -7,6 +7,12 @@ The renderer bakes its lighting and culls rooms hidden behind walls (``culling_s
 culling / FPS drawing every triangle, same renderer, same poses), and the same scene at 100 x 100
 (``fps_100px_vs_200px``) shows whether a frame's cost is in its pixels or in its triangles.
 
+Two what-ifs bound what is left: ``untiled_vs_box`` renders the scene built with every texture stretched
+once over its face instead of repeating every ``tile_m`` (the triangle count that shader-side texture
+repetition would give; not the shipped look), and ``offscreen_fps`` renders the full scene from cameras
+looking away from the building (every triangle transformed and clipped, no pixel drawn: the cost of the
+vertex stage alone).
+
 Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60] [--quick] [--json PATH]
 Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room and of
 the unlit ceiling.
@@ -15,6 +21,7 @@ the unlit ceiling.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -44,6 +51,20 @@ def box_room() -> trimesh.Scene:
     s = trimesh.Scene()
     s.add_geometry(box, node_name="box")
     return s
+
+
+@contextlib.contextmanager
+def stretched_textures():
+    """Build meshes with each texture stretched once over a face, instead of split at tile boundaries."""
+    import scenes.mesh as mesh
+
+    quads = mesh.Builder.quads
+    mesh.Builder.quads = lambda self, o, u, v, s0, s1, t0, t1, entry, tile: quads(self, o, u, v, s0, s1, t0, t1,
+                                                                                 entry, None)
+    try:
+        yield
+    finally:
+        mesh.Builder.quads = quads
 
 
 def fps(renderer, poses, frames: int) -> float:
@@ -98,7 +119,7 @@ def main() -> int:
         box_fps = fps(r, [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)], args.frames)
     rates["box_fps"] = box_fps
     rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%",
-                 "-", "-", "-", "-"])
+                 "-", "-", "-", "-", "-", "-"])
     for family in FAMILIES:
         gen, mesh, glb, fs, tris, fpss = [], [], [], [], [], []
         for seed in range(args.seeds):
@@ -129,20 +150,33 @@ def main() -> int:
                               cells=cells_from_layout(lay)) as r:
                     small = fps(r, poses, args.frames)
                 flat = unlit_fps(scene, intr, poses, args.frames)
+                with stretched_textures():
+                    untiled_scene = build_mesh(lay)
+                with Renderer(untiled_scene, intr, lights=pls, robot_body=None, cells=cells_from_layout(lay)) as r:
+                    untiled = fps(r, poses, args.frames)
+                away = [Pose(1e3 + k, 0.0, 1.0, 0.0, 0.0) for k in range(len(poses))]  # the building is behind
+                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
+                    offscreen = fps(r, away, args.frames)
+                untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
         rows.append([
             family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
             f"{np.mean(glb):.2f}", int(np.mean(tris)), int(scene.metadata["texture_count"]),
             "x".join(str(v) for v in scene.metadata["atlas_size_px"]), f"{np.mean(fs):.2f}", fpss[0],
             f"{100 * fpss[0] / box_fps:.0f}%", flat, f"{100 * fpss[0] / flat:.0f}%", uncut, small,
+            f"{untiled_tris}: {untiled:.1f} ({100 * untiled / box_fps:.0f}%)", offscreen,
         ])
         rates[f"{family}_fps"], rates[f"{family}_unlit_fps"] = fpss[0], flat
         rates[f"{family}_no_culling_fps"], rates[f"{family}_100px_fps"] = uncut, small
+        rates[f"{family}_untiled_fps"], rates[f"{family}_offscreen_fps"] = untiled, offscreen
+        rates[f"{family}_untiled_triangles"] = untiled_tris
+        ratios[f"untiled_vs_box_{family}"] = untiled / box_fps
         ratios[f"culling_speedup_{family}"] = fpss[0] / uncut
         ratios[f"fps_100px_vs_200px_{family}"] = small / fpss[0]
         ratios[f"procedural_vs_box_{family}"] = fpss[0] / box_fps
         ratios[f"procedural_vs_unlit_{family}"] = fpss[0] / flat
     headers = ["scene", "generate+mesh s", "glb export s", "triangles", "textures", "atlas px", "free space s",
-               "FPS 200x200", "vs box", "unlit FPS", "vs unlit", "no culling FPS", "FPS 100x100"]
+               "FPS 200x200", "vs box", "unlit FPS", "vs unlit", "no culling FPS", "FPS 100x100",
+               "what-if untiled: triangles: FPS (vs box)", "offscreen FPS"]
     print(f"machine: {machine_info()}")
     print(f"seeds per family: {args.seeds}; frames: {args.frames}; peak RSS {peak_rss_mib():.0f} MiB")
     print(markdown_table(headers, rows))

@@ -1,17 +1,24 @@
 """Training throughput of the real loop against the bare backbone + NetVLAD forward/backward, same run,
 for fp32 and bf16 (``train.precision``).
 
-For each image size and precision: a synthetic dataset is written (tests/synthetic_data.py), then
-- bare train: fwd+bwd+Adam on random uint8 tensors of the loop's batch shape (B x (1 + 1 + negatives)),
-  in the same precision and memory format as the loop,
-- real train: one ``Trainer.run_epoch`` (cache refresh, mining, batching, steps, logging, checkpoints), and
-  its steps alone (``steps %``: mining + batching + fwd/bwd/Adam, without the epoch's descriptor-cache
-  refresh, which the NetVLAD protocol adds on top of the forward/backward work),
-- bare inference vs evaluation embedding (``compute_descriptors`` over the split; evaluation is fp32, so
-  this pair is measured in the fp32 pass only) and bare bf16 inference (what the bf16 cache refresh runs at).
-Ratios: ``train_vs_bare`` (200 px fp32, the loop's overhead), ``train_vs_bare_bf16``, ``embed_vs_bare``,
-``bf16_vs_fp32_train`` (loop speed-up from bf16), per size as ``..._<size>px`` too.
-Usage: .venv/bin/python benchmarks/train_throughput.py [--sizes 128,200] [--queries 48] [--quick] [--json P]
+For each image size and precision a synthetic dataset is written (tests/synthetic_data.py), the loop's
+steps and bare steps are measured **in alternation**, pair after pair, and then one real epoch runs
+(``Trainer.run_epoch``: cache refresh, mining, batching, steps, logging, checkpoints):
+- bare step: fwd + bwd + Adam on random uint8 images of the loop's batch shape (B x (1 + 1 + negatives)),
+  same precision and memory format,
+- loop step: ``Trainer.train_step`` on the next batch (mining, gathering the cached images, fwd, loss, bwd,
+  Adam).
+On a shared machine the rate drifts by tens of percent within minutes; a bare step and the loop step next to
+it see the same machine, so their ratio is stable. ``steps_vs_bare`` = (loop images / loop seconds) /
+(bare images / bare seconds) over the pairs, with a 95 % bootstrap interval over pairs.
+``train_vs_bare`` = ``steps_vs_bare`` x the share of the epoch spent in steps (the rest is the descriptor-
+cache refresh that the NetVLAD protocol adds, and checkpoints), so it is the whole loop's rate against bare
+training, with the same interval scaled. Evaluation embedding (``compute_descriptors``) and bare inference
+alternate the same way: ``embed_vs_bare`` (fp32, the evaluation precision).
+Ratios, per size as ``..._<size>px_<precision>`` and at 200 px by their plain names: ``train_vs_bare``,
+``steps_vs_bare``, ``embed_vs_bare``, ``train_vs_bare_bf16``, ``steps_vs_bare_bf16``, ``bf16_vs_fp32_train``;
+each interval as ``<name>_lo`` / ``<name>_hi``.
+Usage: .venv/bin/python benchmarks/train_throughput.py [--sizes 128,200] [--pairs 8] [--quick] [--json P]
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,36 +44,110 @@ from covpr.models.precision import autocast, prepare_images  # noqa: E402
 from covpr.training.trainer import Trainer  # noqa: E402
 
 
-def bare_train_rate(model, batch_images: int, size: int, steps: int, precision: str) -> float:
-    """Images/s of fwd + bwd + Adam on one fixed random batch (the first step, oneDNN's warm-up, untimed)."""
-    opt = torch.optim.Adam(model.parameters(), lr=1e-5)
-    device = next(model.parameters()).device
-    x = prepare_images(torch.randint(0, 256, (batch_images, 3, size, size), dtype=torch.uint8), precision)
-    model.train()
-    for i in range(steps + 1):
-        if i == 1:
-            t0 = time.perf_counter()
-        with autocast(precision, device):
-            d = model(x).float()
-        loss = d[:, :8].sum()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return batch_images * steps / (time.perf_counter() - t0)
+class BareStep:
+    """fwd + bwd + Adam on one fixed random batch of the loop's shape, for the loop's own model (so both
+    share oneDNN's primitive cache and the machine's state); its own optimiser leaves the loop's untouched."""
+
+    def __init__(self, model, batch_images: int, size: int, precision: str) -> None:
+        self.model, self.precision = model, precision
+        self.device = next(model.parameters()).device
+        self.opt = torch.optim.Adam(model.parameters(), lr=0.0)  # lr 0: the loop's weights stay as trained
+        self.x = prepare_images(torch.randint(0, 256, (batch_images, 3, size, size), dtype=torch.uint8), precision)
+
+    def __call__(self) -> int:
+        self.model.train()
+        with autocast(self.precision, self.device):
+            d = self.model(self.x).float()
+        self.opt.zero_grad()
+        d[:, :8].sum().backward()
+        self.opt.step()
+        return len(self.x)
 
 
 @torch.no_grad()
-def bare_infer_rate(model, batch: int, size: int, n: int, precision: str = "fp32") -> float:
+def bare_infer(model, x: torch.Tensor, precision: str) -> int:
     model.eval()
-    device = next(model.parameters()).device
-    x = prepare_images(torch.randint(0, 256, (batch, 3, size, size), dtype=torch.uint8), precision)
-    with autocast(precision, device):
+    with autocast(precision, next(model.parameters()).device):
         model(x)
-        t0 = time.perf_counter()
-        for _ in range(n):
-            model(x)
     model.train()
-    return batch * n / (time.perf_counter() - t0)
+    return len(x)
+
+
+def alternate(first, second, pairs: int) -> np.ndarray:
+    """(pairs, 4) array of (images, seconds) of ``first()`` then of ``second()``, alternating, after one
+    untimed call of each (warm-up). Each callable returns the number of images it processed."""
+    first(), second()
+    out = []
+    for _ in range(pairs):
+        row = []
+        for f in (first, second):
+            t0 = time.perf_counter()
+            n = f()
+            row += [n, time.perf_counter() - t0]
+        out.append(row)
+    return np.array(out, dtype=np.float64)
+
+
+def paired_ratio(t: np.ndarray, seed: int = 0, reps: int = 2000) -> tuple[float, float, float]:
+    """Rate of the second callable over the first from ``alternate``'s table, and a 95 % bootstrap interval
+    over pairs: (ratio, lo, hi)."""
+    def ratio(rows):
+        return (rows[:, 2].sum() / rows[:, 3].sum()) / (rows[:, 0].sum() / rows[:, 1].sum())
+
+    rng = np.random.default_rng(seed)
+    boots = [ratio(t[rng.integers(0, len(t), len(t))]) for _ in range(reps)]
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(ratio(t)), float(lo), float(hi)
+
+
+def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs: int) -> tuple[list, dict, dict]:
+    """One (size, precision) cell: (table row, rates, ratios with ``_<size>px_<prec>`` names)."""
+    cfg = load_config(preset, [f"data.image_size={size}", "train.epochs=1", "data.val_fraction=0",
+                               "train.kmeans_images=40", "train.max_queries_per_epoch=0", f"train.precision={prec}"])
+    tr = Trainer(cfg, data, run_dir, progress=False)
+    bs, per_step = cfg.train.batch_size, cfg.train.batch_size * (2 + cfg.train.num_negatives)
+    # the pairs come first, on the untrained model, so that queries violate the margin as in a first epoch
+    # (the loop skips queries without a violation, which would leave it nothing to train on)
+    db_cache, q_cache = tr.refresh_cache()
+    batches = iter(np.random.default_rng(0).permutation(np.resize(np.arange(len(tr.targets)), (pairs + 1) * bs))
+                   .reshape(-1, bs))
+
+    def loop_step() -> int:
+        return tr.train_step(next(batches), db_cache, q_cache)["images"]
+
+    key = f"{size}px_{prec}"
+    table = alternate(BareStep(tr.model, per_step, size, prec), loop_step, pairs)
+    t0 = time.perf_counter()
+    rec = tr.run_epoch()
+    epoch_s = time.perf_counter() - t0
+    step_share = rec["step_seconds"] / epoch_s
+    steps = paired_ratio(table)
+    loop = tuple(v * step_share for v in steps)
+    rates = {f"bare_train_img_s_{key}": table[:, 0].sum() / table[:, 1].sum(),
+             f"loop_steps_img_s_{key}": table[:, 2].sum() / table[:, 3].sum(),
+             f"loop_epoch_img_s_{key}": rec["images"] / epoch_s,
+             f"epoch_step_share_{key}": step_share, f"cache_refresh_s_{key}": rec["cache_seconds"]}
+    ratios = {}
+    for name, est in ((f"steps_vs_bare_{key}", steps), (f"train_vs_bare_{key}", loop)):
+        ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = est
+    x = prepare_images(torch.randint(0, 256, (cfg.eval.batch_size, 3, size, size), dtype=torch.uint8), prec)
+    bare_infer(tr.model, x, prec)  # warm-up
+    rates[f"bare_infer_img_s_{key}"] = 3 * len(x) / _timed(lambda: [bare_infer(tr.model, x, prec) for _ in range(3)])
+    emb = (float("nan"),) * 3
+    if prec == "fp32":  # evaluation embeds in fp32
+        def embed() -> int:
+            desc = compute_descriptors(tr.model, tr.train_split, size, cfg.eval.batch_size, tr.images)
+            return desc.database.shape[0] + int(desc.valid.sum())
+
+        reps = max(1, embed() // len(x))  # bare inference over about as many images as one embedding
+        emb = paired_ratio(alternate(lambda: sum(bare_infer(tr.model, x, prec) for _ in range(reps)), embed,
+                                     max(2, pairs // 2)))
+        name = f"embed_vs_bare_{size}px"
+        ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = emb
+    row = [size, prec, cfg.model.layer, per_step, pairs, rates[f"bare_train_img_s_{key}"],
+           rates[f"loop_steps_img_s_{key}"], _ci(steps), 100 * step_share, _ci(loop), rec["cache_seconds"],
+           rates[f"bare_infer_img_s_{key}"], _ci(emb), peak_rss_mib()]
+    return row, rates, ratios
 
 
 def main() -> None:
@@ -73,12 +155,14 @@ def main() -> None:
     ap.add_argument("--sizes", default=None, help="image sizes in px (default 128,200; --quick: 200)")
     ap.add_argument("--queries", type=int, default=None,
                     help="training queries per scene, 2 train scenes (default 48; --quick: 8)")
+    ap.add_argument("--pairs", type=int, default=None, help="alternating bare/loop step pairs (default 8; --quick: 4)")
     ap.add_argument("--precisions", default="fp32,bf16")
     ap.add_argument("--preset", default="cpu")
     add_result_args(ap)
     args = ap.parse_args()
     sizes = [int(s) for s in (args.sizes or ("200" if args.quick else "128,200")).split(",")]
     queries = args.queries or (8 if args.quick else 48)
+    pairs = args.pairs or (4 if args.quick else 8)
     precisions = args.precisions.split(",")
     rows, rates, ratios = [], {}, {}
     for size in sizes:
@@ -86,52 +170,41 @@ def main() -> None:
             data = write_synthetic_dataset(Path(tmp) / "d", scenes={"train": 2, "test": 1}, size=size,
                                            queries_per_scene=queries, max_collaborators=1)
             for prec in precisions:
-                cfg = load_config(args.preset, [f"data.image_size={size}", "train.epochs=1", "data.val_fraction=0",
-                                                "train.kmeans_images=40", "train.max_queries_per_epoch=0",
-                                                f"train.precision={prec}"])
-                tr = Trainer(cfg, data, Path(tmp) / f"run_{prec}", progress=False)
-                per_step = cfg.train.batch_size * (2 + cfg.train.num_negatives)
-                bare = bare_train_rate(tr.model, per_step, size, steps=2 if args.quick else 4, precision=prec)
-                t0 = time.perf_counter()
-                rec = tr.run_epoch()
-                real = rec["images"] / (time.perf_counter() - t0)
-                key = f"{size}px_{prec}"
-                rates[f"bare_train_img_s_{key}"], rates[f"loop_train_img_s_{key}"] = bare, real
-                ratios[f"train_vs_bare_{key}"] = real / bare
-                steps = rec["images"] / max(rec["step_seconds"], 1e-9)  # the steps alone, without the cache
-                rates[f"loop_steps_img_s_{key}"], rates[f"cache_refresh_s_{key}"] = steps, rec["cache_seconds"]
-                ratios[f"steps_vs_bare_{key}"] = steps / bare
-                inf = emb = float("nan")
-                if prec == "fp32":
-                    t0 = time.perf_counter()
-                    desc = compute_descriptors(tr.model, tr.train_split, size, cfg.eval.batch_size, tr.images)
-                    n_emb = desc.database.shape[0] + int(desc.valid.sum())
-                    emb = n_emb / (time.perf_counter() - t0)
-                    inf = bare_infer_rate(tr.model, cfg.eval.batch_size, size,
-                                          n=max(2, n_emb // cfg.eval.batch_size // 2))
-                    rates[f"bare_infer_img_s_{key}"], rates[f"embed_img_s_{key}"] = inf, emb
-                    ratios[f"embed_vs_bare_{size}px"] = emb / inf
-                else:
-                    inf = bare_infer_rate(tr.model, cfg.eval.batch_size, size, n=2 if args.quick else 4, precision=prec)
-                    rates[f"bare_infer_img_s_{key}"] = inf
-                rows.append([size, prec, cfg.model.layer, per_step, rec["images"], bare, real, 100 * real / bare,
-                             100 * steps / bare, rec["cache_seconds"], inf, emb, 100 * emb / inf, peak_rss_mib()])
+                row, r, q = measure(data, Path(tmp) / f"run_{prec}", size, prec, args.preset, pairs)
+                rows.append(row)
+                rates.update(r)
+                ratios.update(q)
         if "fp32" in precisions and "bf16" in precisions:
-            ratios[f"bf16_vs_fp32_train_{size}px"] = rates[f"loop_train_img_s_{size}px_bf16"] / \
-                rates[f"loop_train_img_s_{size}px_fp32"]
+            ratios[f"bf16_vs_fp32_train_{size}px"] = rates[f"loop_epoch_img_s_{size}px_bf16"] / \
+                rates[f"loop_epoch_img_s_{size}px_fp32"]
     # the issue's named ratios, at 200 px when it was measured, else at the largest size
     ref = 200 if 200 in sizes else max(sizes)
     for name, src in (("train_vs_bare", f"train_vs_bare_{ref}px_fp32"), ("train_vs_bare_bf16", f"train_vs_bare_{ref}px_bf16"),
-                      ("embed_vs_bare", f"embed_vs_bare_{ref}px"),
-                      ("steps_vs_bare", f"steps_vs_bare_{ref}px_fp32"), ("steps_vs_bare_bf16", f"steps_vs_bare_{ref}px_bf16"), ("bf16_vs_fp32_train", f"bf16_vs_fp32_train_{ref}px")):
-        if src in ratios:
-            ratios[name] = ratios[src]
+                      ("embed_vs_bare", f"embed_vs_bare_{ref}px"), ("steps_vs_bare", f"steps_vs_bare_{ref}px_fp32"),
+                      ("steps_vs_bare_bf16", f"steps_vs_bare_{ref}px_bf16"), ("bf16_vs_fp32_train", f"bf16_vs_fp32_train_{ref}px")):
+        for suffix in ("", "_lo", "_hi"):
+            if src + suffix in ratios:
+                ratios[name + suffix] = ratios[src + suffix]
     print(machine_info(with_torch=True))
-    print(f"preset {args.preset}, single-agent training, one epoch per row; shared machine: compare within a run")
-    print(markdown_table(["px", "precision", "backbone", "imgs/step", "loop images", "bare train img/s", "loop img/s",
-                          "loop %", "steps %", "cache refresh s", "bare infer img/s", "embed img/s (fp32 eval)", "embed %", "peak RSS MiB"], rows))
-    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items() if "px" not in k))
-    write_results_json(args.json, "train_throughput", rates, ratios, preset=args.preset, queries_per_scene=queries)
+    print(f"preset {args.preset}, single-agent training; bare and loop steps alternate ({pairs} pairs), "
+          "[95 % bootstrap interval over pairs]; shared machine: compare within a run")
+    print(markdown_table(["px", "precision", "backbone", "imgs/step", "pairs", "bare train img/s", "loop step img/s",
+                          "steps / bare", "epoch in steps %", "loop / bare", "cache refresh s", "bare infer img/s",
+                          "embed / bare (fp32 eval)", "peak RSS MiB"], rows))
+    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()
+                                 if "px" not in k and not k.endswith(("_lo", "_hi"))))
+    write_results_json(args.json, "train_throughput", rates, ratios, preset=args.preset, queries_per_scene=queries,
+                       pairs=pairs)
+
+
+def _timed(f) -> float:
+    t0 = time.perf_counter()
+    f()
+    return time.perf_counter() - t0
+
+
+def _ci(est: tuple[float, float, float]) -> str:
+    return "-" if np.isnan(est[0]) else f"{est[0]:.2f} [{est[1]:.2f}, {est[2]:.2f}]"
 
 
 if __name__ == "__main__":

@@ -164,3 +164,39 @@ def test_osmesa_fallback_renders(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1], timeout=120)
     assert r.returncode == 0, r.stderr[-500:]
     assert abs(float(r.stdout.strip().splitlines()[-1]) - 4.0) < 0.01
+
+
+def _textured_room(box_x: float) -> trimesh.Scene:
+    """An inverted, checker-textured 6 x 4 x 2.6 m box (its own image object each call) and a box at x."""
+    from PIL import Image
+
+    room = trimesh.creation.box([6.0, 4.0, 2.6])
+    room.invert()
+    room.apply_translation([0, 0, 1.3])
+    check = (np.indices((16, 16)).sum(0) % 2 * 180 + 40).astype(np.uint8)
+    room.visual = trimesh.visual.TextureVisuals(uv=(room.vertices[:, :2] + room.vertices[:, 1:]) / 4.0,
+                                                image=Image.fromarray(np.stack([check] * 3, -1)))
+    item = trimesh.creation.box([0.5, 0.5, 1.0])
+    item.apply_translation([box_x, 0.0, 0.5])
+    item.visual.face_colors = [200, 40, 40, 255]
+    s = trimesh.Scene()
+    s.add_geometry(room, node_name="room")
+    s.add_geometry(item, node_name="item")
+    return s
+
+
+def test_variants_share_their_texture_upload():
+    """A variant with the same texture image reuses the default's GL texture (a scene's atlas is uploaded
+    once), and each variant still shows its own geometry, as a renderer of that scene alone does."""
+    from covpr_sim.render.renderer import Renderer
+
+    intr, pose = CameraIntrinsics(32, 32, 90.0), Pose(-2.0, 0.0, 1.0, 0.0, 0.0)
+    with Renderer(_textured_room(1.5), intr, robot_body=None) as r:
+        r.add_variant("moved", _textured_room(0.5))
+        default, moved = r.render(pose).rgb, r.render(pose, variant="moved").rgb
+        textures = {t for node in r._variants.values() for p in node.mesh.primitives for t in p.material.textures}
+    with Renderer(_textured_room(0.5), intr, robot_body=None) as alone:
+        expected = alone.render(pose).rgb
+    assert len(textures) == 1
+    assert not np.array_equal(default, moved)
+    np.testing.assert_array_equal(moved, expected)

@@ -253,12 +253,15 @@ def _material_key(mesh: trimesh.Trimesh, cache: dict[int, str]) -> tuple:
 def merge_by_material(
     items: Sequence[tuple[str, trimesh.Trimesh, np.ndarray]], double_sided: bool = False,
     lighting: Lighting | None = None, point_lights: bool = True,
+    textures: dict[str, pyrender.Texture] | None = None,
 ) -> list[pyrender.Primitive]:
     """One pyrender primitive per distinct material, in a deterministic order.
 
     lighting: bake it into vertex colours for unlit drawing (normals dropped; material factors and vertex
     colours raised to 1/2.2, see :mod:`.lighting`); None = plain textured triangles with normals.
-    point_lights: with ``lighting``, include the point lights (False for moving bodies)."""
+    point_lights: with ``lighting``, include the point lights (False for moving bodies).
+    textures: image hash -> texture, shared across calls (a scene's variants then upload their common
+    texture atlas once)."""
     groups: dict[tuple, list[dict[str, np.ndarray]]] = {}
     materials: dict[tuple, object] = {}
     cache: dict[int, str] = {}
@@ -273,8 +276,12 @@ def merge_by_material(
         merged = {f: np.concatenate([a[f] for a in arrays]) for f in fields}
         tex = None
         if key[0] == "tex":
-            img = _image_of(materials[key])
-            tex = pyrender.Texture(source=img, source_channels="RGBA", sampler=pyrender.Sampler())
+            tex = None if textures is None else textures.get(key[1])
+            if tex is None:
+                tex = pyrender.Texture(source=_image_of(materials[key]), source_channels="RGBA",
+                                       sampler=pyrender.Sampler())
+                if textures is not None:
+                    textures[key[1]] = tex
         factor = key[-1] if key[0] in ("tex", "factor") else (1.0, 1.0, 1.0, 1.0)
         if lighting is not None:
             gain = to_display(lighting.irradiance(merged["positions"], merged.pop("normals"), point_lights))
@@ -339,6 +346,7 @@ class Renderer:
         self._double_sided = double_sided
         self._flags = pyrender.RenderFlags.SKIP_CULL_FACES if double_sided else pyrender.RenderFlags.NONE
         self._tinted: list[tuple[object, np.ndarray]] = []  # (static material, its baked factor)
+        self._textures: dict[str, pyrender.Texture] = {}  # shared by the variants
 
         self._scene = OrderedScene(bg_color=(*background, 1.0))
         self._variants = {"default": self._scene.add(pyrender.Mesh(self._static_prims(self._items, "default")))}
@@ -372,7 +380,7 @@ class Renderer:
             self._gl._renderer._sorted_mesh_nodes = cull_then_draw
 
     def _static_prims(self, items, variant: str) -> list[pyrender.Primitive]:
-        prims = merge_by_material(items, self._double_sided, self.lighting)
+        prims = merge_by_material(items, self._double_sided, self.lighting, textures=self._textures)
         if self.cells is not None:
             culled = [_CulledPrimitive(p, self.cells) for p in prims]
             self._culled[variant] = culled
