@@ -14,6 +14,7 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,54 +89,67 @@ def render_units(spec: DatasetSpec, scene: Unit, num_db: int) -> list[Unit]:
 
 # --- work done inside workers ---------------------------------------------------------------------------
 
-_CACHE: dict[str, Any] = {}
+_BUILT: dict[tuple, tuple[Any, Any]] = {}  # (spec sha, scene id, mesh dir) -> (asset, moved variant or None)
+_BUILT_KEPT = 2  # the scene rendering now and the next one, built ahead on the lookahead thread
+_BUILT_LOCK = threading.Lock()
+_RUNTIME: dict[str, Any] = {}  # key, renderer (its GL context), placer: the scene whose render units run here
 
 
 def release_cache() -> None:
     """Close the cached renderer (its GL context) before the process exits: PyOpenGL misbehaves when a
     context is destroyed during interpreter shutdown."""
-    old = _CACHE.pop("renderer", None)
+    old = _RUNTIME.pop("renderer", None)
     if old is not None:
         old.close()
-    _CACHE.clear()
+    _RUNTIME.clear()
+    with _BUILT_LOCK:
+        _BUILT.clear()
 
 
 atexit.register(release_cache)
 
 
-def _scene_asset(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
-    """The unit's built scene, kept across units: a scene unit's build serves that scene's render units."""
-    from .scene_asset import build_scene_asset
+def _scene_build(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
+    """(asset, moved variant or None) of the unit's scene, kept across units: a scene unit's build serves
+    that scene's render units. Thread-safe: a serial run builds the next scene on the lookahead thread."""
+    from .scene_asset import build_scene_asset, moved_variant
 
     key = (spec.sha256(), unit.scene_id, mesh_base_dir)
-    if _CACHE.get("key") != key:
-        release_cache()
-        _CACHE.update(key=key, asset=build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir))
-    return _CACHE["asset"]
+    with _BUILT_LOCK:
+        built = _BUILT.get(key)
+    if built is None:
+        asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
+        built = (asset, moved_variant(asset, spec))
+        with _BUILT_LOCK:
+            while len(_BUILT) >= _BUILT_KEPT:
+                _BUILT.pop(next(iter(_BUILT)))
+            _BUILT[key] = built
+    return built
 
 
 def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
     """(asset, renderer, placer) of the unit's scene, kept (with its GL context) for the next unit of it."""
-    asset = _scene_asset(spec, unit, mesh_base_dir)
-    if "placer" not in _CACHE:
-        if (half_built := _CACHE.pop("renderer", None)) is not None:
-            half_built.close()
+    asset, moved = _scene_build(spec, unit, mesh_base_dir)
+    key = (spec.sha256(), unit.scene_id, mesh_base_dir)
+    if _RUNTIME.get("key") != key or "placer" not in _RUNTIME:
+        if (old := _RUNTIME.pop("renderer", None)) is not None:
+            old.close()
+        _RUNTIME.clear()
         from .placement.queries import GroupPlacer
         from .render.renderer import Renderer, point_lights
-        from .scene_asset import moved_variant
 
         lights = point_lights(asset.lights)
         renderer = Renderer(asset.mesh, spec.camera.intrinsics, lights=lights, camera_height_m=spec.camera.height_m,
                             robot_body=_robot_body(spec), max_robots=max(spec.robots.team_size),
                             max_occluders=max(spec.robots.team_size) if spec.appearance.occluder_prob > 0 else 0,
                             double_sided=asset.double_sided, cells=asset.cells)
-        _CACHE["renderer"] = renderer  # registered at once, so release_cache closes it even if the rest fails
-        moved = moved_variant(asset, spec)
+        _RUNTIME["renderer"] = renderer  # registered at once, so release_cache closes it even if the rest fails
         if moved is not None:
             renderer.add_variant("moved", moved[0])
-        _CACHE["placer"] = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy, renderer,
-                                       layout=asset.layout)
-    return asset, _CACHE["renderer"], _CACHE["placer"]
+        _RUNTIME["placer"] = GroupPlacer(spec, unit.scene_id, asset.free, moved[1] if moved else None, db_xy,
+                                         renderer, layout=asset.layout)
+        _RUNTIME["key"] = key
+    return asset, _RUNTIME["renderer"], _RUNTIME["placer"]
 
 
 def _robot_body(spec: DatasetSpec):
@@ -150,7 +164,7 @@ def run_scene_unit(spec: DatasetSpec, unit: Unit, out: Path, mesh_base_dir: str)
     from .placement.queries import check_distance_feasible, free_extent_m
     from .scene_asset import write_scene_files
 
-    asset = _scene_asset(spec, unit, mesh_base_dir)
+    asset, _ = _scene_build(spec, unit, mesh_base_dir)
     if getattr(spec.queries, unit.split) > 0:
         check_distance_feasible(spec, unit.scene_id, free_extent_m(asset.free))
     hashes: dict[str, str] = {}
@@ -320,7 +334,8 @@ def generate(
 
     finished: list[str] = []
     try:
-        run_affine(scenes, follow_ups, call, done, pool, cached)
+        # serial runs build and write the next scene on a thread while this one renders (no GL there)
+        run_affine(scenes, follow_ups, call, done, pool, cached, ahead=lambda u: u.kind == "scene")
     except BaseException as e:
         # a failure before any unit finished (a bad scene family, an unwritable file, ^C), or a spec that cannot
         # be met: leave nothing behind that looks resumable, so the corrected rerun starts clean

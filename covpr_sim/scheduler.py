@@ -7,7 +7,8 @@ its own queue slot: it runs a scene's *scene unit*, then that scene's render uni
 when the scene unit returns its database poses), and only when its scene has nothing left takes a scene
 no other worker holds, or finally helps the scene with the most units left. Each scene is then built
 about once per dataset instead of once per worker, and the serial path (``workers = 1``) runs scene by
-scene, reusing the scene unit's build for its render units.
+scene, reusing the scene unit's build for its render units, and (``ahead``) building and writing the next
+scene on a helper thread while this one renders: the second core is otherwise idle in a serial run.
 
 Scheduling decides only *where* a unit runs: every unit seeds its own generators from the spec, so the
 bytes written never depend on it (tests compare 1 and 2 workers and a resumed run with a clean one).
@@ -18,7 +19,7 @@ from __future__ import annotations
 import multiprocessing as mp
 from collections import deque
 from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from typing import Any, Protocol
 
 
@@ -48,12 +49,17 @@ def run_affine(
     done: Callable[[Task, Any], None],
     pool: AffinityPool | None,
     cached: Callable[[Task], Any | None] = lambda t: None,
+    ahead: Callable[[Task], bool] | None = None,
 ) -> None:
     """Run ``first`` and, transitively, the units ``follow_ups(unit, result)`` returns (same scene first).
 
     call(unit)   -> (function, args) to run it (in a worker when ``pool`` is given, else here).
     done(unit, result) is called in the calling process as each unit finishes (any order).
     cached(unit) -> a stored result (resumption): the unit is not run, its follow-ups are.
+    ahead(unit)  -> True for units that may run on a thread (serial runs only): once a scene's first unit
+                    is done, the next scene's first unit, if ``ahead`` allows it, starts on a helper thread
+                    while this scene's other units run here. Results are handed to ``done`` in the same
+                    order as without it.
     On an error the pending units are dropped and the error propagates.
     """
     queues: dict[str, deque[Task]] = {}
@@ -74,14 +80,7 @@ def run_affine(
 
     add(first)
     if pool is None:
-        for sid in order:  # order grows as scene units add their render units (same scene id, same queue)
-            q = queues[sid]
-            while q:
-                u = q.popleft()
-                fn, args = call(u)
-                r = fn(*args)
-                done(u, r)
-                add(follow_ups(u, r))
+        _run_serial(queues, order, add, follow_ups, call, done, ahead)
         return
 
     n = len(pool.executors)
@@ -125,3 +124,38 @@ def run_affine(
     finally:
         for f in running:
             f.cancel()
+
+
+def _run_serial(queues: dict[str, deque], order: list[str], add, follow_ups, call, done,
+                ahead: Callable[[Task], bool] | None) -> None:
+    """Scene by scene in this process; with ``ahead``, the next scene's first unit runs on a helper thread."""
+    helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lookahead") if ahead else None
+    started: dict[str, tuple[Task, Future]] = {}  # scene -> its first unit, running on the helper
+
+    def start_next(i: int) -> None:
+        if helper is None or i + 1 >= len(order):
+            return
+        nxt = order[i + 1]
+        if nxt in started or not queues[nxt] or not ahead(queues[nxt][0]):
+            return
+        u = queues[nxt].popleft()
+        fn, args = call(u)
+        started[nxt] = (u, helper.submit(fn, *args))
+
+    try:
+        for i, sid in enumerate(order):
+            q = queues[sid]
+            while q or sid in started:
+                if sid in started:
+                    u, f = started.pop(sid)
+                    r = f.result()
+                else:
+                    u = q.popleft()
+                    fn, args = call(u)
+                    r = fn(*args)
+                done(u, r)
+                add(follow_ups(u, r))
+                start_next(i)
+    finally:
+        if helper is not None:
+            helper.shutdown(wait=True, cancel_futures=True)

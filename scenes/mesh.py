@@ -13,6 +13,7 @@ splitting faces at tile boundaries. Same layout, same bytes: no randomness excep
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import trimesh
@@ -66,17 +67,21 @@ class Atlas:
 
 _ATLASES: dict[tuple, Atlas] = {}
 _ATLASES_KEPT = 2
+_ATLASES_LOCK = threading.Lock()  # scenes may be built on two threads (the generator's lookahead)
 
 
 def atlas_for(layout: SceneLayout) -> Atlas:
     """The layout's atlas, reused while the same materials and artworks come again: a scene's variant with
     furniture moved (appearance change) has the same surfaces, and textures are most of a build's time."""
     key = (layout.spec.texture_size_px, tuple(layout.materials), tuple(layout.artworks))
-    atlas = _ATLASES.get(key)
+    with _ATLASES_LOCK:
+        atlas = _ATLASES.get(key)
     if atlas is None:
-        while len(_ATLASES) >= _ATLASES_KEPT:
-            _ATLASES.pop(next(iter(_ATLASES)))
-        atlas = _ATLASES[key] = Atlas(layout)
+        atlas = Atlas(layout)
+        with _ATLASES_LOCK:
+            while len(_ATLASES) >= _ATLASES_KEPT:
+                _ATLASES.pop(next(iter(_ATLASES)))
+            _ATLASES[key] = atlas
     return atlas
 
 

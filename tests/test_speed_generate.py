@@ -1,6 +1,7 @@
-"""Generator speed-ups keep the bytes: the scene cache, scene-affinity scheduling and the PNG encoder
-thread give the same tree as a cold run (every unit in a fresh cache, files encoded inline); the
-scheduler runs every unit once, follow-ups after their scene unit, resumed units not at all."""
+"""Generator speed-ups keep the bytes: the scene cache, scene-affinity scheduling, the lookahead thread
+(the next scene built while this one renders) and the PNG encoder thread give the same tree as a cold run
+(every unit in a fresh cache, no lookahead, files encoded inline); the scheduler runs every unit once,
+follow-ups after their scene unit, resumed units not at all, with or without lookahead."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = str(REPO / "datasets" / "tiny.toml")
-SMALL = ["scenes.train=0", "queries.train=0", "queries.test=4", "database.spacing_m=2.0", "database.headings=2"]
+SMALL = ["scenes.train=0", "scenes.test=2", "queries.train=0", "queries.test=4", "database.spacing_m=2.0",
+         "database.headings=2"]  # two scenes: the second is built on the lookahead thread
 
 
 def tree_digest(root: Path) -> dict[str, bytes]:
@@ -39,7 +41,13 @@ def test_scene_cache_and_encoder_thread_equal_a_cold_run(tmp_path, monkeypatch):
         gen.release_cache()  # nothing kept from the previous unit: every unit builds its scene anew
         return real_entry(*args)
 
+    real_affine = gen.run_affine
+
+    def serial_affine(*args, ahead=None, **kw):  # no lookahead thread: each scene built when reached
+        return real_affine(*args, **kw)
+
     monkeypatch.setattr(gen, "_worker_entry", cold_entry)
+    monkeypatch.setattr(gen, "run_affine", serial_affine)
     monkeypatch.setattr(gen._ImageFiles, "put", lambda self, rel, enc, img: self.jobs.append(
         (rel, inline_encoder(self.out, rel, enc, img))))
     gen.generate(spec, tmp_path / "cold", workers=1, progress=False)
@@ -88,3 +96,30 @@ def test_scheduler_runs_every_unit_once_after_its_scene_unit(workers):
         scenes = [d.split("/")[0] for d in done]
         blocks = [s for i, s in enumerate(scenes) if i == 0 or scenes[i - 1] != s]
         assert len(blocks) == len(set(blocks)) == 4
+
+
+def _where(x: int) -> tuple[int, str]:
+    import threading
+
+    return x, threading.current_thread().name
+
+
+def test_lookahead_runs_the_next_scene_unit_on_a_thread_and_keeps_the_order():
+    """With ``ahead``, scene units after the first run on the helper thread, render units in the caller;
+    ``done`` sees the same units in the same order as a plain serial run."""
+    from covpr_sim.scheduler import run_affine
+
+    runs = {}
+    for ahead in (None, lambda u: u.kind == "scene"):
+        done, where = [], {}
+
+        def record(u, r, done=done, where=where):
+            done.append(u.unit_id)
+            where[u.unit_id] = r[1]
+
+        run_affine(_scene_units(4), _follow_ups, lambda u: (_where, (0,)), record, None, ahead=ahead)
+        runs[ahead is None] = done
+        if ahead is not None:
+            assert {where[f"s{i}/scene"] for i in range(1, 4)} == {"lookahead_0"}
+            assert all(not name.startswith("lookahead") for uid, name in where.items() if "/r" in uid)
+    assert runs[True] == runs[False]
