@@ -6,6 +6,11 @@ and the ``--json PATH`` / ``--quick`` flags with the one JSON layout every scrip
 
 Rates carry their unit in the name (``..._img_s``, ``..._fps``, ``..._s``); ratios are dimensionless and
 measured side by side in one run (the project's machine is shared, so compare ratios, not absolute rates).
+
+On a shared machine a rate drifts by tens of percent within minutes, so two loops timed one after the other
+can differ by more than what tells them apart. :func:`interleaved` runs them in rounds, each round timing
+every loop once in turn, and :func:`rate_ratio` compares two of them with a bootstrap interval over rounds:
+a round's loops saw the same machine, so resampling rounds keeps the pairing.
 """
 
 from __future__ import annotations
@@ -15,7 +20,11 @@ import json
 import os
 import resource
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
 
 from covpr.machine import machine_info  # noqa: F401  (re-exported for the scripts)
 
@@ -54,3 +63,39 @@ def write_results_json(path: str | None, benchmark: str, rates: dict[str, float]
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(p)
+
+
+def interleaved(jobs: dict[str, Callable[[], int]], rounds: int) -> dict[str, np.ndarray]:
+    """Call every job once untimed (warm-up), then ``rounds`` rounds of every job in turn. Each job returns
+    the number of items it processed (frames, images). Returns job -> (rounds, 2) array of (items, seconds)."""
+    for job in jobs.values():
+        job()
+    out: dict[str, list[tuple[int, float]]] = {name: [] for name in jobs}
+    for _ in range(rounds):
+        for name, job in jobs.items():
+            t0 = time.perf_counter()
+            n = job()
+            out[name].append((n, time.perf_counter() - t0))
+    return {name: np.array(rows, dtype=np.float64) for name, rows in out.items()}
+
+
+def rate_ratio(num: np.ndarray, den: np.ndarray, seed: int = 0, reps: int = 2000) -> tuple[float, float, float]:
+    """(ratio, lo, hi): the rate of ``num`` over the rate of ``den`` (each items / seconds summed over the
+    rounds of :func:`interleaved`), with a 95 % percentile bootstrap interval resampling rounds."""
+    def ratio(i):
+        return (num[i, 0].sum() / num[i, 1].sum()) / (den[i, 0].sum() / den[i, 1].sum())
+
+    rng = np.random.default_rng(seed)
+    boots = [ratio(rng.integers(0, len(num), len(num))) for _ in range(reps)]
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(ratio(np.arange(len(num)))), float(lo), float(hi)
+
+
+def rate(t: np.ndarray) -> float:
+    """Items per second over the rounds of one job of :func:`interleaved`."""
+    return float(t[:, 0].sum() / t[:, 1].sum())
+
+
+def with_interval(est: tuple[float, float, float]) -> str:
+    """``0.91 [0.83, 0.99]``; ``-`` for a missing estimate."""
+    return "-" if np.isnan(est[0]) else f"{est[0]:.2f} [{est[1]:.2f}, {est[2]:.2f}]"

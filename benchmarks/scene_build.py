@@ -13,7 +13,11 @@ repetition would give; not the shipped look), and ``offscreen_fps`` renders the 
 looking away from the building (every triangle transformed and clipped, no pixel drawn: the cost of the
 vertex stage alone).
 
-Usage: python benchmarks/scene_build.py [--seeds 3] [--frames 60] [--quick] [--json PATH]
+Every loop of a family (and the box room's) is open at once and they run interleaved: each round renders
+``--block`` frames with every loop in turn, so all of them see the same machine (it is shared), and every
+ratio carries a 95 % bootstrap interval over rounds.
+
+Usage: python benchmarks/scene_build.py [--seeds 3] [--rounds 8] [--block 10] [--quick] [--json PATH]
 Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room and of
 the unlit ceiling.
 """
@@ -31,7 +35,17 @@ import numpy as np
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import add_result_args, machine_info, markdown_table, peak_rss_mib, write_results_json  # noqa: E402
+from common import (  # noqa: E402
+    add_result_args,
+    interleaved,
+    machine_info,
+    markdown_table,
+    peak_rss_mib,
+    rate,
+    rate_ratio,
+    with_interval,
+    write_results_json,
+)
 
 from scenes import FAMILIES, build_mesh, free_space, generate_layout, load_preset  # noqa: E402
 from scenes.mesh import export_glb  # noqa: E402
@@ -67,44 +81,55 @@ def stretched_textures():
         mesh.Builder.quads = quads
 
 
-def fps(renderer, poses, frames: int) -> float:
-    renderer.render(poses[0])  # warm-up (uploads, shader compile)
-    t = time.perf_counter()
-    for k in range(frames):
-        renderer.render(poses[k % len(poses)])
-    return frames / (time.perf_counter() - t)
+def frames_job(renderer, poses, block: int):
+    """A job for :func:`common.interleaved`: render the next ``block`` poses (cycling) with a Renderer."""
+    k = [0]
+
+    def job() -> int:
+        for _ in range(block):
+            renderer.render(poses[k[0] % len(poses)])
+            k[0] += 1
+        return block
+    return job
 
 
-def unlit_fps(scene, intr, poses, frames: int) -> float:
-    """FPS of a bare pyrender loop with RenderFlags.FLAT over the merged scene (no lights at all)."""
-    import pyrender
+class UnlitLoop:
+    """A bare pyrender loop with RenderFlags.FLAT over the merged scene (no lights at all): the unlit ceiling."""
 
-    from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
+    def __init__(self, scene, intr, poses, block: int) -> None:
+        import pyrender
 
-    ps = pyrender.Scene(ambient_light=(1.0, 1.0, 1.0))
-    ps.add(pyrender.Mesh(merge_by_material(scene_items(scene))))
-    cam = ps.add(pyrender.PerspectiveCamera(yfov=math.radians(intr.vfov_deg), znear=0.05, zfar=200.0))
-    gl = pyrender.OffscreenRenderer(intr.width, intr.height)
-    try:
-        ps.set_pose(cam, _gl_camera_pose(poses[0]))
-        gl.render(ps, flags=pyrender.RenderFlags.FLAT)  # warm-up
-        t = time.perf_counter()
-        for k in range(frames):
-            ps.set_pose(cam, _gl_camera_pose(poses[k % len(poses)]))
-            gl.render(ps, flags=pyrender.RenderFlags.FLAT)
-        return frames / (time.perf_counter() - t)
-    finally:
-        gl.delete()
+        from covpr_sim.render.renderer import _gl_camera_pose, merge_by_material, scene_items
+
+        self._pyrender, self._pose = pyrender, _gl_camera_pose
+        self.scene = pyrender.Scene(ambient_light=(1.0, 1.0, 1.0))
+        self.scene.add(pyrender.Mesh(merge_by_material(scene_items(scene))))
+        self.cam = self.scene.add(pyrender.PerspectiveCamera(yfov=math.radians(intr.vfov_deg), znear=0.05, zfar=200.0))
+        self.gl = pyrender.OffscreenRenderer(intr.width, intr.height)
+        self.poses, self.block, self.k = poses, block, 0
+
+    def __call__(self) -> int:
+        for _ in range(self.block):
+            self.scene.set_pose(self.cam, self._pose(self.poses[self.k % len(self.poses)]))
+            self.gl.render(self.scene, flags=self._pyrender.RenderFlags.FLAT)
+            self.k += 1
+        return self.block
+
+    def close(self) -> None:
+        from covpr_sim.render.renderer import _delete_keeping_display
+
+        _delete_keeping_display(self.gl)  # the Renderers open beside it share the EGL display
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=None, help="default 3 (--quick: 1)")
-    ap.add_argument("--frames", type=int, default=None, help="default 60 (--quick: 30)")
+    ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 8; --quick: 4)")
+    ap.add_argument("--block", type=int, default=10, help="frames per loop per round")
     add_result_args(ap)
     args = ap.parse_args()
     args.seeds = args.seeds or (1 if args.quick else 3)
-    args.frames = args.frames or (30 if args.quick else 60)
+    args.rounds = args.rounds or (4 if args.quick else 8)
     rates, ratios = {}, {}
     from covpr_sim.records import CameraIntrinsics, Pose
     from covpr_sim.render.culling import cells_from_layout
@@ -115,72 +140,86 @@ def main() -> int:
     box = box_room()
     # four ceiling lights, like any scene view (the renderer always uses the 4 nearest): same shader cost
     box_lights = [PointLight((sx * 1.5, sy * 1.0, 2.3), (1, 1, 1), 4.0) for sx in (-1, 1) for sy in (-1, 1)]
-    with Renderer(box, intr, lights=box_lights, robot_body=None) as r:
-        box_fps = fps(r, [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)], args.frames)
-    rates["box_fps"] = box_fps
-    rows.append(["box room", "-", "-", sum(len(g.faces) for g in box.geometry.values()), 1, "-", "-", box_fps, "100%",
-                 "-", "-", "-", "-", "-", "-"])
-    for family in FAMILIES:
-        gen, mesh, glb, fs, tris, fpss = [], [], [], [], [], []
-        for seed in range(args.seeds):
-            t0 = time.perf_counter()
-            lay = generate_layout(load_preset(family), np.random.default_rng(seed))
-            t1 = time.perf_counter()
-            scene = build_mesh(lay)
-            t2 = time.perf_counter()
-            export_glb(scene)
-            t3 = time.perf_counter()
-            grid = free_space(lay, 0.25)
-            t4 = time.perf_counter()
-            gen.append(t1 - t0)
-            mesh.append(t2 - t1)
-            glb.append(t3 - t2)
-            fs.append(t4 - t3)
-            tris.append(sum(len(g.faces) for g in scene.geometry.values()))
-            if seed == 0:  # one GL context per process: render the first seed only
-                xy = grid.free_xy()
-                pick = xy[np.linspace(0, len(xy) - 1, 16).astype(int)]
-                poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
-                pls = point_lights(lay.lights)
-                with Renderer(scene, intr, lights=pls, robot_body=None, cells=cells_from_layout(lay)) as r:
-                    fpss.append(fps(r, poses, args.frames))
-                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
-                    uncut = fps(r, poses, args.frames)
-                with Renderer(scene, CameraIntrinsics(100, 100, 90.0), lights=pls, robot_body=None,
-                              cells=cells_from_layout(lay)) as r:
-                    small = fps(r, poses, args.frames)
-                flat = unlit_fps(scene, intr, poses, args.frames)
-                with stretched_textures():
-                    untiled_scene = build_mesh(lay)
-                with Renderer(untiled_scene, intr, lights=pls, robot_body=None, cells=cells_from_layout(lay)) as r:
-                    untiled = fps(r, poses, args.frames)
-                away = [Pose(1e3 + k, 0.0, 1.0, 0.0, 0.0) for k in range(len(poses))]  # the building is behind
-                with Renderer(scene, intr, lights=pls, robot_body=None) as r:
-                    offscreen = fps(r, away, args.frames)
-                untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
-        rows.append([
-            family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
-            f"{np.mean(glb):.2f}", int(np.mean(tris)), int(scene.metadata["texture_count"]),
-            "x".join(str(v) for v in scene.metadata["atlas_size_px"]), f"{np.mean(fs):.2f}", fpss[0],
-            f"{100 * fpss[0] / box_fps:.0f}%", flat, f"{100 * fpss[0] / flat:.0f}%", uncut, small,
-            f"{untiled_tris}: {untiled:.1f} ({100 * untiled / box_fps:.0f}%)", offscreen,
-        ])
-        rates[f"{family}_fps"], rates[f"{family}_unlit_fps"] = fpss[0], flat
-        rates[f"{family}_no_culling_fps"], rates[f"{family}_100px_fps"] = uncut, small
-        rates[f"{family}_untiled_fps"], rates[f"{family}_offscreen_fps"] = untiled, offscreen
-        rates[f"{family}_untiled_triangles"] = untiled_tris
-        ratios[f"untiled_vs_box_{family}"] = untiled / box_fps
-        ratios[f"culling_speedup_{family}"] = fpss[0] / uncut
-        ratios[f"fps_100px_vs_200px_{family}"] = small / fpss[0]
-        ratios[f"procedural_vs_box_{family}"] = fpss[0] / box_fps
-        ratios[f"procedural_vs_unlit_{family}"] = fpss[0] / flat
-    headers = ["scene", "generate+mesh s", "glb export s", "triangles", "textures", "atlas px", "free space s",
-               "FPS 200x200", "vs box", "unlit FPS", "vs unlit", "no culling FPS", "FPS 100x100",
-               "what-if untiled: triangles: FPS (vs box)", "offscreen FPS"]
+    box_poses = [Pose(0.0, 0.0, 1.0, k * math.pi / 8, 0.0) for k in range(16)]
+    box_fps = []
+    with contextlib.ExitStack() as keep:
+        box_r = keep.enter_context(Renderer(box, intr, lights=box_lights, robot_body=None))
+        for family in FAMILIES:
+            gen, mesh, glb, fs, tris = [], [], [], [], []
+            for seed in range(args.seeds):
+                t0 = time.perf_counter()
+                lay = generate_layout(load_preset(family), np.random.default_rng(seed))
+                t1 = time.perf_counter()
+                scene = build_mesh(lay)
+                t2 = time.perf_counter()
+                export_glb(scene)
+                t3 = time.perf_counter()
+                grid = free_space(lay, 0.25)
+                t4 = time.perf_counter()
+                gen.append(t1 - t0)
+                mesh.append(t2 - t1)
+                glb.append(t3 - t2)
+                fs.append(t4 - t3)
+                tris.append(sum(len(g.faces) for g in scene.geometry.values()))
+                if seed == 0:
+                    seed0 = (lay, scene, grid)
+            # the first seed's renders, every loop beside the box room's, interleaved in rounds
+            lay, scene, grid = seed0
+            xy = grid.free_xy()
+            pick = xy[np.linspace(0, len(xy) - 1, 16).astype(int)]
+            poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
+            away = [Pose(1e3 + k, 0.0, 1.0, 0.0, 0.0) for k in range(len(poses))]  # the building is behind
+            pls, cells, n = point_lights(lay.lights), cells_from_layout(lay), args.block
+            with stretched_textures():
+                untiled_scene = build_mesh(lay)
+            with contextlib.ExitStack() as opened:
+                def open_(sc, size=intr, pls=pls, **kw):
+                    return opened.enter_context(Renderer(sc, size, lights=pls, robot_body=None, **kw))
+
+                unlit = UnlitLoop(scene, intr, poses, n)
+                opened.callback(unlit.close)
+                jobs = {"box": frames_job(box_r, box_poses, n),
+                        "ours": frames_job(open_(scene, cells=cells), poses, n),
+                        "no_culling": frames_job(open_(scene), poses, n),
+                        "100px": frames_job(open_(scene, CameraIntrinsics(100, 100, 90.0), cells=cells), poses, n),
+                        "unlit": unlit,
+                        "untiled": frames_job(open_(untiled_scene, cells=cells), poses, n),
+                        "offscreen": frames_job(open_(scene), away, n)}
+                t = interleaved(jobs, args.rounds)
+            est = {
+                f"procedural_vs_box_{family}": rate_ratio(t["ours"], t["box"]),
+                f"procedural_vs_unlit_{family}": rate_ratio(t["ours"], t["unlit"]),
+                f"culling_speedup_{family}": rate_ratio(t["ours"], t["no_culling"]),
+                f"fps_100px_vs_200px_{family}": rate_ratio(t["100px"], t["ours"]),
+                f"untiled_vs_box_{family}": rate_ratio(t["untiled"], t["box"]),
+            }
+            for name, (v, lo, hi) in est.items():
+                ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = v, lo, hi
+            box_fps.append(rate(t["box"]))
+            for job, name in (("ours", "fps"), ("unlit", "unlit_fps"), ("no_culling", "no_culling_fps"),
+                              ("100px", "100px_fps"), ("untiled", "untiled_fps"), ("offscreen", "offscreen_fps")):
+                rates[f"{family}_{name}"] = rate(t[job])
+            untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
+            rates[f"{family}_untiled_triangles"] = untiled_tris
+            rates[f"{family}_box_fps"] = box_fps[-1]
+            rows.append([
+                family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
+                f"{np.mean(glb):.2f}", int(np.mean(tris)), f"{np.mean(fs):.2f}", box_fps[-1], rates[f"{family}_fps"],
+                with_interval(est[f"procedural_vs_box_{family}"]), with_interval(est[f"procedural_vs_unlit_{family}"]),
+                with_interval(est[f"culling_speedup_{family}"]), with_interval(est[f"fps_100px_vs_200px_{family}"]),
+                f"{untiled_tris}: {with_interval(est[f'untiled_vs_box_{family}'])}", rates[f"{family}_offscreen_fps"],
+            ])
+    rates["box_fps"] = float(np.mean(box_fps))
+    headers = ["scene", "generate+mesh s", "glb export s", "triangles", "free space s", "box room FPS", "FPS",
+               "vs box room", "vs unlit bare", "culling speed-up", "100 px / 200 px",
+               "what-if untiled: triangles: vs box", "offscreen FPS"]
     print(f"machine: {machine_info()}")
-    print(f"seeds per family: {args.seeds}; frames: {args.frames}; peak RSS {peak_rss_mib():.0f} MiB")
+    print(f"seeds per family: {args.seeds} (build columns; renders of seed 0); 200 x 200 unless noted; "
+          f"{args.rounds} interleaved rounds of {args.block} frames per loop, ratios [95 % bootstrap interval over "
+          f"rounds]; box room 192 triangles; peak RSS {peak_rss_mib():.0f} MiB")
     print(markdown_table(headers, rows))
-    write_results_json(args.json, "scene_build", rates, ratios, seeds=args.seeds, frames=args.frames)
+    write_results_json(args.json, "scene_build", rates, ratios, seeds=args.seeds, rounds=args.rounds,
+                       block=args.block)
     return 0
 
 

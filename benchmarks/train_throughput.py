@@ -35,7 +35,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from common import add_result_args, machine_info, markdown_table, peak_rss_mib, write_results_json  # noqa: E402
+from common import (  # noqa: E402
+    add_result_args,
+    interleaved,
+    machine_info,
+    markdown_table,
+    peak_rss_mib,
+    rate,
+    rate_ratio,
+    with_interval,
+    write_results_json,
+)
 from synthetic_data import write_synthetic_dataset  # noqa: E402
 
 from covpr.config import load_config  # noqa: E402
@@ -73,33 +83,6 @@ def bare_infer(model, x: torch.Tensor, precision: str) -> int:
     return len(x)
 
 
-def alternate(first, second, pairs: int) -> np.ndarray:
-    """(pairs, 4) array of (images, seconds) of ``first()`` then of ``second()``, alternating, after one
-    untimed call of each (warm-up). Each callable returns the number of images it processed."""
-    first(), second()
-    out = []
-    for _ in range(pairs):
-        row = []
-        for f in (first, second):
-            t0 = time.perf_counter()
-            n = f()
-            row += [n, time.perf_counter() - t0]
-        out.append(row)
-    return np.array(out, dtype=np.float64)
-
-
-def paired_ratio(t: np.ndarray, seed: int = 0, reps: int = 2000) -> tuple[float, float, float]:
-    """Rate of the second callable over the first from ``alternate``'s table, and a 95 % bootstrap interval
-    over pairs: (ratio, lo, hi)."""
-    def ratio(rows):
-        return (rows[:, 2].sum() / rows[:, 3].sum()) / (rows[:, 0].sum() / rows[:, 1].sum())
-
-    rng = np.random.default_rng(seed)
-    boots = [ratio(t[rng.integers(0, len(t), len(t))]) for _ in range(reps)]
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return float(ratio(t)), float(lo), float(hi)
-
-
 def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs: int) -> tuple[list, dict, dict]:
     """One (size, precision) cell: (table row, rates, ratios with ``_<size>px_<prec>`` names)."""
     cfg = load_config(preset, [f"data.image_size={size}", "train.epochs=1", "data.val_fraction=0",
@@ -116,15 +99,14 @@ def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs:
         return tr.train_step(next(batches), db_cache, q_cache)["images"]
 
     key = f"{size}px_{prec}"
-    table = alternate(BareStep(tr.model, per_step, size, prec), loop_step, pairs)
+    table = interleaved({"bare": BareStep(tr.model, per_step, size, prec), "loop": loop_step}, pairs)
     t0 = time.perf_counter()
     rec = tr.run_epoch()
     epoch_s = time.perf_counter() - t0
     step_share = rec["step_seconds"] / epoch_s
-    steps = paired_ratio(table)
+    steps = rate_ratio(table["loop"], table["bare"])
     loop = tuple(v * step_share for v in steps)
-    rates = {f"bare_train_img_s_{key}": table[:, 0].sum() / table[:, 1].sum(),
-             f"loop_steps_img_s_{key}": table[:, 2].sum() / table[:, 3].sum(),
+    rates = {f"bare_train_img_s_{key}": rate(table["bare"]), f"loop_steps_img_s_{key}": rate(table["loop"]),
              f"loop_epoch_img_s_{key}": rec["images"] / epoch_s,
              f"epoch_step_share_{key}": step_share, f"cache_refresh_s_{key}": rec["cache_seconds"]}
     ratios = {}
@@ -140,13 +122,14 @@ def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs:
             return desc.database.shape[0] + int(desc.valid.sum())
 
         reps = max(1, embed() // len(x))  # bare inference over about as many images as one embedding
-        emb = paired_ratio(alternate(lambda: sum(bare_infer(tr.model, x, prec) for _ in range(reps)), embed,
-                                     max(2, pairs // 2)))
+        t = interleaved({"bare": lambda: sum(bare_infer(tr.model, x, prec) for _ in range(reps)), "embed": embed},
+                        max(2, pairs // 2))
+        emb = rate_ratio(t["embed"], t["bare"])
         name = f"embed_vs_bare_{size}px"
         ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = emb
     row = [size, prec, cfg.model.layer, per_step, pairs, rates[f"bare_train_img_s_{key}"],
-           rates[f"loop_steps_img_s_{key}"], _ci(steps), 100 * step_share, _ci(loop), rec["cache_seconds"],
-           rates[f"bare_infer_img_s_{key}"], _ci(emb), peak_rss_mib()]
+           rates[f"loop_steps_img_s_{key}"], with_interval(steps), 100 * step_share, with_interval(loop), rec["cache_seconds"],
+           rates[f"bare_infer_img_s_{key}"], with_interval(emb), peak_rss_mib()]
     return row, rates, ratios
 
 
@@ -201,10 +184,6 @@ def _timed(f) -> float:
     t0 = time.perf_counter()
     f()
     return time.perf_counter() - t0
-
-
-def _ci(est: tuple[float, float, float]) -> str:
-    return "-" if np.isnan(est[0]) else f"{est[0]:.2f} [{est[1]:.2f}, {est[2]:.2f}]"
 
 
 if __name__ == "__main__":

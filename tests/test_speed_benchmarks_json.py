@@ -43,3 +43,33 @@ def test_render_fps_json(tmp_path):
 def test_compression_json(tmp_path):
     doc = run_benchmark("compression", tmp_path, "--train", "300", "--messages", "40", "--dim", "128", "--rank", "16")
     assert "mean_cos_none" in doc["ratios"] and doc["ratios"]["mean_cos_none"] > 0.99
+
+
+@pytest.mark.gl
+def test_scene_build_json_has_ratios_with_intervals(tmp_path):
+    doc = run_benchmark("scene_build", tmp_path, "--seeds", "1", "--rounds", "2", "--block", "2")
+    for family in ("apartment", "office", "hall"):
+        for name in (f"procedural_vs_box_{family}", f"procedural_vs_unlit_{family}", f"untiled_vs_box_{family}"):
+            r = doc["ratios"]
+            assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
+
+
+def test_interleaved_ratio_recovers_a_known_rate_ratio():
+    """Two loops, one twice as fast per item: the ratio is 2 and its interval holds it."""
+    import time
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from common import interleaved, rate_ratio
+
+    def work(seconds):
+        def job():
+            t = time.perf_counter()
+            while time.perf_counter() - t < seconds:
+                pass
+            return 10
+        return job
+
+    t = interleaved({"slow": work(0.004), "fast": work(0.002)}, rounds=6)
+    est, lo, hi = rate_ratio(t["fast"], t["slow"])
+    assert {k: v.shape for k, v in t.items()} == {"slow": (6, 2), "fast": (6, 2)}
+    assert lo <= est <= hi and 1.6 < est < 2.4
