@@ -12,6 +12,7 @@ unpacked into DIR) in the same run, and checks that both trees are byte-identica
 
     python benchmarks/generate_throughput.py [--spec datasets/gibson_like.toml] [--workers 1,2] [--set k=v]
         [--quick] [--json PATH] [--compare-src DIR]
+    python benchmarks/generate_throughput.py --stages   # where one serial run's time goes, by stage
 """
 
 from __future__ import annotations
@@ -97,6 +98,55 @@ def bare_rate(root: Path) -> tuple[int, float]:
     return frames, frames / seconds
 
 
+# (module, attribute path, label): the stages timed by --stages; nested ones are shares of their parent
+STAGES = [
+    ("covpr_sim.generate", "run_scene_unit", "scene units (build, write scene files, database poses)"),
+    ("covpr_sim.scene_asset", "build_scene_asset", "  build layout + mesh + free space"),
+    ("covpr_sim.scene_asset", "moved_variant", "  build the moved-furniture variant"),
+    ("covpr_sim.scene_asset", "write_scene_files", "  write scene.json / scene.glb / free_space.npz"),
+    ("covpr_sim.generate", "run_render_unit", "render units"),
+    ("covpr_sim.generate", "_scene_runtime", "  renderer + GL upload + placer (per unit, cached)"),
+    ("covpr_sim.render.renderer", "Renderer.render", "  Renderer.render (every frame)"),
+    ("covpr_sim.placement.queries", "GroupPlacer.place", "  query placement, renders included"),
+    ("scenes.free_space", "OccupancyGrid.geodesic_from", "    path distances"),
+    ("covpr_sim.generate", "_ImageFiles.drain", "  waiting for the PNG encoder thread"),
+]
+
+
+def stage_times(spec_path: str, sets: list[str]) -> tuple[float, list[tuple[str, float, int]]]:
+    """(wall s, [(stage, seconds, calls)]) of one serial generation in this process, with timers wrapped
+    around the STAGES functions (wall time, so a stage on the lookahead thread counts where it runs)."""
+    import functools
+    import importlib
+
+    from covpr_sim.generate import generate
+    from covpr_sim.spec import load_spec
+
+    spent: dict[str, list[float]] = {}
+    for mod_name, path, label in STAGES:
+        owner = importlib.import_module(mod_name)
+        *outer, attr = path.split(".")
+        for name in outer:
+            owner = getattr(owner, name)
+        fn = getattr(owner, attr)
+        cell = spent.setdefault(label, [0.0, 0])
+
+        @functools.wraps(fn)
+        def timed(*a, _fn=fn, _cell=cell, **kw):
+            t0 = time.perf_counter()
+            try:
+                return _fn(*a, **kw)
+            finally:
+                _cell[0] += time.perf_counter() - t0
+                _cell[1] += 1
+        setattr(owner, attr, timed)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        generate(load_spec(spec_path, sets), Path(tmp) / "d", workers=1, progress=False)
+        wall = time.perf_counter() - t0
+    return wall, [(label, spent[label][0], int(spent[label][1])) for _, _, label in STAGES]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spec", default=str(REPO / "datasets" / "gibson_like.toml"))
@@ -104,11 +154,20 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="spec override (repeatable)")
     ap.add_argument("--half", action="store_true", help="also run half the queries, to show memory does not grow")
     ap.add_argument("--compare-src", default=None, metavar="DIR", help="also time this source tree's generator")
+    ap.add_argument("--stages", action="store_true", help="only: where a serial run's time goes, by stage")
     add_result_args(ap)
     args = ap.parse_args()
     sets = list(args.set)
     if args.quick:
         sets = ["scenes.train=1", "scenes.val=0", "scenes.test=1", "queries.train=20", "queries.test=20", *sets]
+    if args.stages:
+        wall, stages = stage_times(args.spec, sets)
+        print(f"spec: {args.spec} {' '.join(sets)}; machine: {machine_info()}; one worker, in-process, {wall:.1f} s")
+        print(markdown_table(["stage", "seconds", "calls", "% of wall"],
+                             [[label, sec, n, f"{100 * sec / wall:.0f}%"] for label, sec, n in stages]))
+        write_results_json(args.json, "generate_stages", {"wall_s": wall, **{f"{label.strip()}_s": sec
+                                                                              for label, sec, _ in stages}}, {})
+        return
     sources = [("this tree", REPO)] + ([("compare", Path(args.compare_src).resolve())] if args.compare_src else [])
     rows, rates, digests = [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
