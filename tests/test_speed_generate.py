@@ -123,3 +123,25 @@ def test_lookahead_runs_the_next_scene_unit_on_a_thread_and_keeps_the_order():
             assert {where[f"s{i}/scene"] for i in range(1, 4)} == {"lookahead_0"}
             assert all(not name.startswith("lookahead") for uid, name in where.items() if "/r" in uid)
     assert runs[True] == runs[False]
+
+
+def _fail_on_s2(unit_id: str) -> str:
+    if unit_id == "s2/scene":
+        raise RuntimeError("scene s2 cannot be built")
+    return unit_id
+
+
+def test_lookahead_error_propagates_and_stops_the_run():
+    """A unit failing on the lookahead thread raises in the caller when its scene is reached; no later unit
+    runs and the helper thread is gone."""
+    import threading
+
+    from covpr_sim.scheduler import run_affine
+
+    done: list[str] = []
+    with pytest.raises(RuntimeError, match="s2 cannot be built"):
+        run_affine(_scene_units(4), _follow_ups, lambda u: (_fail_on_s2, (u.unit_id,)),
+                   lambda u, r: done.append(r), None, ahead=lambda u: u.kind == "scene")
+    assert "s2/scene" not in done and not any(d.startswith("s3") for d in done)
+    assert {f"s1/r{k}" for k in range(3)} <= set(done)  # the scene before it finished first
+    assert not [t for t in threading.enumerate() if t.name.startswith("lookahead")]
