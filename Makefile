@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/render_fps.py
 	$(PY) benchmarks/scene_build.py
 	$(PY) benchmarks/generate_throughput.py
+	$(PY) benchmarks/png_encode.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/retrieval.py
 	$(PY) benchmarks/simulator_fps.py

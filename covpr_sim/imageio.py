@@ -12,7 +12,13 @@ import os
 import cv2
 import numpy as np
 
-PNG_COMPRESSION = 1  # zlib level: fixed so files are byte-stable; 1 encodes a 200 px frame in 2.7 ms vs 4.0 at 3, files 7 % larger
+# zlib settings, fixed so that files are byte-stable. RGB frames are textured and noisy, so string matching
+# finds little: Huffman coding alone encodes a 200 px frame 1.24x faster than the default strategy at
+# level 1 (1.81x faster than level 3) with files 10 % (5 %) smaller (benchmarks/png_encode.py). Depth maps
+# are smooth, and matching pays off there.
+PNG_COMPRESSION = 1
+RGB_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION, cv2.IMWRITE_PNG_STRATEGY,
+                  cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 DEPTH_MAX_M = 65.535  # 16-bit millimetres
 
 
@@ -20,7 +26,7 @@ def encode_rgb_png(rgb: np.ndarray) -> bytes:
     """rgb: (H, W, 3) uint8 -> PNG bytes."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb: expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), RGB_PNG_PARAMS)
     if not ok:
         raise ValueError(f"rgb: OpenCV could not encode a {rgb.shape} image as PNG")
     return buf.tobytes()

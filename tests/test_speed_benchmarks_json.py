@@ -54,6 +54,13 @@ def test_scene_build_json_has_ratios_with_intervals(tmp_path):
             assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
 
 
+@pytest.mark.gl
+def test_png_encode_json(tmp_path):
+    doc = run_benchmark("png_encode", tmp_path, "--frames", "4", "--size", "32", "--rounds", "2")
+    assert "shipped_speedup_vs_level_3_default_strategy" in doc["ratios"]
+    assert doc["rates"]["file_kib_shipped"] > 0
+
+
 def test_interleaved_ratio_recovers_a_known_rate_ratio():
     """Two loops, one twice as fast per item: the ratio is 2 and its interval holds it."""
     import time
