@@ -17,7 +17,8 @@ Every loop of a family (and the box room's) is open at once and they run interle
 ``--block`` frames with every loop in turn, so all of them see the same machine (it is shared), and every
 ratio carries a 95 % bootstrap interval over rounds.
 
-Usage: python benchmarks/scene_build.py [--seeds 3] [--rounds 8] [--block 10] [--quick] [--json PATH]
+Usage: python benchmarks/scene_build.py [--seeds 3] [--rounds 8] [--block 10] [--families apartment,office,hall]
+       [--quick] [--json PATH]
 Targets (2-core CPU): office generate+mesh < 3 s, < 300k triangles, FPS within 20 % of the box room and of
 the unlit ceiling.
 """
@@ -126,6 +127,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=None, help="default 3 (--quick: 1)")
     ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 8; --quick: 4)")
     ap.add_argument("--block", type=int, default=10, help="frames per loop per round")
+    ap.add_argument("--families", default=",".join(FAMILIES), help="comma-separated scene families")
     add_result_args(ap)
     args = ap.parse_args()
     args.seeds = args.seeds or (1 if args.quick else 3)
@@ -144,7 +146,7 @@ def main() -> int:
     box_fps = []
     with contextlib.ExitStack() as keep:
         box_r = keep.enter_context(Renderer(box, intr, lights=box_lights, robot_body=None))
-        for family in FAMILIES:
+        for family in args.families.split(","):
             gen, mesh, glb, fs, tris = [], [], [], [], []
             for seed in range(args.seeds):
                 t0 = time.perf_counter()

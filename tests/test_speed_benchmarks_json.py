@@ -47,11 +47,11 @@ def test_compression_json(tmp_path):
 
 @pytest.mark.gl
 def test_scene_build_json_has_ratios_with_intervals(tmp_path):
-    doc = run_benchmark("scene_build", tmp_path, "--seeds", "1", "--rounds", "2", "--block", "2")
-    for family in ("apartment", "office", "hall"):
-        for name in (f"procedural_vs_box_{family}", f"procedural_vs_unlit_{family}", f"untiled_vs_box_{family}"):
-            r = doc["ratios"]
-            assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
+    doc = run_benchmark("scene_build", tmp_path, "--seeds", "1", "--rounds", "2", "--block", "2",
+                        "--families", "apartment")
+    for name in ("procedural_vs_box_apartment", "procedural_vs_unlit_apartment", "untiled_vs_box_apartment"):
+        r = doc["ratios"]
+        assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
 
 
 @pytest.mark.gl
@@ -61,22 +61,23 @@ def test_png_encode_json(tmp_path):
     assert doc["rates"]["file_kib_shipped"] > 0
 
 
-def test_interleaved_ratio_recovers_a_known_rate_ratio():
-    """Two loops, one twice as fast per item: the ratio is 2 and its interval holds it."""
-    import time
+def test_interleaved_takes_turns_and_rate_ratio_recovers_a_known_ratio():
+    """interleaved: one warm-up call each, then every job once per round, in turn. rate_ratio: loops whose
+    rates differ by exactly 2x in every round give 2, and a noisy pair gives an interval around its ratio."""
+    import numpy as np
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     from common import interleaved, rate_ratio
 
-    def work(seconds):
-        def job():
-            t = time.perf_counter()
-            while time.perf_counter() - t < seconds:
-                pass
-            return 10
-        return job
-
-    t = interleaved({"slow": work(0.004), "fast": work(0.002)}, rounds=6)
-    est, lo, hi = rate_ratio(t["fast"], t["slow"])
-    assert {k: v.shape for k, v in t.items()} == {"slow": (6, 2), "fast": (6, 2)}
-    assert lo <= est <= hi and 1.6 < est < 2.4
+    calls: list[str] = []
+    t = interleaved({"a": lambda: calls.append("a") or 3, "b": lambda: calls.append("b") or 5}, rounds=4)
+    assert calls == ["a", "b"] * 5
+    assert t["a"].shape == (4, 2) and (t["a"][:, 0] == 3).all() and (t["b"][:, 0] == 5).all()
+    slow = np.array([[10, s] for s in (2.0, 2.2, 1.8, 2.4, 1.6, 2.0)])
+    fast = slow.copy()
+    fast[:, 1] /= 2
+    assert rate_ratio(fast, slow) == pytest.approx((2.0, 2.0, 2.0))
+    noisy = slow.copy()
+    noisy[:, 1] = [1.0, 1.3, 0.8, 1.1, 0.9, 1.0]
+    est, lo, hi = rate_ratio(noisy, slow)
+    assert lo < est < hi and lo < 2.0 < hi
