@@ -109,12 +109,16 @@ def release_cache() -> None:
 atexit.register(release_cache)
 
 
+def _scene_key(spec: DatasetSpec, unit: Unit, mesh_base_dir: str) -> tuple:
+    return spec.sha256(), unit.scene_id, mesh_base_dir
+
+
 def _scene_build(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
     """(asset, moved variant or None) of the unit's scene, kept across units: a scene unit's build serves
     that scene's render units. Thread-safe: a serial run builds the next scene on the lookahead thread."""
     from .scene_asset import build_scene_asset, moved_variant
 
-    key = (spec.sha256(), unit.scene_id, mesh_base_dir)
+    key = _scene_key(spec, unit, mesh_base_dir)
     with _BUILT_LOCK:
         built = _BUILT.get(key)
     if built is None:
@@ -130,7 +134,7 @@ def _scene_build(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
 def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):
     """(asset, renderer, placer) of the unit's scene, kept (with its GL context) for the next unit of it."""
     asset, moved = _scene_build(spec, unit, mesh_base_dir)
-    key = (spec.sha256(), unit.scene_id, mesh_base_dir)
+    key = _scene_key(spec, unit, mesh_base_dir)
     if _RUNTIME.get("key") != key or "placer" not in _RUNTIME:
         if (old := _RUNTIME.pop("renderer", None)) is not None:
             old.close()

@@ -17,8 +17,9 @@ set is respected. The choice is passed to pyrender through ``EGL_DEVICE_ID`` and
 
 Mesa's llvmpipe (CPU rendering) gets ``LP_NUM_THREADS=0`` unless it is set already: its rasteriser
 threads cost more than they give on small frames with thousands of triangles, and the generator runs one
-rendering process per core anyway (measured by ``benchmarks/generate_throughput.py`` with and without).
-Pixels do not depend on it (tested).
+rendering process per core anyway. ``benchmarks/generate_throughput.py`` gave 42 s for ``gibson_like`` with
+2 workers with it (docs/results/speed/generate_throughput_lp0.json) against 57 s without, in a run whose
+output was not kept. Pixels do not depend on it (tested).
 
 The probe uses ctypes only, so choosing never imports OpenGL. A GL context belongs to the thread and
 process that made it: use one :class:`~covpr_sim.render.renderer.Renderer` per worker process (spawn).
