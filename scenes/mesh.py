@@ -53,8 +53,9 @@ class Atlas:
         self.size = (self.image.shape[1], self.image.shape[0])
         self.tile = {m.material_id: m.tile_m for m in layout.materials}
         image = Image.fromarray(self.image)
-        # scene.glb stores the atlas as PNG: zlib level 1 encodes 4x faster than Pillow's default 6 for a
-        # file 6 % larger (same pixels, deterministic bytes); Pillow reads save options from encoderinfo
+        # scene.glb stores the atlas as PNG: zlib level 1 instead of Pillow's default 6 (same pixels,
+        # deterministic bytes; GLB export time in benchmarks/scene_build.py); Pillow reads save options from
+        # encoderinfo
         image.encoderinfo = {"compress_level": 1}
         self.material = _AtlasMaterial(name="atlas", baseColorTexture=image, metallicFactor=0.0, roughnessFactor=0.9)
 
