@@ -7,11 +7,12 @@ The renderer bakes its lighting and culls rooms hidden behind walls (``culling_s
 culling / FPS drawing every triangle, same renderer, same poses), and the same scene at 100 x 100
 (``fps_100px_vs_200px``) shows whether a frame's cost is in its pixels or in its triangles.
 
-Two what-ifs bound what is left: ``untiled_vs_box`` renders the scene built with every texture stretched
+Three what-ifs bound what is left: ``untiled_vs_box`` renders the scene built with every texture stretched
 once over its face instead of repeating every ``tile_m`` (the triangle count that shader-side texture
-repetition would give; not the shipped look), and ``offscreen_fps`` renders the full scene from cameras
-looking away from the building (every triangle transformed and clipped, no pixel drawn: the cost of the
-vertex stage alone).
+repetition would give; not the shipped look), ``bare_rooms_vs_box`` the same building without its
+furniture (rooms, doors, fixtures, tiled as shipped: how much of the gap the furniture's triangles make),
+and ``offscreen_fps`` renders the full scene from cameras looking away from the building (every triangle
+transformed and clipped, no pixel drawn: the cost of the vertex stage alone).
 
 Every loop of a family (and the box room's) is open at once and they run interleaved: each round renders
 ``--block`` frames with every loop in turn, so all of them see the same machine (it is shared), and every
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import sys
 import time
@@ -174,6 +176,7 @@ def main() -> int:
             pls, cells, n = point_lights(lay.lights), cells_from_layout(lay), args.block
             with stretched_textures():
                 untiled_scene = build_mesh(lay)
+            bare_scene = build_mesh(dataclasses.replace(lay, furniture=()))
             with contextlib.ExitStack() as opened:
                 def open_(sc, size=intr, pls=pls, **kw):
                     return opened.enter_context(Renderer(sc, size, lights=pls, robot_body=None, **kw))
@@ -186,6 +189,7 @@ def main() -> int:
                         "100px": frames_job(open_(scene, CameraIntrinsics(100, 100, 90.0), cells=cells), poses, n),
                         "unlit": unlit,
                         "untiled": frames_job(open_(untiled_scene, cells=cells), poses, n),
+                        "bare_rooms": frames_job(open_(bare_scene, cells=cells), poses, n),
                         "offscreen": frames_job(open_(scene), away, n)}
                 t = interleaved(jobs, args.rounds)
             est = {
@@ -194,27 +198,33 @@ def main() -> int:
                 f"culling_speedup_{family}": rate_ratio(t["ours"], t["no_culling"]),
                 f"fps_100px_vs_200px_{family}": rate_ratio(t["100px"], t["ours"]),
                 f"untiled_vs_box_{family}": rate_ratio(t["untiled"], t["box"]),
+                f"bare_rooms_vs_box_{family}": rate_ratio(t["bare_rooms"], t["box"]),
             }
             for name, (v, lo, hi) in est.items():
                 ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = v, lo, hi
             box_fps.append(rate(t["box"]))
             for job, name in (("ours", "fps"), ("unlit", "unlit_fps"), ("no_culling", "no_culling_fps"),
-                              ("100px", "100px_fps"), ("untiled", "untiled_fps"), ("offscreen", "offscreen_fps")):
+                              ("100px", "100px_fps"), ("untiled", "untiled_fps"), ("bare_rooms", "bare_rooms_fps"),
+                              ("offscreen", "offscreen_fps")):
                 rates[f"{family}_{name}"] = rate(t[job])
             untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
+            rates[f"{family}_triangles"] = tris[0]  # seed 0's, the one rendered
             rates[f"{family}_untiled_triangles"] = untiled_tris
+            bare_tris = sum(len(g.faces) for g in bare_scene.geometry.values())
+            rates[f"{family}_bare_rooms_triangles"] = bare_tris
             rates[f"{family}_box_fps"] = box_fps[-1]
             rows.append([
                 family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
                 f"{np.mean(glb):.2f}", int(np.mean(tris)), f"{np.mean(fs):.2f}", box_fps[-1], rates[f"{family}_fps"],
                 with_interval(est[f"procedural_vs_box_{family}"]), with_interval(est[f"procedural_vs_unlit_{family}"]),
                 with_interval(est[f"culling_speedup_{family}"]), with_interval(est[f"fps_100px_vs_200px_{family}"]),
-                f"{untiled_tris}: {with_interval(est[f'untiled_vs_box_{family}'])}", rates[f"{family}_offscreen_fps"],
+                f"{untiled_tris}: {with_interval(est[f'untiled_vs_box_{family}'])}",
+                f"{bare_tris}: {with_interval(est[f'bare_rooms_vs_box_{family}'])}", rates[f"{family}_offscreen_fps"],
             ])
     rates["box_fps"] = float(np.mean(box_fps))
     headers = ["scene", "generate+mesh s", "glb export s", "triangles", "free space s", "box room FPS", "FPS",
                "vs box room", "vs unlit bare", "culling speed-up", "100 px / 200 px",
-               "what-if untiled: triangles: vs box", "offscreen FPS"]
+               "what-if untiled: triangles: vs box", "what-if no furniture: triangles: vs box", "offscreen FPS"]
     print(f"machine: {machine_info()}")
     print(f"seeds per family: {args.seeds} (build columns; renders of seed 0); 200 x 200 unless noted; "
           f"{args.rounds} interleaved rounds of {args.block} frames per loop, ratios [95 % bootstrap interval over "

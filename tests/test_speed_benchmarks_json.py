@@ -49,9 +49,12 @@ def test_compression_json(tmp_path):
 def test_scene_build_json_has_ratios_with_intervals(tmp_path):
     doc = run_benchmark("scene_build", tmp_path, "--seeds", "1", "--rounds", "2", "--block", "2",
                         "--families", "apartment")
-    for name in ("procedural_vs_box_apartment", "procedural_vs_unlit_apartment", "untiled_vs_box_apartment"):
+    for name in ("procedural_vs_box_apartment", "procedural_vs_unlit_apartment", "untiled_vs_box_apartment",
+                 "bare_rooms_vs_box_apartment"):
         r = doc["ratios"]
         assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
+    # the building without furniture has fewer triangles than the shipped one
+    assert 0 < doc["rates"]["apartment_bare_rooms_triangles"] < doc["rates"]["apartment_triangles"]
 
 
 @pytest.mark.gl

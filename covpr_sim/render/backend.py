@@ -15,11 +15,13 @@ one, else the first hardware device, else Mesa's software device (llvmpipe); an 
 set is respected. The choice is passed to pyrender through ``EGL_DEVICE_ID`` and described by
 :func:`gl_device_description` (printed by the benchmarks).
 
-Mesa's llvmpipe (CPU rendering) gets ``LP_NUM_THREADS=0`` unless it is set already: its rasteriser
-threads cost more than they give on small frames with thousands of triangles, and the generator runs one
-rendering process per core anyway. ``benchmarks/generate_throughput.py`` gave 42 s for ``gibson_like`` with
-2 workers with it (docs/results/speed/generate_throughput_lp0.json) against 57 s without, in a run whose
-output was not kept. Pixels do not depend on it (tested).
+Mesa's llvmpipe (CPU rendering) gets ``LP_NUM_THREADS=0`` unless it is set already: it rasterises in the
+calling thread, so a process uses one core and the generator's worker processes (one per core) do not
+compete with rasteriser threads. It is not measurably faster: in paired runs of the generator
+(``benchmarks/generate_throughput.py --env "LP_NUM_THREADS=0;LP_NUM_THREADS=2"``,
+docs/results/speed/generate_env_lp_*.json) two rasteriser threads gave 0.98 [0.90, 1.07] (1 worker) and
+1.05 [0.99, 1.14] (2 workers) of the rate without. An earlier unpaired 42 s against 57 s was the shared
+machine's noise. Pixels do not depend on it (tested).
 
 The probe uses ctypes only, so choosing never imports OpenGL. A GL context belongs to the thread and
 process that made it: use one :class:`~covpr_sim.render.renderer.Renderer` per worker process (spawn).
