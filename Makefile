@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/scene_build.py
 	$(PY) benchmarks/generate_throughput.py
 	$(PY) benchmarks/png_encode.py
+	$(PY) benchmarks/render_beside_threads.py
 	$(PY) benchmarks/train_throughput.py
 	$(PY) benchmarks/retrieval.py
 	$(PY) benchmarks/simulator_fps.py

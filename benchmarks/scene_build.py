@@ -7,11 +7,12 @@ The renderer bakes its lighting and culls rooms hidden behind walls (``culling_s
 culling / FPS drawing every triangle, same renderer, same poses), and the same scene at 100 x 100
 (``fps_100px_vs_200px``) shows whether a frame's cost is in its pixels or in its triangles.
 
-Three what-ifs bound what is left: ``untiled_vs_box`` renders the scene built with every texture stretched
+What-ifs bound what is left: ``untiled_vs_box`` renders the scene built with every texture stretched
 once over its face instead of repeating every ``tile_m`` (the triangle count that shader-side texture
 repetition would give; not the shipped look), ``bare_rooms_vs_box`` the same building without its
 furniture (rooms, doors, fixtures, tiled as shipped: how much of the gap the furniture's triangles make),
-and ``offscreen_fps`` renders the full scene from cameras looking away from the building (every triangle
+``bare_untiled_vs_box`` without furniture and untiled (the least geometry this building can have), and
+``offscreen_fps`` renders the full scene from cameras looking away from the building (every triangle
 transformed and clipped, no pixel drawn: the cost of the vertex stage alone).
 
 Every loop of a family (and the box room's) is open at once and they run interleaved: each round renders
@@ -177,6 +178,8 @@ def main() -> int:
             with stretched_textures():
                 untiled_scene = build_mesh(lay)
             bare_scene = build_mesh(dataclasses.replace(lay, furniture=()))
+            with stretched_textures():
+                bare_untiled_scene = build_mesh(dataclasses.replace(lay, furniture=()))
             with contextlib.ExitStack() as opened:
                 def open_(sc, size=intr, pls=pls, **kw):
                     return opened.enter_context(Renderer(sc, size, lights=pls, robot_body=None, **kw))
@@ -190,6 +193,7 @@ def main() -> int:
                         "unlit": unlit,
                         "untiled": frames_job(open_(untiled_scene, cells=cells), poses, n),
                         "bare_rooms": frames_job(open_(bare_scene, cells=cells), poses, n),
+                        "bare_untiled": frames_job(open_(bare_untiled_scene, cells=cells), poses, n),
                         "offscreen": frames_job(open_(scene), away, n)}
                 t = interleaved(jobs, args.rounds)
             est = {
@@ -199,12 +203,14 @@ def main() -> int:
                 f"fps_100px_vs_200px_{family}": rate_ratio(t["100px"], t["ours"]),
                 f"untiled_vs_box_{family}": rate_ratio(t["untiled"], t["box"]),
                 f"bare_rooms_vs_box_{family}": rate_ratio(t["bare_rooms"], t["box"]),
+                f"bare_untiled_vs_box_{family}": rate_ratio(t["bare_untiled"], t["box"]),
             }
             for name, (v, lo, hi) in est.items():
                 ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = v, lo, hi
             box_fps.append(rate(t["box"]))
             for job, name in (("ours", "fps"), ("unlit", "unlit_fps"), ("no_culling", "no_culling_fps"),
                               ("100px", "100px_fps"), ("untiled", "untiled_fps"), ("bare_rooms", "bare_rooms_fps"),
+                              ("bare_untiled", "bare_untiled_fps"),
                               ("offscreen", "offscreen_fps")):
                 rates[f"{family}_{name}"] = rate(t[job])
             untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
@@ -212,6 +218,8 @@ def main() -> int:
             rates[f"{family}_untiled_triangles"] = untiled_tris
             bare_tris = sum(len(g.faces) for g in bare_scene.geometry.values())
             rates[f"{family}_bare_rooms_triangles"] = bare_tris
+            bare_untiled_tris = sum(len(g.faces) for g in bare_untiled_scene.geometry.values())
+            rates[f"{family}_bare_untiled_triangles"] = bare_untiled_tris
             rates[f"{family}_box_fps"] = box_fps[-1]
             rows.append([
                 family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
@@ -219,12 +227,15 @@ def main() -> int:
                 with_interval(est[f"procedural_vs_box_{family}"]), with_interval(est[f"procedural_vs_unlit_{family}"]),
                 with_interval(est[f"culling_speedup_{family}"]), with_interval(est[f"fps_100px_vs_200px_{family}"]),
                 f"{untiled_tris}: {with_interval(est[f'untiled_vs_box_{family}'])}",
-                f"{bare_tris}: {with_interval(est[f'bare_rooms_vs_box_{family}'])}", rates[f"{family}_offscreen_fps"],
+                f"{bare_tris}: {with_interval(est[f'bare_rooms_vs_box_{family}'])}",
+                f"{bare_untiled_tris}: {with_interval(est[f'bare_untiled_vs_box_{family}'])}",
+                rates[f"{family}_offscreen_fps"],
             ])
     rates["box_fps"] = float(np.mean(box_fps))
     headers = ["scene", "generate+mesh s", "glb export s", "triangles", "free space s", "box room FPS", "FPS",
                "vs box room", "vs unlit bare", "culling speed-up", "100 px / 200 px",
-               "what-if untiled: triangles: vs box", "what-if no furniture: triangles: vs box", "offscreen FPS"]
+               "what-if untiled: triangles: vs box", "what-if no furniture: triangles: vs box",
+               "what-if no furniture, untiled: triangles: vs box", "offscreen FPS"]
     print(f"machine: {machine_info()}")
     print(f"seeds per family: {args.seeds} (build columns; renders of seed 0); 200 x 200 unless noted; "
           f"{args.rounds} interleaved rounds of {args.block} frames per loop, ratios [95 % bootstrap interval over "

@@ -50,11 +50,19 @@ def test_scene_build_json_has_ratios_with_intervals(tmp_path):
     doc = run_benchmark("scene_build", tmp_path, "--seeds", "1", "--rounds", "2", "--block", "2",
                         "--families", "apartment")
     for name in ("procedural_vs_box_apartment", "procedural_vs_unlit_apartment", "untiled_vs_box_apartment",
-                 "bare_rooms_vs_box_apartment"):
+                 "bare_rooms_vs_box_apartment", "bare_untiled_vs_box_apartment"):
         r = doc["ratios"]
         assert r[f"{name}_lo"] <= r[name] <= r[f"{name}_hi"] and r[name] > 0
     # the building without furniture has fewer triangles than the shipped one
     assert 0 < doc["rates"]["apartment_bare_rooms_triangles"] < doc["rates"]["apartment_triangles"]
+
+
+@pytest.mark.gl
+def test_render_beside_threads_json(tmp_path):
+    doc = run_benchmark("render_beside_threads", tmp_path, "--rounds", "1", "--block", "2", "--switch-intervals", "0.005")
+    for name in ("gil_free", "png_encoder@0.005", "python@0.005", "scene_build@0.005"):
+        r = doc["ratios"]
+        assert r[f"{name}_vs_alone_lo"] <= r[f"{name}_vs_alone"] <= r[f"{name}_vs_alone_hi"]
 
 
 @pytest.mark.gl
