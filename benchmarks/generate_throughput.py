@@ -252,7 +252,7 @@ def main() -> None:
         variants = [v.strip() for v in args.env.split(";")]
         bad = [kv for v in variants for kv in v.split() if "=" not in kv]
         if bad or not all(variants):
-            sys.exit(f"--env: expected 'KEY=VALUE ...' variants separated by ';', got {args.env!r}")
+            ap.error(f"--env: expected 'KEY=VALUE ...' variants separated by ';', got {args.env!r}")
         workers = int(args.workers.split(",")[0])
         rates, ratios, same = env_rounds(args.spec, sets, workers, variants, args.rounds)
         write_results_json(args.json, "generate_env", rates, ratios, spec=args.spec, overrides=sets,
