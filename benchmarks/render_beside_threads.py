@@ -61,10 +61,11 @@ def companions(layout, frame) -> dict[str, Callable[[threading.Event], None]]:
             encode_rgb_png(frame.rgb)
             encode_depth_png(frame.depth_m)
 
-    def python(stop):
+    def python(stop):  # bytecode only: holds the GIL but for the switch interval
+        total = 0
         while not stop.is_set():
-            sum(range(10_000))  # noqa: B018 (a GIL-holding busy loop in small steps)
-            [i * i for i in range(1_000)]
+            for i in range(1_000):
+                total += i * i
 
     def scene_build(stop):
         while not stop.is_set():
