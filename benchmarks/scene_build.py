@@ -85,6 +85,10 @@ def stretched_textures():
         mesh.Builder.quads = quads
 
 
+def triangles(scene: trimesh.Scene) -> int:
+    return sum(len(g.faces) for g in scene.geometry.values())
+
+
 def frames_job(renderer, poses, block: int):
     """A job for :func:`common.interleaved`: render the next ``block`` poses (cycling) with a Renderer."""
     k = [0]
@@ -165,7 +169,7 @@ def main() -> int:
                 mesh.append(t2 - t1)
                 glb.append(t3 - t2)
                 fs.append(t4 - t3)
-                tris.append(sum(len(g.faces) for g in scene.geometry.values()))
+                tris.append(triangles(scene))
                 if seed == 0:
                     seed0 = (lay, scene, grid)
             # the first seed's renders, every loop beside the box room's, interleaved in rounds
@@ -175,11 +179,10 @@ def main() -> int:
             poses = [Pose(float(p[0]), float(p[1]), 1.0, k * math.pi / 3, 0.0) for k, p in enumerate(pick)]
             away = [Pose(1e3 + k, 0.0, 1.0, 0.0, 0.0) for k in range(len(poses))]  # the building is behind
             pls, cells, n = point_lights(lay.lights), cells_from_layout(lay), args.block
+            bare = dataclasses.replace(lay, furniture=())
             with stretched_textures():
-                untiled_scene = build_mesh(lay)
-            bare_scene = build_mesh(dataclasses.replace(lay, furniture=()))
-            with stretched_textures():
-                bare_untiled_scene = build_mesh(dataclasses.replace(lay, furniture=()))
+                untiled, bare_untiled = build_mesh(lay), build_mesh(bare)
+            whatifs = {"untiled": untiled, "bare_rooms": build_mesh(bare), "bare_untiled": bare_untiled}
             with contextlib.ExitStack() as opened:
                 def open_(sc, size=intr, pls=pls, **kw):
                     return opened.enter_context(Renderer(sc, size, lights=pls, robot_body=None, **kw))
@@ -191,9 +194,7 @@ def main() -> int:
                         "no_culling": frames_job(open_(scene), poses, n),
                         "100px": frames_job(open_(scene, CameraIntrinsics(100, 100, 90.0), cells=cells), poses, n),
                         "unlit": unlit,
-                        "untiled": frames_job(open_(untiled_scene, cells=cells), poses, n),
-                        "bare_rooms": frames_job(open_(bare_scene, cells=cells), poses, n),
-                        "bare_untiled": frames_job(open_(bare_untiled_scene, cells=cells), poses, n),
+                        **{k: frames_job(open_(sc, cells=cells), poses, n) for k, sc in whatifs.items()},
                         "offscreen": frames_job(open_(scene), away, n)}
                 t = interleaved(jobs, args.rounds)
             est = {
@@ -201,34 +202,25 @@ def main() -> int:
                 f"procedural_vs_unlit_{family}": rate_ratio(t["ours"], t["unlit"]),
                 f"culling_speedup_{family}": rate_ratio(t["ours"], t["no_culling"]),
                 f"fps_100px_vs_200px_{family}": rate_ratio(t["100px"], t["ours"]),
-                f"untiled_vs_box_{family}": rate_ratio(t["untiled"], t["box"]),
-                f"bare_rooms_vs_box_{family}": rate_ratio(t["bare_rooms"], t["box"]),
-                f"bare_untiled_vs_box_{family}": rate_ratio(t["bare_untiled"], t["box"]),
+                **{f"{k}_vs_box_{family}": rate_ratio(t[k], t["box"]) for k in whatifs},
             }
             for name, (v, lo, hi) in est.items():
                 ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = v, lo, hi
             box_fps.append(rate(t["box"]))
             for job, name in (("ours", "fps"), ("unlit", "unlit_fps"), ("no_culling", "no_culling_fps"),
-                              ("100px", "100px_fps"), ("untiled", "untiled_fps"), ("bare_rooms", "bare_rooms_fps"),
-                              ("bare_untiled", "bare_untiled_fps"),
-                              ("offscreen", "offscreen_fps")):
+                              ("100px", "100px_fps"), ("offscreen", "offscreen_fps"),
+                              *((k, f"{k}_fps") for k in whatifs)):
                 rates[f"{family}_{name}"] = rate(t[job])
-            untiled_tris = sum(len(g.faces) for g in untiled_scene.geometry.values())
             rates[f"{family}_triangles"] = tris[0]  # seed 0's, the one rendered
-            rates[f"{family}_untiled_triangles"] = untiled_tris
-            bare_tris = sum(len(g.faces) for g in bare_scene.geometry.values())
-            rates[f"{family}_bare_rooms_triangles"] = bare_tris
-            bare_untiled_tris = sum(len(g.faces) for g in bare_untiled_scene.geometry.values())
-            rates[f"{family}_bare_untiled_triangles"] = bare_untiled_tris
+            for k, sc in whatifs.items():
+                rates[f"{family}_{k}_triangles"] = triangles(sc)
             rates[f"{family}_box_fps"] = box_fps[-1]
             rows.append([
                 family, f"{np.mean(gen) + np.mean(mesh):.2f} (max {max(g + m for g, m in zip(gen, mesh, strict=True)):.2f})",
                 f"{np.mean(glb):.2f}", int(np.mean(tris)), f"{np.mean(fs):.2f}", box_fps[-1], rates[f"{family}_fps"],
                 with_interval(est[f"procedural_vs_box_{family}"]), with_interval(est[f"procedural_vs_unlit_{family}"]),
                 with_interval(est[f"culling_speedup_{family}"]), with_interval(est[f"fps_100px_vs_200px_{family}"]),
-                f"{untiled_tris}: {with_interval(est[f'untiled_vs_box_{family}'])}",
-                f"{bare_tris}: {with_interval(est[f'bare_rooms_vs_box_{family}'])}",
-                f"{bare_untiled_tris}: {with_interval(est[f'bare_untiled_vs_box_{family}'])}",
+                *(f"{triangles(sc)}: {with_interval(est[f'{k}_vs_box_{family}'])}" for k, sc in whatifs.items()),
                 rates[f"{family}_offscreen_fps"],
             ])
     rates["box_fps"] = float(np.mean(box_fps))
