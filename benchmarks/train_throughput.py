@@ -4,10 +4,11 @@ for fp32 and bf16 (``train.precision``).
 For each image size and precision a synthetic dataset is written (tests/synthetic_data.py), the loop's
 steps and bare steps are measured **in alternation**, pair after pair, and then one real epoch runs
 (``Trainer.run_epoch``: cache refresh, mining, batching, steps, logging, checkpoints):
-- bare step: fwd + bwd + Adam on random uint8 images of the loop's batch shape (B x (1 + 1 + negatives)),
-  same precision and memory format,
 - loop step: ``Trainer.train_step`` on the next batch (mining, gathering the cached images, fwd, loss, bwd,
-  Adam).
+  Adam). It skips the queries that violate no margin, so its batches hold anywhere from 0 to
+  B x (1 + 1 + negatives) images;
+- bare step, right after it: fwd + bwd + Adam on as many random uint8 images as that loop step used (none
+  after a loop step that skipped every query), same precision and memory format.
 On a shared machine the rate drifts by tens of percent within minutes; a bare step and the loop step next to
 it see the same machine, so their ratio is stable. ``steps_vs_bare`` = (loop images / loop seconds) /
 (bare images / bare seconds) over the pairs, with a 95 % bootstrap interval over pairs.
@@ -55,8 +56,9 @@ from covpr.training.trainer import Trainer  # noqa: E402
 
 
 class BareStep:
-    """fwd + bwd + Adam on one fixed random batch of the loop's shape, for the loop's own model (so both
-    share oneDNN's primitive cache and the machine's state); its own optimiser leaves the loop's untouched."""
+    """fwd + bwd + Adam on the first ``n`` images of one fixed random batch of the loop's largest shape, for
+    the loop's own model (so both share oneDNN's primitive cache and the machine's state); its own optimiser
+    leaves the loop's untouched."""
 
     def __init__(self, model, batch_images: int, size: int, precision: str) -> None:
         self.model, self.precision = model, precision
@@ -64,14 +66,16 @@ class BareStep:
         self.opt = torch.optim.Adam(model.parameters(), lr=0.0)  # lr 0: the loop's weights stay as trained
         self.x = prepare_images(torch.randint(0, 256, (batch_images, 3, size, size), dtype=torch.uint8), precision)
 
-    def __call__(self) -> int:
+    def __call__(self, n: int) -> int:
+        if n == 0:
+            return 0
         self.model.train()
         with autocast(self.precision, self.device):
-            d = self.model(self.x).float()
+            d = self.model(self.x[:n]).float()
         self.opt.zero_grad()
         d[:, :8].sum().backward()
         self.opt.step()
-        return len(self.x)
+        return n
 
 
 @torch.no_grad()
@@ -95,11 +99,15 @@ def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs:
     batches = iter(np.random.default_rng(0).permutation(np.resize(np.arange(len(tr.targets)), (pairs + 1) * bs))
                    .reshape(-1, bs))
 
-    def loop_step() -> int:
-        return tr.train_step(next(batches), db_cache, q_cache)["images"]
+    last = [0]  # images of the latest loop step: the bare step after it takes as many
 
+    def loop_step() -> int:
+        last[0] = tr.train_step(next(batches), db_cache, q_cache)["images"]
+        return last[0]
+
+    bare = BareStep(tr.model, per_step, size, prec)
     key = f"{size}px_{prec}"
-    table = interleaved({"bare": BareStep(tr.model, per_step, size, prec), "loop": loop_step}, pairs)
+    table = interleaved({"loop": loop_step, "bare": lambda: bare(last[0])}, pairs)
     t0 = time.perf_counter()
     rec = tr.run_epoch()
     epoch_s = time.perf_counter() - t0
@@ -108,7 +116,9 @@ def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs:
     loop = tuple(v * step_share for v in steps)
     rates = {f"bare_train_img_s_{key}": rate(table["bare"]), f"loop_steps_img_s_{key}": rate(table["loop"]),
              f"loop_epoch_img_s_{key}": rec["images"] / epoch_s,
-             f"epoch_step_share_{key}": step_share, f"cache_refresh_s_{key}": rec["cache_seconds"]}
+             f"epoch_step_share_{key}": step_share, f"cache_refresh_s_{key}": rec["cache_seconds"],
+             # the loop skips queries that do not violate the margin, so its batches can be smaller than bare's
+             f"loop_images_per_step_{key}": float(table["loop"][:, 0].mean())}
     ratios = {}
     for name, est in ((f"steps_vs_bare_{key}", steps), (f"train_vs_bare_{key}", loop)):
         ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = est
@@ -127,7 +137,8 @@ def measure(data: Path, run_dir: Path, size: int, prec: str, preset: str, pairs:
         emb = rate_ratio(t["embed"], t["bare"])
         name = f"embed_vs_bare_{size}px"
         ratios[name], ratios[f"{name}_lo"], ratios[f"{name}_hi"] = emb
-    row = [size, prec, cfg.model.layer, per_step, pairs, rates[f"bare_train_img_s_{key}"],
+    row = [size, prec, cfg.model.layer, f"{per_step} / {rates[f'loop_images_per_step_{key}']:.1f}", pairs,
+           rates[f"bare_train_img_s_{key}"],
            rates[f"loop_steps_img_s_{key}"], with_interval(steps), 100 * step_share, with_interval(loop), rec["cache_seconds"],
            rates[f"bare_infer_img_s_{key}"], with_interval(emb), peak_rss_mib()]
     return row, rates, ratios
@@ -171,7 +182,7 @@ def main() -> None:
     print(machine_info(with_torch=True))
     print(f"preset {args.preset}, single-agent training; bare and loop steps alternate ({pairs} pairs), "
           "[95 % bootstrap interval over pairs]; shared machine: compare within a run")
-    print(markdown_table(["px", "precision", "backbone", "imgs/step", "pairs", "bare train img/s", "loop step img/s",
+    print(markdown_table(["px", "precision", "backbone", "imgs/step (largest batch / loop mean)", "pairs", "bare train img/s", "loop step img/s",
                           "steps / bare", "epoch in steps %", "loop / bare", "cache refresh s", "bare infer img/s",
                           "embed / bare (fp32 eval)", "peak RSS MiB"], rows))
     print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()
