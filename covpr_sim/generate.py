@@ -14,13 +14,14 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from scenes.cache import KeptCache
 
 from . import __version__
 from .errors import UsageError
@@ -89,9 +90,9 @@ def render_units(spec: DatasetSpec, scene: Unit, num_db: int) -> list[Unit]:
 
 # --- work done inside workers ---------------------------------------------------------------------------
 
-_BUILT: dict[tuple, tuple[Any, Any]] = {}  # (spec sha, scene id, mesh dir) -> (asset, moved variant or None)
-_BUILT_KEPT = 2  # the scene rendering now and the next one, built ahead on the lookahead thread
-_BUILT_LOCK = threading.Lock()
+# (spec sha, scene id, mesh dir) -> (asset, moved variant or None); two kept: the scene rendering now and
+# the next one, built ahead on the lookahead thread
+_BUILT: KeptCache[tuple[Any, Any]] = KeptCache(2)
 _RUNTIME: dict[str, Any] = {}  # key, renderer (its GL context), placer: the scene whose render units run here
 
 
@@ -102,8 +103,7 @@ def release_cache() -> None:
     if old is not None:
         old.close()
     _RUNTIME.clear()
-    with _BUILT_LOCK:
-        _BUILT.clear()
+    _BUILT.clear()
 
 
 atexit.register(release_cache)
@@ -118,17 +118,11 @@ def _scene_build(spec: DatasetSpec, unit: Unit, mesh_base_dir: str):
     that scene's render units. Thread-safe: a serial run builds the next scene on the lookahead thread."""
     from .scene_asset import build_scene_asset, moved_variant
 
-    key = _scene_key(spec, unit, mesh_base_dir)
-    with _BUILT_LOCK:
-        built = _BUILT.get(key)
-    if built is None:
+    def build():
         asset = build_scene_asset(spec, unit.scene_id, unit.scene_index, mesh_base_dir)
-        built = (asset, moved_variant(asset, spec))
-        with _BUILT_LOCK:
-            while len(_BUILT) >= _BUILT_KEPT:
-                _BUILT.pop(next(iter(_BUILT)))
-            _BUILT[key] = built
-    return built
+        return asset, moved_variant(asset, spec)
+
+    return _BUILT.get_or_build(_scene_key(spec, unit, mesh_base_dir), build)
 
 
 def _scene_runtime(spec: DatasetSpec, unit: Unit, mesh_base_dir: str, db_xy: np.ndarray):

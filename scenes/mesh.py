@@ -13,7 +13,6 @@ splitting faces at tile boundaries. Same layout, same bytes: no randomness excep
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 import trimesh
@@ -21,6 +20,7 @@ from PIL import Image
 
 from .artwork import artwork_image
 from .atlas import AtlasEntry, pack
+from .cache import KeptCache
 from .generate import shared_material
 from .layout import FurnitureItem, SceneLayout
 from .materials import texture
@@ -66,24 +66,14 @@ class Atlas:
         return self.entries[("a", aid)]
 
 
-_ATLASES: dict[tuple, Atlas] = {}
-_ATLASES_KEPT = 2
-_ATLASES_LOCK = threading.Lock()  # scenes may be built on two threads (the generator's lookahead)
+_ATLASES: KeptCache[Atlas] = KeptCache(2)  # scenes may be built on two threads (the generator's lookahead)
 
 
 def atlas_for(layout: SceneLayout) -> Atlas:
     """The layout's atlas, reused while the same materials and artworks come again: a scene's variant with
     furniture moved (appearance change) has the same surfaces, and textures are most of a build's time."""
     key = (layout.spec.texture_size_px, tuple(layout.materials), tuple(layout.artworks))
-    with _ATLASES_LOCK:
-        atlas = _ATLASES.get(key)
-    if atlas is None:
-        atlas = Atlas(layout)
-        with _ATLASES_LOCK:
-            while len(_ATLASES) >= _ATLASES_KEPT:
-                _ATLASES.pop(next(iter(_ATLASES)))
-            _ATLASES[key] = atlas
-    return atlas
+    return _ATLASES.get_or_build(key, lambda: Atlas(layout))
 
 
 class Builder:
