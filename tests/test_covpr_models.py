@@ -142,3 +142,36 @@ def test_placenet_descriptor_shape_and_norm():
         d = net(imgs)
     assert d.shape == (2, 4 * 256)
     torch.testing.assert_close(d.norm(dim=1), torch.ones(2))
+
+
+class _Payload:
+    """A pickle that creates a folder when unpickled: what a planted file in the hub cache could run."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+        return (os.mkdir, (self.marker,))
+
+
+def test_planted_hub_cache_file_is_neither_run_nor_loaded(tmp_path, monkeypatch):
+    from covpr.models import backbone
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    planted = backbone.imagenet_weights_path()
+    assert planted.startswith(str(tmp_path))
+    import os
+    os.makedirs(os.path.dirname(planted))
+    marker = tmp_path / "payload_ran"
+    torch.save({"conv1.weight": _Payload(marker)}, planted)
+    with pytest.raises(UsageError, match="sha256"):
+        load_backbone_weights(ResNet18("layer3"), "imagenet")
+    assert not marker.exists()
+    # Even a file whose hash matched would be unpickled with weights_only=True: the payload cannot run.
+    with pytest.raises(UsageError, match="cannot read"):
+        backbone._load_state_file(planted, "model.weights = 'imagenet'")
+    assert not marker.exists()
+    with pytest.raises(UsageError, match="cannot read"):
+        load_backbone_weights(ResNet18("layer3"), planted)  # the same file given as a path
+    assert not marker.exists()

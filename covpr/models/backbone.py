@@ -11,6 +11,7 @@ Input: images ``(B, 3, H, W)`` float, normalised with the ImageNet mean and std 
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Mapping
 
@@ -102,26 +103,68 @@ class ResNet18(nn.Module):
         self.load_state_dict(keep, strict=True)
 
 
-def load_backbone_weights(net: ResNet18, weights: str) -> None:
-    """``weights``: "none" (random init), "imagenet" (torch.hub download, only when asked) or a file path
-    to a torchvision-layout state dict (loaded with ``weights_only=True``)."""
-    if weights == "none":
-        return
-    if weights == "imagenet":
-        try:
-            state = torch.hub.load_state_dict_from_url(IMAGENET_URL, progress=True, map_location="cpu")
-        except Exception as e:  # URLError, socket errors, HTTP errors: all mean "not available here"
+IMAGENET_SHA256_PREFIX = "f37072fd"
+"""The published hash of :data:`IMAGENET_URL`: torchvision names each weights file by the first 8 hex digits
+of its sha256, and ``torch.hub``'s ``check_hash`` checks exactly that prefix."""
+
+
+def imagenet_weights_path() -> str:
+    """Where torch.hub keeps the ImageNet weights (``$TORCH_HOME/hub/checkpoints/<file name>``)."""
+    return os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(IMAGENET_URL))
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _imagenet_state() -> Mapping[str, torch.Tensor]:
+    """The ImageNet ResNet18 weights, downloaded into the hub cache only when absent. The cached file is
+    trusted only after its sha256 matches the published prefix, and it is read with ``weights_only=True``,
+    so a file planted in the cache can neither run code nor be loaded in place of the real weights."""
+    path = imagenet_weights_path()
+    if not os.path.isfile(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        try:  # download_url_to_file writes a temporary file, checks the prefix, then renames: never half a file
+            torch.hub.download_url_to_file(IMAGENET_URL, path, hash_prefix=IMAGENET_SHA256_PREFIX, progress=True)
+        except Exception as e:  # URLError, socket and HTTP errors, a hash mismatch: all mean "not available here"
             raise UsageError(
                 f"model.weights = 'imagenet': could not download {IMAGENET_URL} ({type(e).__name__}: {e}); "
                 "use weights = 'none' or a local path to resnet18 weights"
             ) from None
+    digest = _sha256(path)
+    if not digest.startswith(IMAGENET_SHA256_PREFIX):
+        raise UsageError(f"model.weights = 'imagenet': {path} has sha256 {digest[:16]}..., expected the published "
+                         f"{IMAGENET_SHA256_PREFIX}...; delete the file to download it again")
+    return _load_state_file(path, "model.weights = 'imagenet'")
+
+
+def _load_state_file(path: str, what: str) -> Mapping[str, torch.Tensor]:
+    """A state dict from ``path``, unpickled with ``weights_only=True`` (tensors and containers only)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise UsageError(f"{what}: cannot read {path!r} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                         ) from None
+    if isinstance(state, Mapping) and "state_dict" in state:
+        state = state["state_dict"]
+    if not isinstance(state, Mapping):
+        raise UsageError(f"{what}: {path!r} holds a {type(state).__name__}, expected a state dict")
+    return state
+
+
+def load_backbone_weights(net: ResNet18, weights: str) -> None:
+    """``weights``: "none" (random init), "imagenet" (torch.hub download, only when asked; hash-checked) or a
+    file path to a torchvision-layout state dict. Every file is loaded with ``weights_only=True``."""
+    if weights == "none":
+        return
+    if weights == "imagenet":
+        state = _imagenet_state()
     else:
         if not os.path.isfile(weights):
             raise UsageError(f"model.weights: expected 'none', 'imagenet' or an existing file, got {weights!r}")
-        try:
-            state = torch.load(weights, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise UsageError(f"model.weights: cannot read {weights!r} ({e})") from None
-        if isinstance(state, Mapping) and "state_dict" in state:
-            state = state["state_dict"]
+        state = _load_state_file(weights, "model.weights")
     net.load_torchvision_state_dict(state)
