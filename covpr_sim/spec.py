@@ -48,9 +48,11 @@ class ScenesSpec:
     up_axis: Literal["auto", "y", "z"] = "auto"
     """Up axis of the external scans: "auto" tries both and keeps the one that gives a plausible interior
     (see docs/scenes.md); "y" for Y-up files (glTF's own convention), "z" for Z-up ones."""
-    max_step_m: float = 0.2
-    """Scans: the largest height step between walkable floor regions that still joins them (metres); ramps
-    up to 25 deg are walkable whatever this is."""
+    max_step_m: float = 0.25
+    """Scans: the largest height step between walkable floor regions that still joins them (metres, with
+    1 mm tolerance so a riser of exactly the limit joins whatever the file's number format); ramps up to
+    25 deg are walkable whatever this is. The default (``scenes.walkable.MAX_STEP_M``) clears ordinary stair
+    risers (up to about 0.2 m) and stays below seats and table tops."""
     storey: int | None = None
     """Scans with several storeys: which one to use (0 = lowest); None = the documented rule (the lowest
     storey with at least half the walkable area of the largest)."""
@@ -318,7 +320,58 @@ def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Dataset
     for m in spec.scenes.meshes:
         for p in resolve_mesh(base, m):
             _check(os.path.exists(p), "scenes.meshes", "paths of existing mesh files or folders", m)
+    if spec.scenes.meshes:
+        check_scans_disjoint(spec.scenes, base)
     return spec
+
+
+def _sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def check_scans_disjoint(scenes_spec: ScenesSpec, base_dir: str | os.PathLike) -> None:
+    """ConfigError (exit 2) when one mesh file serves two splits of ``scenes.meshes``: the same resolved
+    path (a symbolic link or a spelling such as ``./a.glb`` included) or the same bytes under another name.
+    Test results would leak from training otherwise. Only files of equal size are hashed, so large scans
+    cost a hash only when they may be copies."""
+    from scenes.errors import SpecError
+    from scenes.external import mesh_files
+
+    bounds = {"train": scenes_spec.train, "val": scenes_spec.val, "test": scenes_spec.test}
+    splits = [s for s, n in bounds.items() for _ in range(n)]
+    seen: dict[str, tuple[str, str]] = {}  # real path -> (split, as written)
+    by_size: dict[int, list[tuple[str, str, str]]] = {}  # size -> (real path, split, as written)
+    for entry, split in zip(scenes_spec.meshes, splits, strict=True):
+        try:
+            files = mesh_files(resolve_mesh(base_dir, entry))
+        except SpecError as e:
+            msg = str(e)
+            raise ConfigError("scenes.meshes: " + (msg[len("mesh: "):] if msg.startswith("mesh: ") else msg)) from None
+        for f in files:
+            shown = os.path.relpath(f, base_dir).replace(os.sep, "/")
+            real = os.path.realpath(f)
+            if real in seen and seen[real][0] != split:
+                other, first = seen[real]
+                raise ConfigError(f"scenes.meshes: {first!r} ({other}) and {shown!r} ({split}) are the same file: "
+                                  f"{split} results would leak from {other} (hint: use another scan for {split})")
+            seen.setdefault(real, (split, shown))
+            by_size.setdefault(os.path.getsize(real), []).append((real, split, shown))
+    for group in by_size.values():
+        if len({split for _, split, _ in group}) < 2:
+            continue
+        hashes: dict[str, tuple[str, str]] = {}
+        for real, split, shown in group:
+            digest = _sha256_file(real)
+            if digest in hashes and hashes[digest][0] != split:
+                other, first = hashes[digest]
+                raise ConfigError(f"scenes.meshes: {first!r} ({other}) and {shown!r} ({split}) have the same "
+                                  f"content (sha256 {digest[:12]}...): {split} results would leak from {other} "
+                                  f"(hint: use another scan for {split})")
+            hashes.setdefault(digest, (split, shown))
 
 
 def resolve_mesh(base_dir: str | os.PathLike, mesh: str | Sequence[str]) -> tuple[str, ...]:

@@ -31,7 +31,7 @@ from .frames import UP_AXES, up_to_world
 from .free_space import OccupancyGrid
 from .layout import Light
 from .lights import kelvin_to_rgb
-from .walkable import ImplausibleFloor, Walkable, analyse_walkable
+from .walkable import MAX_STEP_M, ImplausibleFloor, Walkable, analyse_walkable
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 UNDECODABLE = {"KHR_texture_basisu": "KTX2/Basis Universal textures",
@@ -329,7 +329,7 @@ def read_scene(sources, up_axis: str = "auto", light_intensity: float = 4.0, cam
 
 
 def load_external(sources, up_axis: str = "auto", robot_radius_m: float = 0.25, resolution_m: float = 0.05,
-                  camera_height_m: float = 1.0, max_step_m: float = 0.2, storey: int | None = None,
+                  camera_height_m: float = 1.0, max_step_m: float = MAX_STEP_M, storey: int | None = None,
                   light_intensity: float = 4.0) -> ExternalScene:
     """Load a scan (a file, a folder, or several) into the world frame with its free space (see the module
     docstring). SpecError (exit 2 on the CLI) for unreadable input or an implausible interior."""

@@ -1,6 +1,8 @@
 """Walkable floor of a scan: where a robot can stand, on which levels and storeys, and what was left out.
 
-Everything here works on the scan's triangles in a Z-up frame (metres), before any floor shift.
+Everything here works on the scan's triangles in a Z-up frame (metres), before any floor shift, rounded to
+0.1 mm (``COORD_DECIMALS``) so that one mesh gives one floor whether its file stores float32 (GLB) or
+decimal text (OBJ).
 
 1. **Surfaces.** Upward-facing triangles (normal within 25.8 deg of +Z, so ramps up to that slope count)
    are sampled finer than half a grid cell (:func:`surface_samples`); each grid cell keeps one *node* per distinct
@@ -10,8 +12,15 @@ Everything here works on the scan's triangles in a Z-up frame (metres), before a
    ``FLAT_FROM_M`` up, and no steep face from ``OBSTACLE_FROM_M`` up (steep faces are cut by horizontal
    planes every ``SLICE_PITCH_M``; lower ones, such as thresholds and step risers, do not block). So the
    floor under a low platform is covered and the platform's top is the walkable surface there.
+   A steep face next to a step up is the step's riser, not an obstacle: for a node, steep faces below the
+   top of the highest neighbouring surface within ``max_step_m`` (8-neighbouring cells, the node's own cell
+   included) do not block. Otherwise a riser whose cut lands in the lower cell would block the last lower
+   cell before the step, and whether it does would depend on where the slicing planes fall (the mesh's
+   lowest point) and on which side of a cell boundary the step lies: a hall with a 15 cm step split into
+   two storeys when its walls stood on the lower floor, and stayed one when they reached below it.
 3. **Regions.** Walkable nodes of 8-neighbouring cells are joined when their heights differ by at most
-   ``max_step_m``: a hall with a 15 cm step and a ramp is one region; a table top or an upper storey is not.
+   ``max_step_m`` (plus ``STEP_TOLERANCE_M``): a hall with a 15 cm step and a ramp is one region, whether its
+   walls stand on the lower floor or reach below it; a table top or an upper storey is not.
 4. **Storeys.** A region is a storey when its robot free space (eroded by the robot radius, largest
    8-connected part) has at least ``MIN_FREE_AREA_M2`` and it is not above most of the geometry (at least
    ``ROOF_ABOVE_FRACTION`` of the mesh area lies above it: the top of walls or a roof is not a floor).
@@ -52,6 +61,17 @@ MIN_FREE_AREA_M2 = 2.0
 ROOF_ABOVE_FRACTION = 0.10
 OPEN_FRACTION = 0.5
 CEILING_ABOVE_M = 1.8  # the ceiling is the lowest downward face at least this far above the floor
+COORD_DECIMALS = 4  # triangles are rounded to 0.1 mm before the analysis
+MAX_STEP_M = 0.25
+"""Default largest height step that joins walkable floor (metres). Ordinary stair risers are up to about
+0.2 m (building codes cap them at 0.18 to 0.20 m; old churches and scanned steps run a little higher), so a
+limit at 0.2 would sit on the commonest riser height and split ordinary stairs; 0.25 m clears them with
+room for scan noise and is still well below a chair seat or a table top (0.4 m and more), which stay
+separate regions."""
+STEP_TOLERANCE_M = 1e-3
+"""Heights within this of ``max_step_m`` still join (metres): a riser of exactly the limit must not fall on
+either side by float rounding (a GLB's float32 vertices and an OBJ's decimal text of one mesh did, and gave
+318 vs 411 m^2 of floor)."""
 
 
 class ImplausibleFloor(SpecError):
@@ -285,8 +305,29 @@ def _first_above(keys: np.ndarray, cell: np.ndarray, lo: np.ndarray, z0: float, 
     return out
 
 
+def _step_top(node_cell: np.ndarray, node_z: np.ndarray, shape: tuple[int, int], reach: float) -> np.ndarray:
+    """(N,) for each node (sorted by cell, then height): the highest node height in its 3 x 3 cell
+    neighbourhood (its own included) that is at most ``reach`` above it: the top of a step it can climb."""
+    h, w = shape
+    start = np.searchsorted(node_cell, np.arange(h * w))
+    count = np.bincount(node_cell, minlength=h * w)
+    r, c = np.divmod(node_cell, w)
+    top = node_z.copy()
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            rr, cc = r + dr, c + dc
+            ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            nb = np.where(ok, rr * w + cc, 0)
+            for s in range(int(count.max())):
+                m = ok & (s < count[nb])
+                zj = node_z[np.where(m, start[nb] + s, 0)]
+                m &= zj <= node_z + reach
+                top = np.where(m, np.maximum(top, zj), top)
+    return top
+
+
 def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_m: float = 0.05,
-                     camera_height_m: float = 1.0, max_step_m: float = 0.2, storey: int | None = None,
+                     camera_height_m: float = 1.0, max_step_m: float = MAX_STEP_M, storey: int | None = None,
                      name: str = "mesh") -> Walkable:
     """Walkable analysis of ``tris`` (F, 3, 3) float64, Z up, metres (see the module docstring).
 
@@ -294,6 +335,9 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     SpecError when ``storey`` is out of range.
     """
     res = float(resolution_m)
+    # one mesh, one floor: coordinates at 0.1 mm, so float32 (GLB) and decimal text (OBJ) of the same
+    # vertices land on the same side of every cell boundary and height limit
+    tris = np.round(np.asarray(tris, dtype=np.float64), COORD_DECIMALS)
     nz, area = _normals(tris)
     up = nz > NORMAL_UP
     if not up.any():
@@ -318,7 +362,8 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     # 2. clearance: flat samples (either side) plus steep faces cut by horizontal planes
     down_cell, down_z = surface_samples(tris[flat & ~up], g)
     hi_clear = camera_height_m + CLEAR_ABOVE_CAMERA_M
-    kmin = np.ceil((node_z + OBSTACLE_FROM_M - z0) / SLICE_PITCH_M).astype(np.int64)
+    reach = max_step_m + STEP_TOLERANCE_M
+    kmin = np.ceil((node_z + OBSTACLE_FROM_M - z0) / SLICE_PITCH_M - 1e-6).astype(np.int64)
     kmax = np.floor((node_z + hi_clear - z0) / SLICE_PITCH_M).astype(np.int64)
     need = np.zeros(int(kmax.max()) + 2, np.int64)
     np.add.at(need, kmin, 1)
@@ -328,8 +373,10 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     steep_cell = g.cells(steep_pts)
     flat_keys = _sorted_keys(np.concatenate([up_cell, down_cell]), np.concatenate([up_z, down_z]), z0, span)
     steep_keys = _sorted_keys(steep_cell, steep_pts[:, 2], z0, span)
+    # a step's riser (steep faces up to the top of a neighbouring surface within reach) does not block
+    steep_from = np.maximum(node_z + OBSTACLE_FROM_M - 1e-9, _step_top(node_cell, node_z, shape, reach) + 1e-3)
     clear = ~(_any_in(flat_keys, node_cell, node_z + FLAT_FROM_M, node_z + hi_clear, z0, span)
-              | _any_in(steep_keys, node_cell, node_z + OBSTACLE_FROM_M - 1e-9, node_z + hi_clear, z0, span))
+              | _any_in(steep_keys, node_cell, steep_from, node_z + hi_clear, z0, span))
     obst_cell = np.concatenate([up_cell, down_cell, steep_cell])
     obst_z = np.concatenate([up_z, down_z, steep_pts[:, 2]])
     node_cell, node_z = node_cell[clear], node_z[clear]
@@ -351,7 +398,7 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
         for s in range(int(count.max())):
             j = start[nb] + s
             m = ok & (s < count[nb])
-            m[m] &= np.abs(node_z[m] - node_z[j[m]]) <= max_step_m + 1e-9
+            m[m] &= np.abs(node_z[m] - node_z[j[m]]) <= reach
             rows.append(np.flatnonzero(m))
             cols.append(j[m])
     ri, ci = np.concatenate(rows), np.concatenate(cols)

@@ -1,5 +1,6 @@
 """Meshes the scan tests build themselves (Z up unless said otherwise, metres): rooms as folders of OBJ
-parts, vertex-coloured PLY, halls with a step and a ramp, two storeys, a ball, walls without a floor."""
+parts, vertex-coloured PLY, halls with a step and a ramp, two storeys, a ball, walls without a floor, a hall
+with a platform reached by stairs, a hall with a 15 cm step and walls standing on either level."""
 
 from __future__ import annotations
 
@@ -95,3 +96,36 @@ def ball(radius=3.0) -> trimesh.Trimesh:
 
 def walls_only(width=6.0, depth=4.0, height=3.2) -> trimesh.Trimesh:
     return trimesh.util.concatenate(walls(width, depth, height))
+
+
+def plane(width: float, depth: float, z: float, up: bool = True) -> trimesh.Trimesh:
+    """A single-sided rectangle centred on the origin at height z, facing up (or down)."""
+    v = np.array([[-width / 2, -depth / 2, z], [width / 2, -depth / 2, z], [width / 2, depth / 2, z],
+                  [-width / 2, depth / 2, z]])
+    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]] if up else [[0, 2, 1], [0, 3, 2]], process=False)
+
+
+def two_level_hall(top=1.0, riser=0.2, width=12.0, depth=6.0, headroom=3.0, stair_w=1.6) -> trimesh.Trimesh:
+    """A closed hall (ceiling ``top + headroom``): the floor at z = 0 for x < 0, a solid platform with its
+    top at ``top`` for x > (n - 1) x 0.3 m (n = top / riser), reached by a flight of n - 1 steps of exactly
+    ``riser`` (0.3 m treads, ``stair_w`` wide) along the y = -depth/2 wall, starting at x = 0."""
+    n = int(round(top / riser))
+    tread = 0.3
+    px = (n - 1) * tread
+    parts = [box([width, depth, 0.1], [0, 0, -0.05]),
+             box([width / 2 - px, depth, top], [(px + width / 2) / 2, 0, top / 2]),
+             box([width, depth, 0.1], [0, 0, top + headroom + 0.05])]
+    parts += [box([tread, stair_w, k * riser], [(k - 0.5) * tread, -depth / 2 + stair_w / 2, k * riser / 2])
+              for k in range(1, n)]
+    parts += walls(width, depth, top + headroom)
+    return trimesh.util.concatenate(parts)
+
+
+def step_hall(walls_z0: float, width=12.0, depth=8.0, height=3.0, step_m=0.15) -> trimesh.Trimesh:
+    """A closed hall whose floor is one upward plane at z = 0, with a solid ``step_m`` platform over the
+    half x > 0 (the step lies on a 5 cm cell boundary of the free-space grid) and walls from ``walls_z0``
+    (0: standing on the lower floor; below 0: reaching below it) to the ceiling."""
+    parts = [plane(width, depth, 0.0), box([width / 2, depth, step_m], [width / 4, 0, step_m / 2]),
+             plane(width, depth, height, up=False)]
+    parts += walls(width, depth, height - walls_z0, z0=walls_z0)
+    return trimesh.util.concatenate(parts)

@@ -25,7 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a SceneSpec field")
     p.add_argument("--up-axis", choices=("auto", "y", "z"), default="auto",
                    help="the scan's up axis; auto (default) tries both and keeps the plausible interior")
-    p.add_argument("--max-step", type=float, default=0.2, help="scans: largest step joining floor regions, metres")
+    p.add_argument("--max-step", type=float, default=None,
+                   help="scans: largest step joining floor regions, metres (default 0.25, "
+                   "scenes.walkable.MAX_STEP_M: clears ordinary stair risers)")
     p.add_argument("--storey", type=int, default=None, help="scans: storey to use (0 = lowest; default: the rule "
                    "in docs/scenes.md)")
     p.add_argument("--light-intensity", type=float, default=4.0,
@@ -140,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
 
         if args.set:
             raise UsageError("--set applies to procedural scenes (--family) only")
+        from scenes.walkable import MAX_STEP_M
+
+        if args.max_step is None:
+            args.max_step = MAX_STEP_M
         if not 0 <= args.max_step <= 1:
             raise UsageError(f"--max-step: expected metres in 0..1, got {args.max_step}")
         if not 0 <= args.light_intensity <= 100:
