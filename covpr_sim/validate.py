@@ -3,8 +3,11 @@
 Checks, in order: the manifest (format version, paths inside the folder, scene-disjoint splits); every
 listed file exists as a regular file inside the folder (not a symbolic link) with its sha256, and nothing
 unlisted lies beside them; the JSON-lines records parse, their counts match the manifest and they point at
-listed images; every image decodes with the spec's size (depth: 16-bit); every camera stands in its scene's free space; query groups are well formed
-(team size, agent order, distances that match the poses, an ego positive within the positive radius).
+listed images; every image decodes with the spec's size (depth: 16-bit); every camera stands in its scene's free space,
+``camera.height_m`` above the floor under it (the scene's ``free_space.npz`` ``floor_z_m``, or z = 0 where
+it has none), within ``CAMERA_Z_TOLERANCE_M``: a camera at the main floor's height over a raised level is
+under or inside geometry; query groups are well formed (team size, agent order, distances that match the
+poses, an ego positive within the positive radius).
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ from .records import (
 from .spec import spec_from_data
 
 MAX_PROBLEMS = 50
+CAMERA_Z_TOLERANCE_M = 0.05
+"""How far a camera may sit from ``camera.height_m`` above the floor under it (metres): the generator puts it
+there to 0.1 mm; the slack accepts scan floors a few centimetres uneven in datasets written before cameras
+followed the local floor, and no camera under a raised level or a step (10 cm and more)."""
 
 
 def _linked(root: Path, rel: str) -> bool:
@@ -76,15 +83,34 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
                 return problems
 
     intr = spec.camera.intrinsics
-    free_cache: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+    free_cache: dict[str, tuple[np.ndarray, np.ndarray, float, np.ndarray | None]] = {}
+    height = spec.camera.height_m
 
-    def pose_free(scene_id: str, x: float, y: float) -> bool:
+    def cell(scene_id: str, x: float, y: float) -> tuple[int, int] | None:
         if scene_id not in free_cache:
             with np.load(root / FREE_SPACE_NPZ.format(scene_id=scene_id)) as z:
-                free_cache[scene_id] = (z["free"], np.asarray(z["origin_xy_m"], float), float(z["resolution_m"]))
-        free, origin, res = free_cache[scene_id]
+                floor = np.asarray(z["floor_z_m"], np.float32) if "floor_z_m" in z.files else None
+                free_cache[scene_id] = (z["free"], np.asarray(z["origin_xy_m"], float), float(z["resolution_m"]),
+                                        floor)
+        free, origin, res, _ = free_cache[scene_id]
         c, r = int(math.floor((x - origin[0]) / res)), int(math.floor((y - origin[1]) / res))
-        return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+        return (r, c) if 0 <= r < free.shape[0] and 0 <= c < free.shape[1] else None
+
+    def pose_free(scene_id: str, x: float, y: float) -> bool:
+        rc = cell(scene_id, x, y)
+        return rc is not None and bool(free_cache[scene_id][0][rc])
+
+    def pose_height(scene_id: str, pose) -> str | None:
+        """None when the camera stands camera.height_m above the floor under it (a free pose), else why not."""
+        rc = cell(scene_id, pose.x_m, pose.y_m)
+        floor_grid = free_cache[scene_id][3]
+        floor = 0.0 if floor_grid is None or rc is None else float(floor_grid[rc])
+        if not math.isfinite(floor) or abs(pose.z_m - (floor + height)) <= CAMERA_Z_TOLERANCE_M:
+            return None
+        where = ("below the floor under it: under or inside geometry" if pose.z_m <= floor else
+                 "under or inside geometry" if pose.z_m < floor + height - CAMERA_Z_TOLERANCE_M else "too high")
+        return (f"camera at z = {pose.z_m:g} m, but camera.height_m = {height:g} m above the floor under it "
+                f"(z = {floor:.3f} m, free_space.npz) is z = {floor + height:.3f} m ({where})")
 
     def check_image(rel: str, depth: bool) -> str | None:
         if rel not in manifest.files:
@@ -122,6 +148,8 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
                 msgs.append(f"{split}/database {f.frame_id}: scene {f.scene_id!r} is not in split {split!r}")
             elif not pose_free(f.scene_id, f.pose.x_m, f.pose.y_m):
                 msgs.append(f"{split}/database {f.frame_id}: pose outside free space")
+            elif (why := pose_height(f.scene_id, f.pose)) is not None:
+                msgs.append(f"{split}/database {f.frame_id}: {why}")
             if f.frame_id in ids:
                 msgs.append(f"{split}/database {f.frame_id}: duplicate frame id")
             ids.add(f.frame_id)
@@ -150,6 +178,8 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
                 for a in g.agents:
                     if not pose_free(g.scene_id, a.pose.x_m, a.pose.y_m):
                         msgs.append(f"{where}: agent {a.agent} outside free space")
+                    elif (why := pose_height(g.scene_id, a.pose)) is not None:
+                        msgs.append(f"{where}: agent {a.agent} {why}")
                 xy = np.asarray(db_xy.get(g.scene_id, []), dtype=float).reshape(-1, 2)
                 if len(xy) == 0 or np.hypot(*(xy - [e.x_m, e.y_m]).T).min() > radius + 1e-6:
                     msgs.append(f"{where}: no database image within {radius} m of the ego")

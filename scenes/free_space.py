@@ -70,6 +70,19 @@ class OccupancyGrid:
         out[ok] = self.free[rc[ok, 0], rc[ok, 1]]
         return out
 
+    def floor_at(self, xy: np.ndarray) -> np.ndarray:
+        """xy: (P, 2) metres -> (P,) float64, the floor height under each point: 0 everywhere when the grid has
+        no ``floor_z_m`` (a flat floor at z = 0), else the cell's value (NaN outside the grid or off the free
+        space, where no floor height is kept)."""
+        p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self.floor_z_m is None:
+            return np.zeros(len(p))
+        rc = self.world_to_cell(p)
+        ok = self._inside(rc)
+        out = np.full(len(p), np.nan)
+        out[ok] = self.floor_z_m[rc[ok, 0], rc[ok, 1]]
+        return out
+
     def free_xy(self) -> np.ndarray:
         """(F, 2) metres: centres of all free cells, row-major order."""
         return self.cell_to_world(np.argwhere(self.free))

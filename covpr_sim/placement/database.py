@@ -8,11 +8,13 @@ import numpy as np
 
 from ..records import Pose
 from ..spec import CameraSpec, DatabaseSpec
+from .floor import camera_z
 
 
 def grid_poses(grid, spec: DatabaseSpec, camera: CameraSpec, rng: np.random.Generator) -> list[Pose]:
     """Lattice positions (spacing ``spec.spacing_m``, random per-scene offset) that lie in free space,
-    each with ``spec.headings`` evenly spaced yaws (random per-scene phase). Order: y, then x, then yaw."""
+    each with ``spec.headings`` evenly spaced yaws (random per-scene phase). Order: y, then x, then yaw.
+    Cameras stand ``camera.height_m`` above the floor under them (:func:`.floor.camera_z`)."""
     free = grid.free
     h, w = free.shape
     res = grid.resolution_m
@@ -26,7 +28,7 @@ def grid_poses(grid, spec: DatabaseSpec, camera: CameraSpec, rng: np.random.Gene
     xy = xy[grid.is_free(xy)]
     yaws = [math.remainder(phase + 2 * math.pi * k / spec.headings, 2 * math.pi) for k in range(spec.headings)]
     pitch = math.radians(camera.pitch_deg)
-    return [Pose(float(x), float(y), camera.height_m, round(yaw, 6), pitch)
+    return [Pose(float(x), float(y), camera_z(grid, float(x), float(y), camera.height_m), round(yaw, 6), pitch)
             for x, y in xy for yaw in yaws]
 
 
@@ -58,9 +60,21 @@ def trajectory_poses(grid, spec: DatabaseSpec, camera: CameraSpec, rng: np.rando
         for k in range(len(pts)):
             d = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
             yaw = math.atan2(d[1], d[0]) if np.any(d) else 0.0
-            poses.append(Pose(round(float(pts[k, 0]), 4), round(float(pts[k, 1]), 4), camera.height_m,
-                              round(yaw, 6), pitch))
+            x, y = round(float(pts[k, 0]), 4), round(float(pts[k, 1]), 4)
+            poses.append(Pose(x, y, _trajectory_z(grid, x, y, camera.height_m), round(yaw, 6), pitch))
     return poses
+
+
+def _trajectory_z(grid, x: float, y: float, height_m: float) -> float:
+    """Camera z at a resampled trajectory point; a point cut across a free-space corner (between two free
+    cells) takes the floor of the nearest free cell."""
+    z = camera_z(grid, x, y, height_m)
+    if z == z:  # not NaN
+        return z
+    cells = np.argwhere(grid.free)
+    xy = grid.cell_to_world(cells)
+    rc = cells[int(np.argmin(np.hypot(xy[:, 0] - x, xy[:, 1] - y)))]
+    return round(float(grid.floor_z_m[rc[0], rc[1]]) + height_m, 4)
 
 
 def shortest_path(grid, a_xy: np.ndarray, b_xy: np.ndarray) -> list[np.ndarray]:

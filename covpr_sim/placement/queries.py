@@ -1,7 +1,8 @@
 """Query groups: an ego robot and its collaborators, placed and rendered together.
 
 Placement honours the spec exactly or fails loudly:
-- every camera stands in free space for the robot radius (in the moved variant too, when it is used);
+- every camera stands in free space for the robot radius (in the moved variant too, when it is used),
+  ``camera.height_m`` above the floor under it (:mod:`.floor`: scans with levels raise it);
 - robots keep 2 x radius + 5 cm between their centres (bodies never overlap);
 - each collaborator's distance to the ego (Euclidean or geodesic) lies in the group's range;
 - ``visible`` / ``occluded``: the ego sees all / none of the collaborators' bodies in the final images;
@@ -24,6 +25,7 @@ from ..appearance import AppearanceDraw, draw_appearance, occluder_xy
 from ..geometry import forward_vector, yaw_towards
 from ..records import Pose
 from ..spec import DatasetSpec
+from .floor import camera_z
 from .visibility import MIN_VISIBLE_POINTS, overlap_fraction, sees_matrix, visible_points
 
 CLEARANCE_M = 0.05
@@ -125,7 +127,8 @@ class GroupPlacer:
         ego_idx = np.flatnonzero(self.ego_ok)
         for _ in range(qs.max_tries):
             exy = self.cell_xy[ego_idx[rng.integers(len(ego_idx))]]
-            ego = Pose(round(float(exy[0]), 4), round(float(exy[1]), 4), spec.camera.height_m,
+            ex, ey = round(float(exy[0]), 4), round(float(exy[1]), 4)
+            ego = Pose(ex, ey, camera_z(self.grid, ex, ey, spec.camera.height_m),
                        round(float(rng.uniform(-math.pi, math.pi)), 6), pitch)
             # the distance range needs short paths only; a collaborator farther by path is looked up in full below
             geo = self.grid.geodesic_from(exy[None], limit_m=hi + GEODESIC_MARGIN_M) if team > 1 else None
@@ -211,7 +214,8 @@ class GroupPlacer:
                     yaw = rng.uniform(-math.pi, math.pi)
                 else:
                     yaw = yaw_towards(xy, target[:2]) + rng.uniform(-jitter, jitter)
-                p = Pose(round(float(xy[0]), 4), round(float(xy[1]), 4), ego.z_m,
+                px, py = round(float(xy[0]), 4), round(float(xy[1]), 4)
+                p = Pose(px, py, camera_z(self.grid, px, py, spec.camera.height_m),
                          round(math.remainder(float(yaw), 2 * math.pi), 6), ego.pitch_rad)
                 if qs.visibility != "any":
                     seen = self._ego_sees(ego, ego_depth, p)
@@ -225,9 +229,9 @@ class GroupPlacer:
         return poses
 
     def _ego_sees(self, ego: Pose, ego_depth: np.ndarray, other: Pose) -> bool:
-        from ..render.renderer import floor_pose
+        from ..render.renderer import body_pose
 
-        m = floor_pose(other.x_m, other.y_m, other.yaw_rad)
+        m = body_pose(other, self.spec.camera.height_m)
         pts = self.body_points @ m[:3, :3].T + m[:3, 3]
         return int(visible_points(pts, ego, ego_depth, self.intr).sum()) >= MIN_VISIBLE_POINTS
 
@@ -244,7 +248,10 @@ class GroupPlacer:
                 continue  # would stand inside a wall or furniture
             if any(math.hypot(xy[0] - o.x_m, xy[1] - o.y_m) < min_sep for o in poses):
                 continue
-            occluders.append((round(xy[0], 4), round(xy[1], 4), round(float(rng.uniform(-math.pi, math.pi)), 6)))
+            occ = (round(xy[0], 4), round(xy[1], 4), round(float(rng.uniform(-math.pi, math.pi)), 6))
+            if grid_q.floor_z_m is not None:  # a scan: the person stands on the floor there
+                occ += (float(grid_q.floor_at(np.array([xy]))[0]),)
+            occluders.append(occ)
         from ..render.view import Appearance, render_view
 
         look = Appearance(app.light_scale, app.light_tint, variant == "moved", tuple(occluders))
@@ -253,7 +260,7 @@ class GroupPlacer:
             res = render_view(self.renderer, poses, k, look, bodies=spec.robots.bodies)
             rgbs.append(res.rgb)
             depths.append(res.depth_m)
-        sees = sees_matrix(poses, depths, self.body_points, self.intr)
+        sees = sees_matrix(poses, depths, self.body_points, self.intr, spec.camera.height_m)
         vis = spec.queries.visibility
         if vis != "any" and len(poses) > 1:
             ego_row = sees[0][1:]

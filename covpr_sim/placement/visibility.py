@@ -43,20 +43,24 @@ def visible_points(points_world: np.ndarray, pose: Pose, depth_m: np.ndarray, in
 
 def sees_row(
     i: int, poses: Sequence[Pose], depth_m: np.ndarray, body_points: np.ndarray, intr: CameraIntrinsics,
+    camera_height_m: float | None = None,
 ) -> tuple[bool, ...]:
     """(N+1,) ``row[j]``: agent i's camera sees agent j's body (``row[i]`` is False).
 
     depth_m : (H, W) float32 rendered from ``poses[i]`` with the other bodies drawn.
     body_points : (P, 3) body surface samples in the robot frame (origin on the floor under the camera).
+    camera_height_m : the camera's height above the floor on a robot: bodies stand that far below their
+                      camera poses, on the local floor (the renderer's rule). None: every body stands on
+                      z = 0 (procedural floors only).
     """
-    from ..render.renderer import floor_pose  # geometry of the drawn bodies: one definition
+    from ..render.renderer import body_pose, floor_pose  # geometry of the drawn bodies: one definition
 
     row = []
     for j, p in enumerate(poses):
         if j == i:
             row.append(False)
             continue
-        m = floor_pose(p.x_m, p.y_m, p.yaw_rad)
+        m = floor_pose(p.x_m, p.y_m, p.yaw_rad) if camera_height_m is None else body_pose(p, camera_height_m)
         pts = body_points @ m[:3, :3].T + m[:3, 3]
         row.append(bool(visible_points(pts, poses[i], depth_m, intr).sum() >= MIN_VISIBLE_POINTS))
     return tuple(row)
@@ -64,13 +68,14 @@ def sees_row(
 
 def sees_matrix(
     poses: Sequence[Pose], depths: Sequence[np.ndarray], body_points: np.ndarray, intr: CameraIntrinsics,
+    camera_height_m: float | None = None,
 ) -> tuple[tuple[bool, ...], ...]:
     """(N+1, N+1) ``sees[i][j]``: agent i's camera sees agent j's body in view and in line of sight.
 
     poses / depths : per agent, depth rendered from that agent with the other bodies drawn.
-    body_points : as in :func:`sees_row`.
+    body_points, camera_height_m : as in :func:`sees_row`.
     """
-    return tuple(sees_row(i, poses, depths[i], body_points, intr) for i in range(len(poses)))
+    return tuple(sees_row(i, poses, depths[i], body_points, intr, camera_height_m) for i in range(len(poses)))
 
 
 def overlap_fraction(

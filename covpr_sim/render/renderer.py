@@ -155,18 +155,27 @@ def _gl_camera_pose(pose: Pose) -> np.ndarray:
     return m
 
 
-def floor_pose(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
-    """(4, 4) world-from-body for an upright body standing on the floor at (x, y), rotated by yaw."""
+def floor_pose(x_m: float, y_m: float, yaw_rad: float, floor_z_m: float = 0.0) -> np.ndarray:
+    """(4, 4) world-from-body for an upright body standing on the floor at (x, y) (at height ``floor_z_m``:
+    scans with levels), rotated by yaw."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     m = np.eye(4)
     m[:2, :2] = [[c, -s], [s, c]]
     m[:2, 3] = (x_m, y_m)
+    m[2, 3] = floor_z_m
     return m
 
 
-def _robot_pose(pose: Pose) -> np.ndarray:
-    """(4, 4) world-from-robot for a camera pose."""
-    return floor_pose(pose.x_m, pose.y_m, pose.yaw_rad)
+def body_pose(pose: Pose, camera_height_m: float) -> np.ndarray:
+    """(4, 4) world-from-robot for a camera pose: the body stands on the floor ``camera_height_m`` below the
+    camera (the local floor of a scan with levels; z = 0 on procedural floors)."""
+    return floor_pose(pose.x_m, pose.y_m, pose.yaw_rad, pose.z_m - camera_height_m)
+
+
+def occluder_pose(occluder: Sequence[float]) -> np.ndarray:
+    """(4, 4) world-from-body of an occluder (x_m, y_m, yaw_rad) on the floor at z = 0, or (x_m, y_m, yaw_rad,
+    floor_z_m) on a scan's local floor."""
+    return floor_pose(*occluder)
 
 
 def scene_items(scene: trimesh.Scene | trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh, np.ndarray]]:
@@ -310,7 +319,8 @@ class Renderer:
     ambient, fill_intensity : the ambient term and the fixed fill light of the baking.
     robot_body : body drawn for the robot poses passed to :meth:`render`; ``None`` draws no bodies.
     max_occluders : person-sized occluder slots (``render(occluders=...)``); 0 = none.
-    camera_height_m : height of the camera above the floor on a robot (sets the mast length).
+    camera_height_m : height of the camera above the floor on a robot (sets the mast length; a body stands
+                 this far below its camera pose, on the local floor).
     double_sided : draw back faces too (for external scans whose walls are single-sided).
     cells      : rooms and door openings for portal culling (:mod:`.culling`; procedural buildings:
                  ``cells_from_layout(layout)``); None draws every triangle. Pixels are the same either way.
@@ -336,6 +346,7 @@ class Renderer:
         cells: Cells | None = None,
     ) -> None:
         self.intrinsics = intrinsics
+        self.camera_height_m = float(camera_height_m)
         self.cells = cells
         self._culled: dict[str, list[_CulledPrimitive]] = {}  # variant -> its static primitives, when culling
         self._items = scene_items(scene)
@@ -416,8 +427,10 @@ class Renderer:
         g = np.r_[frame_gain(scale, tint), 1.0]
         for mat, base in self._tinted:
             mat.baseColorFactor = base * g
-        bodies = [(self._robot_nodes[k], (p.x_m, p.y_m, 1.0)) for k, p in enumerate(robots)]
-        bodies += [(self._occluder_nodes[k], (x, y, 1.0)) for k, (x, y, _) in enumerate(occluders)]
+        h = self.camera_height_m
+        bodies = [(self._robot_nodes[k], (p.x_m, p.y_m, (p.z_m - h) + 1.0)) for k, p in enumerate(robots)]
+        bodies += [(self._occluder_nodes[k], (o[0], o[1], (o[3] if len(o) > 3 else 0.0) + 1.0))
+                   for k, o in enumerate(occluders)]
         for node, xyz in bodies:
             f = np.r_[g[:3] * self.lighting.body_gain(xyz), 1.0]
             for prim in node.mesh.primitives:
@@ -434,11 +447,11 @@ class Renderer:
         for k, node in enumerate(self._robot_nodes):
             node.mesh.is_visible = k < len(robots)
             if k < len(robots):
-                self._scene.set_pose(node, _robot_pose(robots[k]))
+                self._scene.set_pose(node, body_pose(robots[k], self.camera_height_m))
         for k, node in enumerate(self._occluder_nodes):
             node.mesh.is_visible = k < len(occluders)
             if k < len(occluders):
-                self._scene.set_pose(node, floor_pose(*occluders[k]))
+                self._scene.set_pose(node, occluder_pose(occluders[k]))
 
     # -- rendering ---------------------------------------------------------------------------------------
     def render(
@@ -456,7 +469,8 @@ class Renderer:
         """Render one view.
 
         robots    : camera poses of the other robots whose bodies are drawn.
-        occluders : (x_m, y_m, yaw_rad) of person-sized occluders standing on the floor.
+        occluders : (x_m, y_m, yaw_rad) of person-sized occluders standing on the floor at z = 0, or
+                    (x_m, y_m, yaw_rad, floor_z_m) on a scan's local floor.
         light_scale, light_tint : multiply every light (appearance change).
         variant   : which version of the static scene to show (:meth:`add_variant`).
         """
@@ -507,7 +521,7 @@ class Renderer:
         for k, node in enumerate(robot_nodes):
             node.mesh.is_visible = k < len(robots)
             if k < len(robots):
-                s.set_pose(node, _robot_pose(robots[k]))
+                s.set_pose(node, body_pose(robots[k], self.camera_height_m))
         color, _ = self._gl.render(s, flags=self._flags | pyrender.RenderFlags.SEG, seg_node_map=seg)
         c = color[..., :3].astype(np.int32)
         return (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..geometry import camera_from_world
 from ..records import CameraIntrinsics, Pose
-from .renderer import ROBOT_INSTANCE_BASE, Renderer, RenderResult, floor_pose
+from .renderer import ROBOT_INSTANCE_BASE, Renderer, RenderResult, body_pose
 
 MOVED_VARIANT = "moved"
 """Name of the renderer variant that shows the scene with furniture moved (``Renderer.add_variant``)."""
@@ -28,7 +28,8 @@ class Appearance:
     light_scale : factor on every light (1 = as built).
     tint        : (3,) RGB factor on every light colour ((1, 1, 1) = white).
     moved       : show the variant of the scene with furniture moved (:data:`MOVED_VARIANT`).
-    occluders   : (x_m, y_m, yaw_rad) of person-sized occluders standing on the floor, world frame.
+    occluders   : (x_m, y_m, yaw_rad) of person-sized occluders standing on the floor at z = 0, world frame,
+                  or (x_m, y_m, yaw_rad, floor_z_m) on a scan's local floor.
     """
 
     light_scale: float = 1.0
@@ -44,8 +45,9 @@ class Appearance:
         if len(tint) != 3 or not all(math.isfinite(c) and c >= 0 for c in tint):
             raise ValueError(f"tint: expected three factors >= 0 (R, G, B), got {self.tint!r}")
         occ = tuple(tuple(float(v) for v in o) for o in self.occluders)
-        if any(len(o) != 3 or not all(math.isfinite(v) for v in o) for o in occ):
-            raise ValueError(f"occluders: expected (x_m, y_m, yaw_rad) triples, got {self.occluders!r}")
+        if any(len(o) not in (3, 4) or not all(math.isfinite(v) for v in o) for o in occ):
+            raise ValueError(f"occluders: expected (x_m, y_m, yaw_rad) or (x_m, y_m, yaw_rad, floor_z_m), got "
+                             f"{self.occluders!r}")
         object.__setattr__(self, "light_scale", scale)
         object.__setattr__(self, "tint", tint)
         object.__setattr__(self, "moved", bool(self.moved))
@@ -84,7 +86,7 @@ def bodies_in_view(renderer: Renderer, poses: Sequence[Pose], k: int) -> list[in
     out = []
     for j, p in enumerate(poses):
         if j != k:
-            m = floor_pose(p.x_m, p.y_m, p.yaw_rad)
+            m = body_pose(p, renderer.camera_height_m)
             if box_in_view(poses[k], renderer.intrinsics, corners @ m[:3, :3].T + m[:3, 3]):
                 out.append(j)
     return out

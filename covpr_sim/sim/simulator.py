@@ -2,7 +2,9 @@
 
 Conventions (world frame Z up, metres, yaw counter-clockwise from +X, depth along the optical axis) are
 those of :mod:`covpr_sim.records`. Robots are upright discs of ``robot_radius_m`` whose camera stands
-``camera_height_m`` above the floor; a robot's pose is its camera's pose. Free space is the scene's
+``camera_height_m`` above the floor under it (on a scan with levels, the local floor: a pose's ``z_m`` is
+that floor's height plus the camera height, :meth:`Simulator.camera_z`); a robot's pose is its camera's
+pose, and its body stands on that floor. Free space is the scene's
 occupancy grid for that radius (where a robot *centre* may stand). Every view is rendered by
 :func:`covpr_sim.render.view.render_view`, the function the dataset generator renders with.
 
@@ -110,7 +112,8 @@ class Simulator:
     camera_height_m, pitch_deg : camera height above the floor and pitch (degrees, positive looks up).
     robot_radius_m  : robot footprint radius; free space is computed for it.
     up_axis         : the scan's up axis: "auto" (try both, keep the plausible interior), "y" or "z".
-                      Cameras stand ``camera_height_m`` above the scan's main floor (z = 0), as in datasets.
+                      Cameras stand ``camera_height_m`` above the local floor (a scan's main floor is z = 0,
+                      its raised levels higher), as in datasets; robots climb steps as they drive.
     bodies          : draw the other robots' bodies in each view.
     instance        : also render instance ids in every observation (an extra pass).
     appearance      : the spec knobs that build the moved-furniture variant (``move_fraction``,
@@ -202,9 +205,28 @@ class Simulator:
         """The :class:`covpr_sim.render.view.Appearance` applied to every view."""
         return self._appearance
 
+    def camera_z(self, x_m: float, y_m: float) -> float:
+        """World z of a robot's camera at (x, y): ``camera_height_m`` above the floor there (exactly
+        ``camera_height_m`` on procedural scenes, whose floor is z = 0). SimulatorError outside free space."""
+        z = self._camera_z(float(x_m), float(y_m))
+        if not math.isfinite(z):
+            raise SimulatorError(f"x_m, y_m: ({x_m:.3f}, {y_m:.3f}) m is not in free space, so it has no floor height")
+        return z
+
+    def _camera_z(self, x: float, y: float) -> float:
+        """The scene's floor (the moved variant's where moved furniture freed the cell) plus the camera
+        height; NaN off both free spaces."""
+        from ..placement.floor import camera_z
+
+        z = camera_z(self.scene.free, x, y, self.camera_height_m)
+        if not math.isfinite(z) and self._free is not self.scene.free:
+            z = camera_z(self._free, x, y, self.camera_height_m)
+        return z
+
     def set_pose(self, i: int, pose: Pose) -> None:
         """Put robot ``i`` at ``pose``; refused (SimulatorError) outside free space or overlapping another
-        robot or an occluder. ``pose.z_m`` must be the camera height; the pose is kept exactly as given."""
+        robot or an occluder. ``pose.z_m`` must be the camera height above the floor there
+        (:meth:`camera_z`, within 0.1 mm); the pose is kept exactly as given."""
         i = self._index(i)
         self._check_pose(i, pose)
         self._poses[i] = pose
@@ -227,14 +249,17 @@ class Simulator:
         where = f"robots[{i}].pose"
         if not isinstance(pose, Pose):
             raise SimulatorError(f"{where}: expected a covpr_sim.records.Pose, got {type(pose).__name__}")
-        if abs(pose.z_m - self.camera_height_m) > 1e-6:
-            raise SimulatorError(f"{where}.z_m: every robot's camera stands at camera_height_m = "
-                                 f"{self.camera_height_m:g} m, got {pose.z_m:g}")
         if abs(pose.pitch_rad) > MAX_PITCH_RAD + 1e-12:
             raise SimulatorError(f"{where}.pitch_rad: expected radians in -pi/3..pi/3, got {pose.pitch_rad:g}")
         _, what = first_blocked(self._free, np.array([[pose.x_m, pose.y_m]]), self._discs(i))
         if what is not None:
             raise SimulatorError(f"{where}: ({pose.x_m:.3f}, {pose.y_m:.3f}) m is not free: {_explain(what, self)}")
+        z = self._camera_z(pose.x_m, pose.y_m)
+        if not abs(pose.z_m - z) <= (1e-6 if self._free.floor_z_m is None else 1e-4):
+            floor = z - self.camera_height_m
+            raise SimulatorError(f"{where}.z_m: a robot's camera stands camera_height_m = {self.camera_height_m:g} m "
+                                 f"above the floor under it (z = {floor:.4g} m at ({pose.x_m:.3f}, {pose.y_m:.3f})), "
+                                 f"so z_m = {z:.4g}, got {pose.z_m:g} (Simulator.camera_z(x, y) gives it)")
 
     def place_random(self, i: int, rng: np.random.Generator) -> Pose:
         """Move robot ``i`` to a uniformly random free cell (clear of the others by 5 cm) with a uniform
@@ -269,7 +294,11 @@ class Simulator:
             return StepResult(new, 0.0, signed, False, None)
         heading = p.yaw_rad if action == "forward" else p.yaw_rad + math.pi
         end, travelled, what = move(self._free, np.array([p.x_m, p.y_m]), heading, float(amount), self._discs(i))
-        new = dataclasses.replace(p, x_m=float(end[0]), y_m=float(end[1])) if travelled > 0 else p
+        if travelled > 0:  # the camera follows the floor (steps, ramps, a raised level)
+            z = self._camera_z(float(end[0]), float(end[1]))
+            new = dataclasses.replace(p, x_m=float(end[0]), y_m=float(end[1]), z_m=z if math.isfinite(z) else p.z_m)
+        else:
+            new = p
         self._poses[i] = new
         return StepResult(new, travelled, 0.0, what is not None, what)
 
@@ -322,7 +351,9 @@ class Simulator:
         moved       : show the scene with furniture (scans: separable objects) moved, the spec's
                       ``appearance.move_*``. Free space follows the moved furniture while it is shown.
         occluders   : up to 8 person-sized occluders, (x_m, y_m) or (x_m, y_m, yaw_rad) each, standing in
-                      free space; robots collide with them. :meth:`in_front` gives the spec's placement.
+                      free space (on the local floor: ``appearance.occluders`` then holds (x_m, y_m,
+                      yaw_rad, floor_z_m) on scans); robots collide with them. :meth:`in_front` gives the
+                      spec's placement.
         """
         from ..render.view import Appearance
 
@@ -352,6 +383,10 @@ class Simulator:
             for i, p in enumerate(self._poses):
                 if math.hypot(x - p.x_m, y - p.y_m) < self.robot_radius_m + self._person_radius_m:
                     raise SimulatorError(f"occluders[{k}]: ({x:.3f}, {y:.3f}) m overlaps robot {i}")
+        if grid.floor_z_m is not None and look.occluders:  # a scan: each person stands on the floor there
+            floor = grid.floor_at(np.array([o[:2] for o in look.occluders]))
+            look = dataclasses.replace(look, occluders=tuple((*o, float(f)) for o, f in zip(look.occluders, floor,
+                                                                                          strict=True)))
         self._appearance, self._free = look, grid
 
     def in_front(self, i: int, distance_m: float, offset_m: float = 0.0) -> tuple[float, float]:
@@ -373,7 +408,7 @@ class Simulator:
             raise SimulatorError("simulator: closed (its GL context was released)")
         res = render_view(self.renderer, self._poses, i, self._appearance, bodies=self.bodies, depth=True,
                           ids=self.instance)
-        row = sees_row(i, self._poses, res.depth_m, self._body_points, self.camera)
+        row = sees_row(i, self._poses, res.depth_m, self._body_points, self.camera, self.camera_height_m)
         arrays = [a for a in (res.rgb, res.depth_m, res.instance_id) if a is not None]
         for a in arrays:
             a.setflags(write=False)
@@ -414,7 +449,7 @@ class Simulator:
         two_r = 2 * self.robot_radius_m
         out = [Disc(p.x_m, p.y_m, two_r, f"robot {j}") for j, p in enumerate(self._poses) if j != i]
         rr = self.robot_radius_m + self._person_radius_m
-        out += [Disc(x, y, rr, f"occluder {k}") for k, (x, y, _) in enumerate(self._appearance.occluders)]
+        out += [Disc(o[0], o[1], rr, f"occluder {k}") for k, o in enumerate(self._appearance.occluders)]
         return out
 
     def _random_pose(self, i: int, rng: np.random.Generator) -> Pose:
@@ -430,7 +465,7 @@ class Simulator:
                                  f"{len(self.robots)} robots of radius {self.robot_radius_m:g} m)")
         x, y = xy[cand[rng.integers(len(cand))]]
         yaw = float(rng.uniform(-math.pi, math.pi))
-        return Pose(float(x), float(y), self.camera_height_m, yaw, self.pitch_rad)
+        return Pose(float(x), float(y), self._camera_z(float(x), float(y)), yaw, self.pitch_rad)
 
     def _moved_grid(self):
         if self._moved_free is None:
