@@ -87,8 +87,21 @@ class TrainConfig:
     init_from: str = ""
     """Checkpoint to start from (e.g. a single-agent run's best.pt for a multi-agent run); "" = none."""
     epochs: int = 30
+    """The most epochs a run trains (it stops earlier on a validation plateau, see patience)."""
+    patience: int = 0
+    """Early stopping: stop once this many epochs in a row brought no val recall@1 improvement over the
+    best epoch ("plateau" in RUN/summary.json); 0 = off, train all epochs. Without validation (no val split
+    and data.val_fraction = 0, or a single train scene) it never triggers."""
     batch_size: int = 4
     """Queries per optimiser step; each brings its agents, 1 positive and num_negatives negatives."""
+    fill_steps: bool = False
+    """False (the NetVLAD protocol): a step takes the next batch_size queries and drops those that violate
+    no margin, so its batch (and tensor shape) changes from step to step. True: queries are mined in the same
+    order until batch_size of them violate the margin, and the step takes those; every step but an epoch's
+    last then has the same shape in single-agent training (multi-agent steps still vary with the
+    collaborator count). Padding steps to fixed sizes instead would change BatchNorm's batch statistics
+    (BatchNorm is in training mode during steps). Changes which queries share a step, so not bit-identical
+    to False."""
     lr: float = 1e-5
     lr_step_epochs: int = 5
     """The learning rate is multiplied by lr_gamma every lr_step_epochs epochs."""
@@ -135,7 +148,7 @@ class TrainConfig:
         _choice("train.precision", self.precision, PRECISIONS)
         if self.num_threads > 1024:
             raise ConfigError(f"train.num_threads: must be at most 1024, got {self.num_threads}")
-        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed"):
+        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed", "patience"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from synthetic_data import write_synthetic_dataset
 
-from covpr.bench import load_bench_preset
+from covpr.study.preset import load_bench_preset
 from covpr.cli import main
 from covpr.errors import ConfigError
 

@@ -11,7 +11,7 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from ..bench import BENCH_PRESETS
+    from ..study.preset import BENCH_PRESETS
 
     p = sub.add_parser("bench", help="the indoor benchmark: report.md, results.json, plots/ (resumable); "
                                      "'bench merge RUN... --out DIR' merges seeds")
@@ -47,9 +47,10 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from ..bench import RESULTS_JSON, run_bench
-    from ..bench_report import merge_runs, rebuild_report
     from ..errors import UsageError
+    from ..study.layout import RESULTS_JSON
+    from ..study.merge import merge_runs, rebuild_report
+    from ..study.stages import run_bench
 
     action = list(args.action)
     if action and action[0] == "merge":
@@ -57,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("bench merge: --out is required")
         if len(action) < 2:
             raise UsageError("bench merge: give the run folders to merge")
-        report = merge_runs(action[1:], args.out, force=args.force, data_root=args.data)
+        report = merge_runs(action[1:], args.out, force=args.force)
     elif action and action[0] == "rebuild":
         if len(action) != 2:
             raise UsageError("bench rebuild: give one merged folder")

@@ -203,9 +203,10 @@ def result_from_per_query(lines: Sequence[Mapping[str, Any]], ks: Sequence[int],
 def distance_intervals(result: EvalResult, split, baseline: str = "single") -> dict[str, Any]:
     """Recall and gain per distance bin with 95% paired-bootstrap intervals, ``n`` per bin, and the slope of
     each method's per-query gain against distance (one model: the groups are resampled)."""
+    from ..study.analysis import Series, grouped, resample_for
+    from ..study.per_query import GroupInfo, Study
     from .evaluate import hits_matrix
     from .stats import slope_estimate
-    from .study import GroupInfo, Series, Study, grouped, resample_for
 
     groups = tuple(GroupInfo.from_query_group(q) for q in split.queries)
     hits = {("model", m): hits_matrix(result, m)[None] for m in result.methods}

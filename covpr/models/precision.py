@@ -5,6 +5,12 @@ bf16, reductions and normalisations in fp32; autograd follows the same casts) an
 input images in channels_last memory format, which is what lets oneDNN use AMX / AVX-512 BF16 kernels on
 CPU. Parameters, gradients and optimiser state stay fp32 (mixed precision, no loss scaling needed with
 bf16's fp32-sized exponent). Descriptors come out as fp32 unit vectors either way.
+
+Whether bf16 is faster depends on the CPU, not on torch: with AVX-512 BF16 or AMX oneDNN runs bf16
+convolutions natively (2-3x the fp32 rate was measured on such a Xeon); without them (an AVX2-only CPU,
+e.g. the AMD EPYC hosts this project also runs on) :func:`native_bf16` is False, autocast's bf16
+convolutions leave oneDNN for torch's reference kernels, and a training step runs about 10x *slower* than
+in fp32. The trainer logs ``bf16_native`` in its start line and warns in that case.
 """
 
 from __future__ import annotations
@@ -26,6 +32,18 @@ def check_precision(precision: str, device: torch.device) -> None:
         raise ConfigError(f"train.precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
         raise ConfigError("train.precision: 'bf16' was asked for but this GPU has no bfloat16 support; use 'fp32'")
+
+
+def native_bf16(device: torch.device | str = "cpu") -> bool:
+    """True when ``device`` computes bfloat16 convolutions and matrix products natively (CPU: oneDNN's
+    bf16 support, i.e. AVX-512 BF16 / AMX; CUDA: the GPU's bf16 support)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch without that probe: claim nothing
+        return False
 
 
 def prepare_model(model: nn.Module, precision: str) -> nn.Module:

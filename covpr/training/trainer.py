@@ -4,11 +4,28 @@ checkpoints and exact resumption.
 Run folder::
 
     RUN/config.toml              the resolved config
-    RUN/log.jsonl                one line per step ("step") and per epoch ("epoch"): loss, mining statistics
+    RUN/log.jsonl                one line per step ("step": loss, mining statistics) and per epoch ("epoch":
+                                 mean train loss, lr, val_recall@K for every eval.ks K, timings)
     RUN/checkpoints/last.pt      full state after the last completed epoch (what --resume reads)
-    RUN/checkpoints/epoch_XXX.pt weights + config after each epoch
+    RUN/checkpoints/epoch_XXX.pt weights + config after epoch XXX (1-based, 3 digits: epoch_001.pt, ...), one per
+                                 epoch run; each is a checkpoint ``covpr eval`` reads
     RUN/checkpoints/best.pt      the epoch with the best validation recall@1
     RUN/metrics.json             validation recall of best.pt (metrics.json format of covpr eval)
+    RUN/summary.json             the run so far (rewritten after every epoch): epochs_run, max_epochs, patience,
+                                 best_epoch, best_val_recall@1, stopped ("plateau" | "max_epochs" | null while
+                                 it can go on), and per epoch its train loss, val recall@K and checkpoint path
+
+Stopping: at most ``train.epochs`` epochs; with ``train.patience = P > 0`` and validation, training stops
+after an epoch that leaves P epochs in a row without a val recall@1 above the best ("plateau"). The rule
+reads only the epoch count and the best epoch, both in ``last.pt``, so a resumed run stops where an
+uninterrupted one would; ``--resume`` may change ``train.epochs`` and ``train.patience`` (a run that stopped
+on a plateau goes on only if a larger patience allows it). The learning-rate schedule steps once per epoch
+run, as without early stopping.
+
+Steps: by default a step takes the next ``train.batch_size`` queries of the epoch and drops those without a
+margin violation (NetVLAD), so its batch changes size from step to step; ``train.fill_steps = true`` keeps
+mining until the step has ``batch_size`` violating queries (see covpr/config.py: fixed step shapes without
+padding, which BatchNorm in training mode would see).
 
 Validation uses the ``val`` split when the dataset has one, else ``data.val_fraction`` of the train scenes
 (at least one, chosen with the seed) are held out from training; with a single train scene and no ``val``
@@ -34,6 +51,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,14 +77,24 @@ from ..models.checkpoint import (
     load_model_state,
 )
 from ..models.placenet import PlaceNet, model_from_config, resolve_device
-from ..models.precision import autocast, check_precision, prepare_images, prepare_model
+from ..models.precision import autocast, check_precision, native_bf16, prepare_images, prepare_model
 from .checkpoint import save_checkpoint
 from .distributed import SINGLE, DistContext
 from .loss import triplet_loss
-from .mining import mine_query
+from .mining import MinedQuery, mine_query
 
 LOG_JSONL = "log.jsonl"
+SUMMARY_JSON = "summary.json"
 CKPT_DIR = "checkpoints"
+EPOCH_CKPT = "epoch_{epoch:03d}.pt"
+"""Per-epoch checkpoint file name in ``RUN/checkpoints`` (``EPOCH_CKPT.format(epoch=3)`` = epoch_003.pt)."""
+STOP_REASONS = ("plateau", "max_epochs")
+
+
+def epoch_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """The per-epoch checkpoints a run has written, in epoch order (for an evaluator sweeping epochs)."""
+    return sorted((Path(run_dir) / CKPT_DIR).glob("epoch_[0-9][0-9][0-9]*.pt"),
+                  key=lambda p: int(p.stem.split("_", 1)[1]))
 
 
 @dataclass(frozen=True)
@@ -77,6 +105,8 @@ class TrainSummary:
     best_recall_at_1: float
     train_queries: int
     images_per_s: float
+    stop_reason: str = "max_epochs"
+    """Why training stopped: "plateau" (train.patience) or "max_epochs"."""
 
 
 def eval_method_for(fusion: str) -> str:
@@ -168,6 +198,10 @@ class Trainer:
         self.precision = t.precision
         self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
         prepare_model(self.model, t.precision)
+        if t.precision == "bf16" and not native_bf16(self.device):
+            warnings.warn(f"train.precision = 'bf16' on a {self.device.type} without native bfloat16 (no AVX-512 BF16 / "
+                          "AMX): its convolutions fall back to reference kernels, about 10x slower than fp32",
+                          stacklevel=2)
         scalars = {id(p) for p in self.model.scalar_parameters()}
         groups = [{"params": [p for p in self.model.parameters() if p.requires_grad and id(p) not in scalars]}]
         if scalars:  # srf-learned's gate, GeM's p: their own learning rate (see train.scalar_lr)
@@ -186,7 +220,8 @@ class Trainer:
                 self.ckpt_dir.mkdir(parents=True, exist_ok=True)
                 write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
                 (self.run_dir / LOG_JSONL).write_text("")
-            self._log({"event": "start", "threads": self.threads, "torch": torch.__version__})
+            self._log({"event": "start", "threads": self.threads, "torch": torch.__version__,
+                       "bf16_native": native_bf16(self.device)})
             if t.init_from:
                 ck = dist.on_main(load_checkpoint, t.init_from)
                 check_model_matches(ck, cfg)
@@ -215,7 +250,7 @@ class Trainer:
         for section in ("model", "data", "train", "eval"):
             sa, sb = a[section].__dict__, b[section].__dict__
             for key in sa:
-                if key != "epochs" and sa[key] != sb[key]:
+                if key not in ("epochs", "patience") and sa[key] != sb[key]:
                     raise CheckpointError(f"{path}: {section}.{key} is {sa[key]!r} in the run but {sb[key]!r} "
                                           "in the config; resume with the run's config.toml")
         return ck
@@ -283,18 +318,42 @@ class Trainer:
         torch.index_select(d, 0, db_rows, out=out[len(agent_rows):])
         return prepare_images(out, self.precision)
 
-    def train_step(self, batch: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> dict[str, Any]:
+    def mine(self, i: int, db_cache: np.ndarray, q_cache: np.ndarray) -> MinedQuery:
+        """Mine training query ``i`` against the cache and remember its hardest negatives."""
         t = self.cfg.train
-        mined = []
-        for i in batch:
-            m = mine_query(q_cache[i], db_cache, self.targets.positives[i], self.targets.non_negatives[i],
-                           self.hardest[i], t.num_negatives, t.neg_pool_size, t.margin, self.rng)
-            self.hardest[i] = m.negatives
-            mined.append((i, m))
-        stats = {"queries": len(batch), "violating_frac": float(np.mean([m.any_violating for _, m in mined])),
-                 "d_pos": float(np.mean([m.d_pos for _, m in mined])),
-                 "d_neg": float(np.mean([m.d_neg.mean() for _, m in mined]))}
+        m = mine_query(q_cache[i], db_cache, self.targets.positives[i], self.targets.non_negatives[i],
+                       self.hardest[i], t.num_negatives, t.neg_pool_size, t.margin, self.rng)
+        self.hardest[i] = m.negatives
+        return m
+
+    @staticmethod
+    def mining_stats(mined: list[tuple[int, MinedQuery]]) -> dict[str, Any]:
+        return {"queries": len(mined), "violating_frac": float(np.mean([m.any_violating for _, m in mined])),
+                "d_pos": float(np.mean([m.d_pos for _, m in mined])),
+                "d_neg": float(np.mean([m.d_neg.mean() for _, m in mined]))}
+
+    def train_step(self, batch: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> dict[str, Any]:
+        """Mine the queries ``batch`` and step on those that violate the margin (NetVLAD protocol)."""
+        mined = [(i, self.mine(i, db_cache, q_cache)) for i in batch]
         use = [(i, m) for i, m in mined if m.any_violating]  # NetVLAD: queries without a violation are skipped
+        return self.step_on(use, self.mining_stats(mined))
+
+    def filled_step(self, order: np.ndarray, db_cache: np.ndarray, q_cache: np.ndarray) -> tuple[int, dict[str, Any]]:
+        """``train.fill_steps``: mine ``order`` (the epoch's remaining queries) in turn until ``batch_size`` of
+        them violate the margin, step on those; returns (queries mined, step record)."""
+        mined, use = [], []
+        for i in order:
+            m = self.mine(int(i), db_cache, q_cache)
+            mined.append((int(i), m))
+            if m.any_violating:
+                use.append((int(i), m))
+                if len(use) == self.cfg.train.batch_size:
+                    break
+        return len(mined), self.step_on(use, self.mining_stats(mined))
+
+    def step_on(self, use: list[tuple[int, MinedQuery]], stats: dict[str, Any]) -> dict[str, Any]:
+        """One optimiser step on the mined queries ``use`` (all of them violate the margin)."""
+        t = self.cfg.train
         if not use:
             return {**stats, "loss": 0.0, "images": 0}
         use, weight = self.dist.share(use)  # this rank's slice and its share of the global batch
@@ -338,20 +397,26 @@ class Trainer:
         start = time.perf_counter()
         db_cache, q_cache = self.refresh_cache()
         cache_time = time.perf_counter() - start
-        since, n_img, losses, viol, train_time = 0, 0, [], [], 0.0
-        bar = tqdm(range(0, len(order), t.batch_size), desc=f"epoch {self.epoch + 1}/{t.epochs}",
+        since, n_img, losses, viol, train_time, pos = 0, 0, [], [], 0.0, 0
+        lr = self.optimizer.param_groups[0]["lr"]  # this epoch's (the scheduler steps at its end)
+        bar = tqdm(total=len(order), desc=f"epoch {self.epoch + 1}/{t.epochs}", unit="query",
                    disable=self.progress is False if self.progress is not None else None, leave=False)
-        for s in bar:
+        while pos < len(order):
             if since >= t.cache_refresh_queries:
                 t0 = time.perf_counter()
                 db_cache, q_cache = self.refresh_cache()
                 cache_time += time.perf_counter() - t0
                 since = 0
-            batch = order[s:s + t.batch_size]
             t0 = time.perf_counter()
-            st = self.train_step(batch, db_cache, q_cache)
+            if t.fill_steps:
+                n_q, st = self.filled_step(order[pos:], db_cache, q_cache)
+            else:
+                batch = order[pos:pos + t.batch_size]
+                n_q, st = len(batch), self.train_step(batch, db_cache, q_cache)
             train_time += time.perf_counter() - t0
-            since += len(batch)
+            pos += n_q
+            since += n_q
+            bar.update(n_q)
             n_img += st["images"]
             losses.append(st["loss"])
             viol.append(st["violating_frac"])
@@ -361,6 +426,7 @@ class Trainer:
         self.scheduler.step()
         elapsed = time.perf_counter() - start
         self.epoch += 1
+        self.last_val = None
         r1 = self.dist.on_main(self.validate)
         # a validated epoch improves on a better recall only; without validation (the dataset has none) best.pt
         # follows the last epoch, and an epoch without validation never replaces a validated best
@@ -368,14 +434,14 @@ class Trainer:
         if improved:
             self.best_recall, self.best_epoch = (r1 if not math.isnan(r1) else self.best_recall), self.epoch
         rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
-               "violating_frac": float(np.mean(viol)) if viol else 0.0, "val_recall@1": None if math.isnan(r1) else r1,
+               "violating_frac": float(np.mean(viol)) if viol else 0.0, "lr": lr, **self._val_recalls(r1),
                "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9),
                "cache_seconds": cache_time, "step_seconds": train_time}
         self.history.append(rec)
         self._log(rec)
         if not self.dist.is_main:
             return rec
-        save_checkpoint(self.ckpt_dir / f"epoch_{self.epoch:03d}.pt", self.cfg, self.model, self.epoch,
+        save_checkpoint(self.ckpt_dir / EPOCH_CKPT.format(epoch=self.epoch), self.cfg, self.model, self.epoch,
                         self.best_recall, self.best_epoch, self.history, self.dataset)
         if improved:
             save_checkpoint(self.ckpt_dir / "best.pt", self.cfg, self.model, self.epoch, self.best_recall,
@@ -388,14 +454,53 @@ class Trainer:
         # last.pt is written last: its presence means the epoch (and best.pt) is complete
         save_checkpoint(self.ckpt_dir / "last.pt", self.cfg, self.model, self.epoch, self.best_recall,
                         self.best_epoch, self.history, self.dataset, self._train_state())
+        self.write_summary()  # after last.pt: a resumed run rewrites it from the same state
         return rec
 
+    def _val_recalls(self, r1: float) -> dict[str, float | None]:
+        """``val_recall@K`` for every eval.ks K (None without validation) for the epoch record."""
+        ks = self.cfg.eval.ks
+        if math.isnan(r1):
+            return {f"val_recall@{k}": None for k in sorted({1, *ks})}
+        res = self.last_val.recall[eval_method_for(self.cfg.train.fusion)] if self.last_val is not None else {}
+        return {"val_recall@1": r1, **{f"val_recall@{k}": res.get(k) for k in ks if k != 1}}
+
+    def stop_reason(self) -> str | None:
+        """"plateau" when train.patience epochs in a row brought no validation improvement over the best
+        epoch, "max_epochs" at train.epochs, else None (train on)."""
+        t = self.cfg.train
+        if t.patience and self.val_split is not None and self.best_epoch > 0 and self.best_recall >= 0 \
+                and self.epoch - self.best_epoch >= t.patience:
+            return "plateau"
+        return "max_epochs" if self.epoch >= t.epochs else None
+
+    def write_summary(self) -> None:
+        """RUN/summary.json (module docstring) from the checkpointed state: the same after a resume."""
+        if not self.dist.is_main:
+            return
+        t = self.cfg.train
+        epochs = [{"epoch": e, "loss": h["loss"], "lr": h.get("lr"),
+                   **{k: v for k, v in h.items() if k.startswith("val_recall@")},
+                   "checkpoint": f"{CKPT_DIR}/{EPOCH_CKPT.format(epoch=e)}"} for e, h in enumerate(self.history, 1)]
+        doc = {"epochs_run": self.epoch, "max_epochs": t.epochs, "patience": t.patience,
+               "validation": self.val_split.split if self.val_split is not None else None,
+               "best_epoch": self.best_epoch, "best_val_recall@1": self.best_recall if self.best_recall >= 0 else None,
+               "stopped": self.stop_reason(), "best_checkpoint": f"{CKPT_DIR}/best.pt",
+               "last_checkpoint": f"{CKPT_DIR}/last.pt", "epochs": epochs}
+        write_atomic(self.run_dir / SUMMARY_JSON, json.dumps(doc, indent=2) + "\n")
+
     def run(self) -> TrainSummary:
+        """Train until :meth:`stop_reason` says stop (a plateau or train.epochs), then write the summary."""
         recs = []
-        while self.epoch < self.cfg.train.epochs:
+        while self.stop_reason() is None:
             recs.append(self.run_epoch())
+        reason = self.stop_reason()
+        if not recs:  # resumed past its end (e.g. with a smaller patience): the summary records why
+            self.write_summary()
+        self._log({"event": "stop", "reason": reason, "epochs_run": self.epoch, "best_epoch": self.best_epoch})
         ips = float(np.mean([r["images_per_s"] for r in recs])) if recs else 0.0
-        return TrainSummary(self.run_dir, self.epoch, self.best_epoch, self.best_recall, len(self.targets), ips)
+        return TrainSummary(self.run_dir, self.epoch, self.best_epoch, self.best_recall, len(self.targets), ips,
+                            reason)
 
 
 def train(cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike, resume: bool = False,

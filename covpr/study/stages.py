@@ -1,13 +1,15 @@
-"""``covpr bench``: the indoor benchmark, from dataset specs to ``report.md``, stage by stage and resumable.
+"""``covpr bench``: the stages of a study, from dataset specs to the per-query files and the report,
+resumable stage by stage (orchestration only: the numbers come from :mod:`covpr.study.analysis`).
 
 Stages, in order (each one's finish is marked by an atomically written stamp ``OUT/stages/<stage>.json``
 holding its wall time; a rerun skips stamped stages, and a killed run resumes inside the stage it was in:
 generation with ``--resume``, training from ``last.pt``)::
 
     data-<role>            generate each dataset role                          DATA/<role>/ (default OUT/data)
-    train-<run>            the models of each seed, see :meth:`Bench.runs`       OUT/runs/<run>/
+    train-<run>            the models of each seed, see :func:`~covpr.study.preset.run_specs`   OUT/runs/<run>/
     eval-<run>-<role>      every method on the role's test split                OUT/evals/<run>/<role>/
-    report                 per_query/, results.json, plots/*.png, report.md     OUT/
+    grids                  qualitative and failure grids from the datasets      OUT/grids.json, OUT/plots/
+    report                 per_query/, study.json, then results.json and report.md (analysis + report)
 
 Dataset roles: ``gibson_like`` (trains the models, ranks the methods), ``sweep`` (collaborator at 1..15 m,
 ``condition.distance_bin_m``), ``team`` (2..5 robots), ``heading`` (yaw difference bins,
@@ -18,19 +20,12 @@ Models per seed (``<label>_s<seed>``): ``none`` (single-agent), one per ``bench.
 ``none``), and the controls: ``none-ft`` (``bench.equal_training``: the single-agent model trained on for
 the fusion models' epochs, no fusion, so gains can be read against equal training), ``srf-far``
 (``bench.far_training``: SRF trained on ``gibson_far``), ``gem-<fusion>`` (``bench.gem_fusions``: the
-GeM aggregator instead of NetVLAD). :data:`EVAL_ROLES` says which model is evaluated on which dataset.
+GeM aggregator instead of NetVLAD). :data:`~covpr.study.preset.EVAL_ROLES` says which model is evaluated
+on which dataset. The folder's files are listed in :mod:`covpr.study.layout`.
 
-Output folder::
-
-    OUT/bench.json        the resolved preset (a rerun with another preset is refused: --force or a new OUT)
-    OUT/per_query/        groups_<role>.jsonl.gz and hits_s<seed>.jsonl.gz: every reported number's source
-    OUT/study.json        what the report needs besides the per-query files (hashes, counts, training runs)
-    OUT/results.json      every number with its interval (see covpr/evaluation/study.py)
-    OUT/report.md         the report, embedding OUT/plots/*.png
-
-``covpr bench merge RUN... --out DIR`` builds the same report from the runs of several seeds (any
-machines), refusing runs whose preset, dataset specs or training recipes differ, or that repeat a seed;
-the report itself (results.json from the per-query files, plots, merge) is :mod:`covpr.bench_report`.
+Data flows one way: the stages write ``per_query/`` and ``study.json``; the analysis reads only those; the
+report reads only the analysis' ``results.json`` and the images. ``covpr bench merge`` and ``rebuild`` run
+the same analysis and report on other inputs (:mod:`covpr.study.merge`).
 
 This is the one module of :mod:`covpr` that imports the simulator beyond its records: the generator is
 imported lazily, only when a dataset has to be generated (docs/architecture.md, dependency direction).
@@ -38,267 +33,54 @@ imported lazily, only when a dataset has to be generated (docs/architecture.md, 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
 import shutil
 import sys
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from covpr_sim.config_loader import ConfigError as RecordsConfigError
-from covpr_sim.config_loader import apply_overrides, from_mapping, load_toml, to_mapping
-from covpr_sim.records import dumps, write_atomic
+from covpr_sim.config_loader import to_mapping
+from covpr_sim.records import write_atomic
 
-from .config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
-from .errors import ConfigError, UsageError
-from .machine import machine_info as _machine_info
-from .stage_runner import Stage, make_runner
-
-BENCH_PRESETS = ("smoke", "cpu", "paper")
-ROLES = ("gibson_like", "sweep", "team", "heading", "gibson_far")
-TEST_ROLES = ("gibson_like", "sweep", "team", "heading")
-"""Roles with a test split that the models are evaluated on (``gibson_far`` only trains)."""
-BENCH_JSON = "bench.json"
-STUDY_JSON = "study.json"
-RESULTS_JSON = "results.json"
-REPORT_MD = "report.md"
-STAGES_DIR = "stages"
-PLOTS_DIR = "plots"
-PER_QUERY_DIR = "per_query"
-RANKED_NPZ = "ranked.npz"
-EXTRA_HITS = "extra_hits.jsonl.gz"
-FORMAT = "covpr-bench"
-VERSION = 2
-
-EVAL_ROLES = {"none": TEST_ROLES, "srf": TEST_ROLES, "avg": ("gibson_like",),
-              "none-ft": ("gibson_like",), "srf-far": ("gibson_like", "sweep")}
-"""Datasets each model is evaluated on (what the analyses need: every method of the single-agent and SRF
-models everywhere, the controls where they answer their question); other fusion models: gibson_like, sweep
-and heading; GeM models: gibson_like. Disabled roles are skipped."""
-COMPRESSED = ("avg", "srf", "srf-learned")
-"""Models whose own fusion method gets the recall-versus-bytes curve (``bench.share``)."""
-
-
-# --- preset ------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DatasetEntry:
-    """One dataset role of the benchmark."""
-
-    spec: str = ""
-    """A spec in ``datasets/`` by name (e.g. "gibson_like"), or a path to a spec TOML file; "" = role off."""
-    set: dict = field(default_factory=dict)
-    """Nested overrides of the spec, e.g. ``{camera = {width = 64, height = 64}, queries = {test = 40}}``."""
-    path: str = ""
-    """Use this existing dataset folder instead of generating one (then ``spec`` and ``set`` are ignored)."""
-
-    @property
-    def enabled(self) -> bool:
-        return bool(self.spec or self.path)
-
-
-@dataclass(frozen=True)
-class BenchDatasets:
-    gibson_like: DatasetEntry = field(default_factory=lambda: DatasetEntry("gibson_like"))
-    sweep: DatasetEntry = field(default_factory=lambda: DatasetEntry("sweep"))
-    team: DatasetEntry = field(default_factory=lambda: DatasetEntry("team"))
-    heading: DatasetEntry = field(default_factory=DatasetEntry)
-    gibson_far: DatasetEntry = field(default_factory=DatasetEntry)
-
-
-@dataclass(frozen=True)
-class BenchSettings:
-    """What is trained and evaluated."""
-
-    train_config: str = "cpu"
-    """Training config for every run: a preset of ``covpr/configs`` (smoke, cpu, paper) or a TOML path."""
-    seeds: tuple[int, ...] = (0,)
-    """Training seeds: every model is trained once per seed; intervals combine groups and seeds."""
-    fusions: tuple[str, ...] = ("avg", "srf")
-    """Multi-agent models trained per seed (each init_from that seed's single-agent model)."""
-    methods: tuple[str, ...] = EVAL_METHODS
-    """Evaluation methods (``single`` is always included: it is the baseline of every gain)."""
-    equal_training: bool = False
-    """Control: also train ``none-ft``, the single-agent model trained on with the fusion schedule."""
-    far_training: bool = False
-    """Control: also train ``srf-far``, SRF on the ``gibson_far`` dataset (collaborators far apart)."""
-    gem_fusions: tuple[str, ...] = ()
-    """Second aggregator: GeM models, ``"none"`` (trained from scratch) then these fusions from it."""
-    share: tuple[str, ...] = ()
-    """Compression codes of what collaborators share (e.g. "pca256-int8"): the recall-versus-bytes curve."""
-    link_bit_s: float = 1e6
-    """The shared link of the message-budget table, bit/s."""
-    rate_hz: float = 10.0
-    """The query rate of the message-budget table, Hz per robot."""
-    bootstrap: int = 2000
-    """Bootstrap replicates of every interval (at least 2,000 for a report)."""
-    qualitative: int = 6
-    """Queries in the qualitative retrieval grid."""
-    failures: int = 10
-    """Queries on the failure-case page."""
-    shown: int = 3
-    """Top retrievals shown per method in the grids."""
-    workers: int = 2
-    """Generation worker processes (``--workers`` overrides)."""
-    expected_minutes: float = 0.0
-    """Documented run time of the preset on its intended machine (informational)."""
-
-    def __post_init__(self) -> None:
-        if not self.seeds:
-            raise ConfigError("bench.seeds: expected at least one seed")
-        if len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
-            raise ConfigError(f"bench.seeds: expected distinct seeds >= 0, got {list(self.seeds)}")
-        for f in (*self.fusions, *[g for g in self.gem_fusions if g != "none"]):
-            if f not in FUSIONS or f == "none":
-                raise ConfigError(f"bench.fusions: expected some of {', '.join(FUSIONS[1:])}, got {f!r}")
-        for m in self.methods:
-            if m not in EVAL_METHODS:
-                raise ConfigError(f"bench.methods: expected some of {', '.join(EVAL_METHODS)}, got {m!r}")
-        if not 100 <= self.bootstrap <= 100_000:
-            raise ConfigError(f"bench.bootstrap: expected 100..100000 replicates, got {self.bootstrap}")
-        if not (self.link_bit_s > 0 and self.rate_hz > 0):
-            raise ConfigError("bench.link_bit_s, bench.rate_hz: expected positive numbers")
-        for name in ("qualitative", "failures", "shown", "workers"):
-            if getattr(self, name) < (1 if name in ("shown", "workers") else 0):
-                raise ConfigError(f"bench.{name}: out of range, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class BenchPreset:
-    """A whole benchmark: ``[bench]``, ``[training]`` / ``[fusion_training]`` (nested overrides of the
-    training config's sections, e.g. ``[training.train] epochs = 2``; the second for every model that starts
-    from another: fusion models and the controls) and ``[datasets.<role>]``."""
-
-    name: str = "custom"
-    bench: BenchSettings = field(default_factory=BenchSettings)
-    training: dict = field(default_factory=dict)
-    fusion_training: dict = field(default_factory=dict)
-    datasets: BenchDatasets = field(default_factory=BenchDatasets)
-
-    @property
-    def methods(self) -> tuple[str, ...]:
-        return tuple(dict.fromkeys(("single", *self.bench.methods)))
-
-    def roles(self, test_only: bool = False) -> tuple[str, ...]:
-        return tuple(r for r in (TEST_ROLES if test_only else ROLES) if getattr(self.datasets, r).enabled)
-
-    def study_sha256(self) -> str:
-        """sha256 of the preset without its seeds, workers and informational fields: runs of different seeds
-        of the same study share it (``bench merge`` checks it)."""
-        d = to_mapping(self)
-        for k in ("seeds", "workers", "expected_minutes"):
-            d["bench"].pop(k, None)
-        return hashlib.sha256(dumps(d).encode()).hexdigest()
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One model of a seed: ``label`` (its name in the study), train ``fusion``, the ``init`` label it starts
-    from ("" = scratch), the training dataset ``role``, extra ``--set`` overrides, and whether the
-    ``[fusion_training]`` overrides apply."""
-
-    label: str
-    fusion: str
-    init: str = ""
-    role: str = "gibson_like"
-    sets: tuple[str, ...] = ()
-    fine_tune: bool = False
-
-    def name(self, seed: int) -> str:
-        return f"{self.label}_s{seed}"
-
-    def eval_roles(self, preset: BenchPreset) -> tuple[str, ...]:
-        default = ("gibson_like",) if self.label.startswith("gem-") else ("gibson_like", "sweep", "heading")
-        return tuple(r for r in EVAL_ROLES.get(self.label, default) if getattr(preset.datasets, r).enabled)
-
-
-def run_specs(preset: BenchPreset) -> list[RunSpec]:
-    """The models of every seed, in training order (each after the one it starts from)."""
-    b = preset.bench
-    out = [RunSpec("none", "none")]
-    out += [RunSpec(f, f, "none", fine_tune=True) for f in b.fusions]
-    if b.equal_training:
-        out.append(RunSpec("none-ft", "none", "none", fine_tune=True))
-    if b.far_training:
-        out.append(RunSpec("srf-far", "srf", "none", role="gibson_far", fine_tune=True))
-    if b.gem_fusions:
-        gem = ("model.aggregator=gem",)
-        out.append(RunSpec("gem-none", "none", sets=gem))
-        out += [RunSpec(f"gem-{f}", f, "gem-none", sets=gem, fine_tune=True) for f in b.gem_fusions if f != "none"]
-    return out
-
-
-def preset_path(name: str) -> Path:
-    return Path(__file__).resolve().parent / "configs" / f"bench_{name}.toml"
-
-
-def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) -> BenchPreset:
-    """A preset name (smoke, cpu, paper) or TOML path, with ``--set a.b=v`` overrides, strictly checked."""
-    path = Path(source)
-    if not path.is_file() and str(source) in BENCH_PRESETS:
-        path = preset_path(str(source))
-    if not path.is_file():
-        raise ConfigError(f"--preset: {source!r} is neither a preset ({', '.join(BENCH_PRESETS)}) nor a file")
-    try:
-        data = load_toml(path, "bench preset")
-        data.setdefault("name", path.stem.removeprefix("bench_"))
-        data = apply_overrides(data, overrides)
-        preset = from_mapping(BenchPreset, data)
-    except RecordsConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
-    if not preset.datasets.gibson_like.enabled:
-        raise ConfigError(f"{path}: datasets.gibson_like: give a spec or a path")
-    if preset.bench.far_training and not preset.datasets.gibson_far.enabled:
-        raise ConfigError(f"{path}: bench.far_training needs datasets.gibson_far (a spec or a path)")
-    # every training config and its overrides must be valid before anything runs
-    for spec in run_specs(preset):
-        _training_config(preset, spec, preset.bench.seeds[0], "x.pt" if spec.init else "")
-    return preset
-
-
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """Nested overrides -> ``a.b=value`` strings (values as TOML/JSON literals)."""
-    out = []
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and v:
-            out += _flatten(v, key + ".")
-        else:
-            out.append(f"{key}={json.dumps(v)}")
-    return out
-
-
-def _training_config(preset: BenchPreset, spec: RunSpec, seed: int, init_from: str) -> RunConfig:
-    sets = _flatten(preset.training)
-    if spec.fine_tune:
-        sets += _flatten(preset.fusion_training)
-    sets += list(spec.sets)
-    sets += [f"train.fusion={spec.fusion}", f"train.seed={seed}", f"train.init_from={json.dumps(init_from)}"]
-    try:
-        return load_config(preset.bench.train_config, sets)
-    except ConfigError as e:
-        raise ConfigError(f"bench preset {preset.name!r}, training {spec.label}: {e}") from None
-
-
-def default_specs_dir() -> Path:
-    """``datasets/`` of the working directory, else of the source checkout this package lives in."""
-    for cand in (Path.cwd() / "datasets", Path(__file__).resolve().parents[1] / "datasets"):
-        if cand.is_dir():
-            return cand
-    return Path.cwd() / "datasets"
-
-
-def spec_file(entry: DatasetEntry, specs_dir: Path) -> Path:
-    s = entry.spec
-    p = Path(s) if (s.endswith(".toml") or os.sep in s) else specs_dir / f"{s}.toml"
-    if not p.is_file():
-        raise UsageError(f"dataset spec {s!r}: no file {p} (pass --specs DIR with the datasets/*.toml files)")
-    return p
+from ..errors import UsageError
+from ..machine import machine_info as _machine_info
+from .layout import (
+    BENCH_JSON,
+    EVALS_DIR,
+    EXTRA_HITS,
+    FORMAT,
+    GRIDS_JSON,
+    GROUPS_FILE,
+    HITS_FILE,
+    PER_QUERY_DIR,
+    PLOTS_DIR,
+    RANKED_NPZ,
+    REPORT_MD,
+    RUNS_DIR,
+    STAGES_DIR,
+    STUDY_JSON,
+    VERSION,
+)
+from .preset import (
+    COMPRESSED,
+    BenchPreset,
+    RunSpec,
+    config_sha256,
+    default_specs_dir,
+    flatten_overrides,
+    load_bench_preset,
+    run_specs,
+    spec_file,
+    training_config,
+)
+from .runner import Stage, make_runner
 
 
 # --- machine ------------------------------------------------------------------------------------------
@@ -306,7 +88,6 @@ def machine_info() -> str:
     return _machine_info(with_torch=True)
 
 
-# --- stages (Stage and the runners that execute them: covpr/stage_runner.py) ---------------------------
 class Bench:
     """The benchmark in ``out`` for ``preset``; :meth:`run` executes the stages not finished yet.
     ``data_root`` holds the generated datasets (default ``out/data``; several runs of one study may share it)."""
@@ -332,10 +113,10 @@ class Bench:
         return Path(entry.path) if entry.path else self.data_root / role
 
     def run_dir(self, run: str) -> Path:
-        return self.out / "runs" / run
+        return self.out / RUNS_DIR / run
 
     def eval_dir(self, run: str, role: str) -> Path:
-        return self.out / "evals" / run / role
+        return self.out / EVALS_DIR / run / role
 
     def stamp(self, stage: str) -> Path:
         return self.out / STAGES_DIR / f"{stage}.json"
@@ -388,6 +169,7 @@ class Bench:
         st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r),
                      needs=(f"train-{spec.name(s)}", *dict.fromkeys(made[x] for x in (r, "gibson_like") if x in made)),
                      where="eval") for spec, s in self.runs for r in spec.eval_roles(p)]
+        st.append(Stage("grids", self._grids_stage, needs=tuple(x.name for x in st if x.name.startswith("eval-"))))
         st.append(Stage("report", self._report, needs=tuple(x.name for x in st)))
         return st
 
@@ -423,7 +205,7 @@ class Bench:
         entry = getattr(self.preset.datasets, role)
         path = spec_file(entry, self.specs_dir)
         try:
-            spec = load_spec(path, _flatten(entry.set))
+            spec = load_spec(path, flatten_overrides(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
                                 mesh_base_dir=str(path.parent), progress=self.progress, executor=self.executor)
         except (RecordsConfigError, SimUsageError, PlacementError, SpecError) as e:
@@ -432,10 +214,10 @@ class Bench:
 
     # --- training -----------------------------------------------------------------------------------
     def _train(self, spec: RunSpec, seed: int) -> dict[str, Any]:
-        from .training.trainer import CKPT_DIR, train
+        from ..training.trainer import CKPT_DIR, train
 
         init = str(self.run_dir(f"{spec.init}_s{seed}") / CKPT_DIR / "best.pt") if spec.init else ""
-        cfg = _training_config(self.preset, spec, seed, init)
+        cfg = training_config(self.preset, spec, seed, init)
         run = self.run_dir(spec.name(seed))
         resume = (run / CKPT_DIR / "last.pt").is_file()
         if not resume and run.exists():
@@ -447,14 +229,16 @@ class Bench:
         init_run = f"{spec.init}_s{seed}" if spec.init else ""
         return {"label": spec.label, "fusion": spec.fusion, "seed": seed, "data": spec.role, "init": spec.init,
                 "epochs": s.epochs, "best_epoch": s.best_epoch, "best_val_recall@1": s.best_recall_at_1,
+                "optimizer_steps": optimizer_steps(run), "stop_reason": s.stop_reason,
+                "image_size": cfg.data.image_size, "weights": cfg.model.weights, "precision": cfg.train.precision,
                 "train_queries": s.train_queries, "images_per_s": s.images_per_s,
                 "config_sha256": config_sha256(cfg, init_run), "recipe_sha256": config_sha256(cfg, init_run, seed=False)}
 
     # --- evaluation ---------------------------------------------------------------------------------
     def _load_model(self, run: str):
-        from .models.checkpoint import load_checkpoint
-        from .models.placenet import resolve_device
-        from .training.trainer import CKPT_DIR
+        from ..models.checkpoint import load_checkpoint
+        from ..models.placenet import resolve_device
+        from ..training.trainer import CKPT_DIR
 
         ck = load_checkpoint(self.run_dir(run) / CKPT_DIR / "best.pt")
         model = _model_from_checkpoint(ck)
@@ -468,10 +252,10 @@ class Bench:
         return methods
 
     def _evaluate(self, spec: RunSpec, seed: int, role: str) -> dict[str, Any]:
-        from .data.reader import open_split
-        from .evaluation.evaluate import evaluate_model, write_results
-        from .evaluation.retrieval import rank_method
-        from .evaluation.study import write_jsonl_gz
+        from ..data.reader import open_split
+        from ..evaluation.evaluate import evaluate_model, write_results
+        from ..evaluation.retrieval import rank_method
+        from .per_query import write_jsonl_gz
 
         name = spec.name(seed)
         model, cfg = self._load_model(name)
@@ -503,10 +287,10 @@ class Bench:
     def _compressed_hits(self, model, cfg, desc, split, spec: RunSpec, seed: int) -> list[dict[str, Any]]:
         """Hits of the model's own fusion method when collaborators send compressed descriptors (PCA fit on
         the training database of the main dataset, embedded with the same model)."""
-        from .evaluation import compression
-        from .evaluation.recall import hits_at_k
-        from .evaluation.retrieval import rank_method
-        from .evaluation.study import hit_rows
+        from ..evaluation import compression
+        from ..evaluation.recall import hits_at_k
+        from ..evaluation.retrieval import rank_method
+        from .per_query import hit_rows
 
         e = cfg.eval
         train_db = compression.train_database_descriptors(model, self.data_dir("gibson_like"), cfg.data.image_size,
@@ -524,27 +308,42 @@ class Bench:
             rows += hit_rows("gibson_like", seed, spec.label, f"{spec.fusion}|{code}", ids, hits, e.ks)
         return rows
 
-    # --- report -------------------------------------------------------------------------------------
+    # --- grids and report ---------------------------------------------------------------------------
+    def _grids_stage(self) -> dict[str, Any]:
+        """The qualitative and failure grids (images from the datasets) and grids.json, for the report."""
+        from .. import plots
+
+        qual, fails, fail_rows = self._grids(plots)
+        (self.out / PLOTS_DIR).mkdir(exist_ok=True)
+        plots.retrieval_grid(qual, self.out / PLOTS_DIR / "qualitative.png")
+        plots.retrieval_grid(fail_rows, self.out / PLOTS_DIR / "failures.png",
+                             title="failure cases: fusion wrong at R@1 (green = correct, red = wrong)")
+        doc = {"plots": {"qualitative": f"{PLOTS_DIR}/qualitative.png", "failures": f"{PLOTS_DIR}/failures.png"},
+               "failures": fails}
+        write_atomic(self.out / GRIDS_JSON, json.dumps(doc, indent=2) + "\n")
+        return {"failures": len(fails)}
+
     def _report(self) -> dict[str, Any]:
-        from .bench_report import finish_report
+        from .merge import finish_report
 
         self.write_per_query()
-        write_atomic(self.out / STUDY_JSON, json.dumps(self.study_meta(), indent=2, sort_keys=True) + "\n")
-        finish_report(self.out, [self.out], grids=self)
-        return {"results": RESULTS_JSON, "report": REPORT_MD}
+        meta = self.study_meta()
+        write_atomic(self.out / STUDY_JSON, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        finish_report(self.out, [meta])
+        return {"report": REPORT_MD}
 
     def write_per_query(self) -> None:
         """``OUT/per_query/``: the groups of every evaluated dataset and each seed's hits (every evaluation's
-        ``per_query.jsonl`` plus its extra hits), in the portable form of :mod:`covpr.evaluation.study`."""
-        from .data.reader import open_split
-        from .evaluation.evaluate import read_per_query
-        from .evaluation.study import groups_of_split, read_jsonl_gz, write_jsonl_gz
+        ``per_query.jsonl`` plus its extra hits), in the portable form of :mod:`covpr.study.per_query`."""
+        from ..data.reader import open_split
+        from ..evaluation.evaluate import read_per_query
+        from .per_query import groups_of_split, read_jsonl_gz, write_jsonl_gz
 
         pq = self.out / PER_QUERY_DIR
         pq.mkdir(exist_ok=True)
         ks = self._ks()
         for role in self.preset.roles(test_only=True):
-            write_jsonl_gz(pq / f"groups_{role}.jsonl.gz", groups_of_split(open_split(self.data_dir(role), "test")))
+            write_jsonl_gz(pq / GROUPS_FILE.format(role=role), groups_of_split(open_split(self.data_dir(role), "test")))
         for seed in self.preset.bench.seeds:
             rows: list[dict[str, Any]] = []
             for spec, s in self.runs:
@@ -558,18 +357,18 @@ class Bench:
                     if (d / EXTRA_HITS).is_file():
                         rows += read_jsonl_gz(d / EXTRA_HITS)
             rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
-            write_jsonl_gz(pq / f"hits_s{seed}.jsonl.gz", rows)
+            write_jsonl_gz(pq / HITS_FILE.format(seed=seed), rows)
 
     def _ks(self) -> tuple[int, ...]:
-        return tuple(_training_config(self.preset, RunSpec("none", "none"), self.preset.bench.seeds[0], "").eval.ks)
+        return tuple(training_config(self.preset, RunSpec("none", "none"), self.preset.bench.seeds[0], "").eval.ks)
 
     def study_meta(self) -> dict[str, Any]:
         """What the report needs besides the per-query files: preset, hashes, counts, training runs, stages."""
-        from .data.reader import open_split
-        from .evaluation.study import sha256_file
+        from ..data.reader import open_split
+        from .per_query import sha256_file
 
         p = self.preset
-        cfg0 = _training_config(p, RunSpec("none", "none"), p.bench.seeds[0], "")
+        cfg0 = training_config(p, RunSpec("none", "none"), p.bench.seeds[0], "")
         thr = cfg0.eval.threshold_m
         datasets = {}
         for role in p.roles():
@@ -585,7 +384,7 @@ class Bench:
                                                    float(max(d for g in q for d in g.distance_m))]
                               if any(g.distance_m for g in q) else None}
             if test:
-                datasets[role]["groups_sha256"] = sha256_file(self.out / PER_QUERY_DIR / f"groups_{role}.jsonl.gz")
+                datasets[role]["groups_sha256"] = sha256_file(self.out / PER_QUERY_DIR / GROUPS_FILE.format(role=role))
         training = {}
         for spec, s in self.runs:
             st = json.loads(self.stamp(f"train-{spec.name(s)}").read_text())
@@ -603,8 +402,10 @@ class Bench:
                 if cfg0.model.aggregator == "netvlad" else cfg0.model.gem_dim,
                 "model": f"ResNet18 to {cfg0.model.layer} + NetVLAD K={cfg0.model.num_clusters}, "
                          f"{cfg0.data.image_size} px, weights {cfg0.model.weights}",
+                "regime": {"weights": cfg0.model.weights, "image_size": cfg0.data.image_size,
+                           "layer": cfg0.model.layer, "precision": cfg0.train.precision},
                 "training_schedule": {"single_epochs": cfg0.train.epochs,
-                                      "fine_tune_epochs": _training_config(
+                                      "fine_tune_epochs": training_config(
                                           p, RunSpec("x", "none", "none", fine_tune=True), p.bench.seeds[0],
                                           "x.pt").train.epochs, "lr": cfg0.train.lr},
                 "datasets": datasets, "training": training, "stages": stages,
@@ -613,15 +414,15 @@ class Bench:
     def _grids(self, plots) -> tuple[list, list[dict[str, Any]], list]:
         """Qualitative rows (evenly spaced test queries) and failure rows (fusion wrong at R@1, largest
         error first) from the first seed's single-agent and fusion models on the main dataset."""
-        from .data.reader import open_split
-        from .data.torch_data import decode_rgb
-        from .evaluation.evaluate import read_per_query
+        from ..data.reader import open_split
+        from ..data.torch_data import decode_rgb
+        from ..evaluation.evaluate import read_per_query
 
         p = self.preset
         seed = p.bench.seeds[0]
         fused = "srf" if "srf" in p.bench.fusions and "srf" in p.methods else \
             next((f for f in p.bench.fusions if f in p.methods), None)
-        cfg = _training_config(p, RunSpec("none", "none"), seed, "")
+        cfg = training_config(p, RunSpec("none", "none"), seed, "")
         thr, size = cfg.eval.threshold_m, min(cfg.data.image_size, 96)
         split = open_split(self.data_dir("gibson_like"), "test")
         show = [("single", f"none_s{seed}")] + ([(fused, f"{fused}_s{seed}")] if fused else [])
@@ -683,7 +484,7 @@ def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list
     """The share codes whose PCA can be fit on ``num_train`` training descriptors of ``dim`` dimensions (at
     most ``min(num_train - 1, dim)`` components); the others are left out of the curve and listed as not
     evaluated in the report."""
-    from .evaluation.compression import parse_share
+    from ..evaluation.compression import parse_share
 
     limit = min(num_train - 1, dim)
     return [c for c in codes if (parse_share(c).pca_dim or 0) <= limit]
@@ -691,8 +492,8 @@ def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list
 
 def _model_from_checkpoint(ck):
     """The PlaceNet a checkpoint's stored config describes, with its weights."""
-    from .models.checkpoint import load_model_state
-    from .models.placenet import model_from_config
+    from ..models.checkpoint import load_model_state
+    from ..models.placenet import model_from_config
 
     model = model_from_config(ck.config)
     load_model_state(model, ck)
@@ -702,9 +503,9 @@ def _model_from_checkpoint(ck):
 def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict[str, Any]]:
     """Per-query hits of the largest groups with only their first n collaborators used (n = 0..N_max):
     method names ``<method>@first<n>``; only the full groups get rows."""
-    from .evaluation.recall import hits_at_k
-    from .evaluation.retrieval import rank_method
-    from .evaluation.study import hit_rows
+    from ..evaluation.recall import hits_at_k
+    from ..evaluation.retrieval import rank_method
+    from .per_query import hit_rows
 
     n_max = desc.valid.shape[1] - 1
     full = np.flatnonzero(desc.valid.all(axis=1))
@@ -725,6 +526,20 @@ def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict
     return rows
 
 
+def optimizer_steps(run: Path) -> int:
+    """Optimizer steps of a training run: its ``log.jsonl`` step lines (a resumed run's log keeps them)."""
+    from ..training.trainer import LOG_JSONL
+
+    n = 0
+    with open(run / LOG_JSONL, encoding="utf-8") as f:
+        for line in f:
+            try:
+                n += json.loads(line).get("event") == "step"
+            except json.JSONDecodeError:  # a torn last line (a kill): not a step
+                continue
+    return n
+
+
 def chance_recall(split, threshold_m: float) -> float:
     """Expected recall@1 of a database image drawn at random: mean over queries of the fraction of the
     database within ``threshold_m`` of the ego in the same scene."""
@@ -739,23 +554,12 @@ def chance_recall(split, threshold_m: float) -> float:
     return float(np.concatenate(fr).mean())
 
 
-def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
-    """sha256 of the resolved training config, with ``init_from`` named by run (no machine paths); with
-    ``seed=False`` the training seed and the init run's seed are left out (the recipe shared by seeds)."""
-    d = config_to_dict(cfg)
-    d["train"]["init_from"] = f"runs/{init_run}/checkpoints/best.pt" if init_run else ""
-    if not seed:
-        d["train"].pop("seed", None)
-        d["train"]["init_from"] = d["train"]["init_from"].rsplit("_s", 1)[0] if init_run else ""
-    return hashlib.sha256(dumps(d).encode()).hexdigest()
-
-
 def run_bench(preset: str | os.PathLike, out: str | os.PathLike, overrides: Sequence[str] = (), *,
               force: bool = False, workers: int | None = None, specs_dir: str | None = None,
               progress: bool = True, data_root: str | None = None, executor: str = "local",
               address: str | None = None) -> tuple[Path, dict[str, bool]]:
     """Load the preset and run the benchmark; returns (report.md, stage -> ran on this call).
-    executor : "local" (stages in order, here) or "ray" (independent stages as Ray tasks, covpr/stage_runner.py)."""
+    executor : "local" (stages in order, here) or "ray" (independent stages as Ray tasks, covpr/study/runner.py)."""
     p = load_bench_preset(preset, overrides)
     if workers is not None and not 1 <= workers <= 64:
         raise UsageError(f"--workers: expected 1..64, got {workers}")
@@ -765,5 +569,4 @@ def run_bench(preset: str | os.PathLike, out: str | os.PathLike, overrides: Sequ
     return report, dict(b.ran)
 
 
-__all__ = ["BENCH_PRESETS", "Bench", "BenchPreset", "RunSpec", "load_bench_preset", "machine_info", "run_bench",
-           "run_specs"]
+__all__ = ["Bench", "chance_recall", "machine_info", "optimizer_steps", "run_bench"]

@@ -1,6 +1,6 @@
 """How ``covpr bench`` runs its stages: one after another in this process (``local``), or as Ray tasks (``ray``).
 
-The benchmark (:class:`covpr.bench.Bench`) owns the stage list, each stage's work and its stamp; a runner
+The benchmark (:class:`covpr.study.stages.Bench`) owns the stage list, each stage's work and its stamp; a runner
 only decides where and when each unfinished stage runs. A stage names the stages it ``needs`` and where it
 runs: ``driver`` (this process: dataset generation, whose units fan out themselves, and the report) or a
 task of kind ``train`` / ``eval``.

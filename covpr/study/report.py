@@ -1,18 +1,24 @@
-"""The benchmark's ``report.md`` from the ``results.json`` document of :mod:`covpr.evaluation.study`.
+"""The study's report: ``report.md`` and ``plots/*.png`` from the ``results.json`` document of
+:mod:`covpr.study.analysis` (and the grid images the ``grids`` stage drew).
 
-:func:`render_report` only formats: it computes nothing that is not already in the document, so the report
-and the JSON can never disagree. Every recall prints as ``0.530 [0.47, 0.59]`` (mean over seeds, 95%
-paired-bootstrap interval), every gain as ``+0.043 [+0.01, +0.08]`` with its exact p-value, and every table
-states its number of query groups.
+The report only formats: it computes nothing that is not already in the document, so the report, the JSON
+and the README's claims table (:func:`claims_table`, the same function) can never disagree. Every recall
+prints as ``0.530 [0.47, 0.59]`` (mean over seeds, 95% interval), every gain as ``+0.043 [+0.01, +0.08]``
+with its query-level p-value (``p_adj`` where it belongs to a family), bold only when the analysis marked
+it decided, and every table states its groups, buildings, seeds and resampling scheme.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
-from .stats import MIN_GROUPS
+import numpy as np
+
+from ..evaluation.stats import MIN_GROUPS, format_p
+from .layout import PLOTS_DIR
 
 HARDNESS = ((0.9, "easy: single-agent recall@1 saturates, little room for collaboration"),
             (0.6, "moderate"),
@@ -29,7 +35,8 @@ def hardness_label(single_r1: float | None) -> str:
 
 
 def fmt(e: Mapping[str, Any] | None, signed: bool = False, p: bool = False) -> str:
-    """An estimate record as ``0.530 [0.47, 0.59]`` (``signed``: ``+0.043 [+0.01, +0.08]``; ``p``: p-value)."""
+    """An estimate record as ``0.530 [0.47, 0.59]`` (``signed``: ``+0.043 [+0.01, +0.08]``; ``p``: its
+    p-value, adjusted within its family when it has one). Bold: the analysis decided it (``decided``)."""
     if not e or e.get("mean") is None:
         return "n/a"
     lo, hi = e["ci95"]
@@ -37,11 +44,21 @@ def fmt(e: Mapping[str, Any] | None, signed: bool = False, p: bool = False) -> s
         txt = f"{e['mean']:+.3f} [{_n(lo, '+.2f')}, {_n(hi, '+.2f')}]"
     else:
         txt = f"{e['mean']:.3f} [{_n(lo, '.2f')}, {_n(hi, '.2f')}]"
-    if p and e.get("p_value") is not None:
-        txt += f" p={e['p_value']:.2g}"
-    if signed and lo is not None and hi is not None and (lo > 0 or hi < 0) and e.get("n", 0) >= MIN_GROUPS:
+    if p and e.get("p_adjusted") is not None:
+        txt += " " + format_p(e["p_adjusted"]).replace("p", "p_adj", 1)
+    elif p and e.get("p_value") is not None:
+        txt += " " + format_p(e["p_value"])
+    if signed and _decided(e):
         txt = f"**{txt}**"
     return txt
+
+
+def _decided(e: Mapping[str, Any]) -> bool:
+    """Decided by the analysis (test and interval agree); estimates without a test: by the interval."""
+    if "decided" in e:
+        return bool(e["decided"])
+    lo, hi = e["ci95"]
+    return lo is not None and hi is not None and (lo > 0 or hi < 0) and e.get("n", 0) >= MIN_GROUPS
 
 
 def _n(v: float | None, spec: str) -> str:
@@ -61,16 +78,44 @@ def _img(results: Mapping[str, Any], key: str, alt: str) -> list[str]:
     return [f"![{alt}]({p})", ""] if p else []
 
 
-def grouped_table(g: Mapping[str, Any], key: str, k: int, label=str) -> list[str]:
-    """Rows per group value: n, recall of every series, gain of every non-baseline series (with p)."""
+def grouped_table(g: Mapping[str, Any], key: str, k: int, label=str, scope: str = "") -> list[str]:
+    """Rows per group value: groups, buildings, recall of every series, gain of every non-baseline series
+    (with its adjusted p-value), then a line with the scope and the family it was adjusted in."""
     series = list(g["recall"])
     fused = list(g.get("gain", {}))
-    head = [key, "groups"] + [f"{m} R@{k}" for m in series] + [f"gain {m}" for m in fused]
+    base = g.get("baseline", "single")
+    head = [key, "groups", "buildings"] + [f"{m} R@{k}" for m in series] + [f"gain {m} vs {base}" for m in fused]
     rows = []
     for i, v in enumerate(g["values"]):
-        rows.append([label(v), str(g["n"][i])] + [fmt(g["recall"][m][f"@{k}"][i]) for m in series]
+        rows.append([label(v), str(g["n"][i]), str((g.get("buildings") or ["?"] * len(g["n"]))[i])]
+                    + [fmt(g["recall"][m][f"@{k}"][i]) for m in series]
                     + [fmt(g["gain"][m][f"@{k}"][i], signed=True, p=True) for m in fused])
-    return _table(head, rows) + [""]
+    fam = g.get("family")
+    note = [scope] if scope else []
+    if fam and fused:
+        note.append(f"p_adj: {fam['adjustment'].upper() if fam['adjustment'] == 'bh' else 'Holm'}-adjusted within "
+                    f"each series' family of {fam['size']} cells ({fam['cells']})")
+    return _table(head, rows) + ([""] + ["; ".join(note) + "."] if note else []) + [""]
+
+
+def scope(results: Mapping[str, Any], role: str) -> str:
+    """"279 groups from 12 buildings, 3 seeds, buildings resampled" for a dataset of the study."""
+    d = (results.get("datasets") or {}).get(role)
+    if not d:
+        return ""
+    how = "buildings resampled" if d.get("scheme") == "buildings" else \
+        "groups resampled as independent (too few buildings to resample them)"
+    return f"`{role}`: {d['n']} groups from {d.get('buildings', '?')} buildings, {d.get('seeds', '?')} seeds, {how}"
+
+
+def claims_table(results: Mapping[str, Any]) -> str:
+    """The claims table of the report and of the README (one function, so they cannot disagree)."""
+    claims = results.get("claims") or []
+    rows = [[c["claim"], f"`{c['endpoint']['dataset']}` R@{c['endpoint']['k']}, {c['endpoint']['statistic']}",
+             c["measured"] + f" ({c['groups']} groups, {c['buildings']} buildings, {c['seeds']} seeds)",
+             (c["verdict"] or "n/a") + (f" (detectable with 80% power: {100 * c['detectable']:.1f} points)"
+                                        if c.get("detectable") is not None else "")] for c in claims]
+    return "\n".join(_table(["claim (Li et al.)", "declared endpoint", "measured", "verdict"], rows)) + "\n"
 
 
 def render_report(results: Mapping[str, Any]) -> str:
@@ -86,26 +131,34 @@ def render_report(results: Mapping[str, Any]) -> str:
           f"- model: {results['model']}; single-agent {results['training_schedule']['single_epochs']} epochs, "
           f"models started from it {results['training_schedule']['fine_tune_epochs']} more",
           f"- correct = a top-K database image within {results['threshold_m']} m of the ego position",
+          f"- regime: {(results.get('regime') or {}).get('text', 'not recorded')}",
           f"- every number: mean over seeds `[95% interval]`; {st['interval']}; {st['resamples']} replicates, "
-          f"seeded. Gains: method minus `single` on the same groups; p: {st['test']}. Bold: the interval "
-          f"excludes 0 (never with fewer than {MIN_GROUPS} groups).", ""]
+          f"seeded (up to {st.get('largest_resamples', st['resamples'])} where an end came near 0); the largest "
+          f"Monte-Carlo error of an interval end is {_n(st.get('largest_mc_error'), '.4f')} (of a declared "
+          f"endpoint: {_n(st.get('largest_mc_error_of_an_endpoint'), '.4f')}). Gains: method minus "
+          f"`single` on the same groups; p: {st['test']}; families of cells: {st['multiplicity']}. Bold: "
+          f"{st['decided']} (never with fewer than {MIN_GROUPS} groups).", ""]
 
     L += ["## Datasets and how hard they are", "",
           "Single-agent recall comes first: when it saturates, nothing can be learned about collaboration. "
-          "The smallest detectable gain is the half-width of the interval a zero gain gets at the dataset's "
-          "size (paired, at the observed discordance of SRF and single).", ""]
+          "The detectable gain is the one a two-sided 5% test finds with 80% power at the dataset's size "
+          "(paired, at the observed discordance of SRF and single). Buildings are the unit the intervals "
+          "resample; with fewer than 5 the groups are resampled as if independent and the between-building "
+          "variance is not in the interval.", ""]
     rows = []
     for role, d in results["datasets"].items():
         sr = d["single_recall"][f"@{k}"]
-        mdg = d.get("min_detectable_gain", {})
-        rows.append([f"`{role}` ({d['name']})", str(d["n"]), str(d["counts"].get("test", {}).get("database", "?")),
+        mdg = d.get("detectable_gain", {})
+        rows.append([f"`{role}` ({d['name']})", str(d["n"]), str(d.get("buildings", "?")),
+                     "buildings" if d.get("scheme") == "buildings" else "groups",
+                     str(d["counts"].get("test", {}).get("database", "?")),
                      fmt(sr), f"{d['chance_recall@1']:.3f}" if d.get("chance_recall@1") is not None else "n/a",
                      f"{mdg.get(f'@{k}', math.nan) * 100:.1f} pts" if mdg.get(f"@{k}") is not None else "n/a",
                      _pct(d.get("near_wall_frac")), _pct(d.get("occluder_frac")), _pct(d.get("light_changed_frac")),
                      _pct(d.get("moved_frac")), f"{d['mean_overlap']:.2f}" if d.get("mean_overlap") is not None else "n/a",
                      hardness_label(sr["mean"])])
-    L += _table(["dataset", "test groups", "database", f"single R@{k}", "chance R@1",
-                 f"smallest detectable R@{k} gain", "ego faces near wall", "occluded", "light changed", "moved",
+    L += _table(["dataset", "test groups", "buildings", "resampled", "database", f"single R@{k}", "chance R@1",
+                 f"R@{k} gain detectable (80% power)", "ego faces near wall", "occluded", "light changed", "moved",
                  "overlap", "difficulty"], rows)
     L += ["", "chance R@1: expected recall@1 of a random database image; ego faces near wall: the ego view's median "
               "depth is under 1 m; overlap: mean fraction of the ego's view a collaborator also sees.", ""]
@@ -118,17 +171,20 @@ def render_report(results: Mapping[str, Any]) -> str:
 
     if results.get("methods"):
         L += ["## Methods (main dataset)", "",
-              f"{results['datasets']['gibson_like']['n']} test groups. Each method uses the model trained for it "
-              "(`trained_with`). Gain vs single: against the single-agent model alone; vs its model alone: "
-              "the same model evaluated on the ego only, i.e. collaboration at query time without the extra "
-              "training.", ""]
+              f"{scope(results, 'gibson_like')}. Each method uses the model trained for it "
+              "(`trained_with`). Gain vs single: against the single-agent model alone; vs equal training: "
+              "against the single-agent model trained as many epochs as the fusion model (the control the "
+              "gain of a trained fusion is quoted against); vs its model alone: the same model evaluated on the "
+              "ego only, i.e. collaboration at query time without the extra training.", ""]
         rows = []
         for m, r in results["methods"].items():
             rows.append([f"`{m}`", r["trained_with"]] + [fmt(r[f"recall@{kk}"]) for kk in ks]
                         + [fmt(r.get(f"gain@{k}"), signed=True, p=True),
+                           fmt(r.get(f"gain_vs_equal_training@{k}"), signed=True, p=True),
                            fmt(r.get(f"gain_vs_same_model_alone@{k}"), signed=True, p=True)])
         L += _table(["method", "trained_with"] + [f"R@{kk}" for kk in ks]
-                    + [f"R@{k} gain vs single", f"R@{k} gain vs its model alone"], rows) + [""]
+                    + [f"R@{k} gain vs single", f"R@{k} gain vs equal training", f"R@{k} gain vs its model alone"],
+                    rows) + [""]
         L += _img(results, "error_rates", "error rate per method")
 
     c = results.get("controls") or {}
@@ -136,11 +192,20 @@ def render_report(results: Mapping[str, Any]) -> str:
         L += ["## Controls", ""]
         eq = c.get("equal_training")
         if eq:
-            L += [f"**Equal training.** {eq['baseline']}: R@{k} {fmt(eq[f'recall@{k}'])}; the extra epochs alone "
-                  f"change single-agent R@{k} by {fmt(eq[f'extra_training_gain@{k}'], signed=True, p=True)}. "
-                  "Fusion gains against this equally trained baseline:", ""]
-            L += _table(["method", f"R@{k} gain vs equal-training single"],
-                        [[f"`{m}`", fmt(e, signed=True, p=True)] for m, e in eq[f"gain@{k}"].items()]) + [""]
+            L += [f"**Equal training.** {eq['baseline']}. Per dataset: its recall, what the extra epochs alone "
+                  "change, and the fusion models' gains against it:", ""]
+            rows = []
+            for role, r in eq["datasets"].items():
+                rows += [[f"`{role}`", fmt(r[f"recall@{k}"]), fmt(r[f"extra_training_gain@{k}"], signed=True, p=True),
+                          f"`{m}`", fmt(e, signed=True, p=True)] for m, e in r[f"gain@{k}"].items()] or \
+                    [[f"`{role}`", fmt(r[f"recall@{k}"]), fmt(r[f"extra_training_gain@{k}"], signed=True, p=True),
+                      "-", "-"]]
+            L += _table(["dataset", f"equal-training R@{k}", "extra training alone", "method",
+                         f"R@{k} gain vs equal training"], rows) + [""]
+            for role, r in eq["datasets"].items():
+                if r.get("per_bin"):
+                    L += [f"Gains against the equal-training control per bin, `{role}`:", ""]
+                    L += grouped_table(r["per_bin"], "bin", k, scope=scope(results, role))
         td_ = c.get("training_distance")
         if td_:
             sl = td_[f"slope@{k}"]
@@ -170,7 +235,7 @@ def render_report(results: Mapping[str, Any]) -> str:
         sl = d["slope"][f"@{k}"]
         L += _table(["series", f"slope of the R@{k} gain (points per metre)"],
                     [[f"`{m}`", _slope(e)] for m, e in sl.items()]) + [""]
-        L += grouped_table(d, "bin (m)", k)
+        L += grouped_table(d, "bin (m)", k, scope=scope(results, "sweep"))
         L += _img(results, "gain_vs_distance", "gain against distance")
         L += _img(results, "gain_heatmap", "gain over distance x K")
         L += _img(results, "recall_vs_distance", "recall against distance")
@@ -182,7 +247,7 @@ def render_report(results: Mapping[str, Any]) -> str:
               "versus different room, and on the sweep with the collaborator visible from the ego or occluded.", ""]
         for role, e in ex.items():
             L += [f"**`{role}`, by view overlap** (fraction of the ego's view the collaborator also sees):", ""]
-            L += grouped_table(e["overlap"], "overlap", k)
+            L += grouped_table(e["overlap"], "overlap", k, scope=scope(results, role))
             if e.get("same_room"):
                 L += [f"**`{role}`, same room or not:**", ""]
                 L += grouped_table(e["same_room"], "same room", k, label=lambda v: "yes" if v else "no")
@@ -200,14 +265,14 @@ def render_report(results: Mapping[str, Any]) -> str:
         L += ["## Relative heading", "",
               "Dataset `heading`: the collaborator within 1 m, its heading turned by each bin (+-10 degrees) from "
               "the ego's. The paper reports that a large rotation can make collaboration hurt.", ""]
-        L += grouped_table(h, "yaw difference (deg)", k)
+        L += grouped_table(h, "yaw difference (deg)", k, scope=scope(results, "heading"))
         L += _img(results, "gain_vs_heading", "gain against relative heading")
 
     t = results.get("team_size")
     if t and t.get("values"):
         L += ["## Team size (beyond the paper's two robots)", "",
               "Dataset `team`: groups of 2 to 5 robots (different groups per size).", ""]
-        L += grouped_table(t, "collaborators", k)
+        L += grouped_table(t, "collaborators", k, scope=scope(results, "team"))
         nest = t.get("nested") or {}
         if nest:
             first = next(iter(nest.values()))
@@ -225,7 +290,7 @@ def render_report(results: Mapping[str, Any]) -> str:
               "Groups without and with each change; `near_wall`: the ego view's median depth is under 1 m (an "
               "uninformative view, where the paper expects collaboration to pay off most).", ""]
         for name, g in cond.items():
-            L += grouped_table(g, name, k, label=lambda v: "yes" if v else "no")
+            L += grouped_table(g, name, k, label=lambda v: "yes" if v else "no", scope=scope(results, "gibson_like"))
         L += _img(results, "conditions", "recall with and without query-time changes")
 
     comp = results.get("compression")
@@ -260,11 +325,13 @@ def render_report(results: Mapping[str, Any]) -> str:
 
     claims = results.get("claims") or []
     if claims:
+        declared = ("Each claim's primary endpoint was declared in the preset before the run" if
+                    results.get("endpoints_declared") else
+                    "This study ran before endpoints were declared in presets: its endpoints are the code's defaults "
+                    "(covpr.study.preset.DEFAULT_ENDPOINTS), fixed before this rebuild but not before the run")
         L += ["## The paper's claims on our data", "",
-              "A claim is reproduced only when the interval of its statistic excludes 0 in the claimed direction, "
-              "contradicted when it excludes 0 the other way, else not decided at this size.", ""]
-        L += _table(["claim (Li et al.)", "our data", "verdict"],
-                    [[c_["claim"], c_["measured"], c_["verdict"] or "n/a"] for c_ in claims]) + [""]
+              f"Regime: {claims[0]['regime']}. {declared}; the verdict applies one rule: {st['verdict']}.", ""]
+        L += [claims_table(results)]
 
     if results.get("plots", {}).get("qualitative"):
         L += ["## Qualitative retrievals", "",
@@ -303,3 +370,75 @@ def _slope(e: Mapping[str, Any] | None) -> str:
     txt = f"{100 * e['mean']:+.2f} [{_n(None if lo is None else 100 * lo, '+.2f')}, {_n(None if hi is None else 100 * hi, '+.2f')}]"
     decided = lo is not None and hi is not None and (lo > 0 or hi < 0) and e.get("n", 0) >= MIN_GROUPS
     return f"**{txt}**" if decided else txt
+
+
+def make_plots(out: Path, doc: dict[str, Any]) -> None:
+    """Every figure of the report from the results document (interval bounds from each record's ci95)."""
+    from .. import plots
+
+    pdir = out / PLOTS_DIR
+    pdir.mkdir(exist_ok=True)
+    P = doc["plots"]
+    ks = doc["ks"]
+
+    def trio(recs: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def g(r, i=None):
+            v = r["mean"] if i is None else r["ci95"][i]
+            return np.nan if v is None else v
+        return (np.array([g(r) for r in recs], float), np.array([g(r, 0) for r in recs], float),
+                np.array([g(r, 1) for r in recs], float))
+
+    def stack(table: Mapping[str, Mapping[str, Sequence[Mapping[str, Any]]]], kk: Sequence[int]):
+        out_ = {}
+        for m, byk in table.items():
+            parts = [trio(byk[f"@{k}"]) for k in kk]
+            out_[m] = tuple(np.stack([p[i] for p in parts], axis=1) for i in range(3))
+        return out_
+
+    if doc.get("methods"):
+        series = {m: tuple(np.array(x) for x in zip(*[trio([r[f"recall@{k}"]]) for k in ks], strict=True))
+                  for m, r in doc["methods"].items()}
+        series = {m: (v[0][:, 0], v[1][:, 0], v[2][:, 0]) for m, v in series.items()}
+        plots.error_bars(series, ks, pdir / "error_rates.png",
+                         title=f"error rate per method, {doc['datasets']['gibson_like']['name']} test (95% intervals)")
+        P["error_rates"] = f"{PLOTS_DIR}/error_rates.png"
+    d = doc.get("distance_sweep")
+    if d:
+        if d["gain"]:
+            plots.gain_heatmap(stack(d["gain"], ks), d["values"], ks, pdir / "gain_heatmap.png",
+                               title="gain over single-agent recall (points), distance x K")
+            P["gain_heatmap"] = f"{PLOTS_DIR}/gain_heatmap.png"
+            plots.recall_vs_distance(stack(d["gain"], ks), d["values"], ks, pdir / "gain_vs_distance.png",
+                                     ylabel="gain", title="gain over single against distance (bands: 95% intervals)")
+            P["gain_vs_distance"] = f"{PLOTS_DIR}/gain_vs_distance.png"
+        plots.recall_vs_distance(stack(d["recall"], ks), d["values"], ks, pdir / "recall_vs_distance.png")
+        P["recall_vs_distance"] = f"{PLOTS_DIR}/recall_vs_distance.png"
+    h = doc.get("heading")
+    if h and h.get("gain"):
+        plots.recall_vs_distance(stack(h["gain"], ks[:1]), h["values"], ks[:1], pdir / "gain_vs_heading.png",
+                                 xlabel="yaw difference ego - collaborator (degrees)", ylabel="gain",
+                                 title="gain over single against relative heading (95% intervals)")
+        P["gain_vs_heading"] = f"{PLOTS_DIR}/gain_vs_heading.png"
+    t = doc.get("team_size")
+    if t and t.get("values"):
+        nest = t.get("nested") or {}
+        nested = {m: tuple(a[:, None] for a in trio(v["recall"][f"@{ks[0]}"])) for m, v in nest.items()}
+        nvalues = next(iter(nest.values()))["values"] if nest else None
+        plots.recall_vs_team(stack(t["recall"], ks[:1]), t["values"], ks, pdir / "team_size.png",
+                             nested=nested or None, nested_values=nvalues)
+        P["team_size"] = f"{PLOTS_DIR}/team_size.png"
+    both = {name: {m: v for m, v in stack(g["recall"], ks[:1]).items() if m in ("single", "avg", "srf")}
+            for name, g in (doc.get("conditions") or {}).items() if g["values"] == [False, True]}
+    if both:
+        plots.conditions_bars(both, ks, pdir / "conditions.png")
+        P["conditions"] = f"{PLOTS_DIR}/conditions.png"
+    c = doc.get("compression")
+    if c and c.get("recall"):
+        series = {}
+        for m, byc in c["recall"].items():
+            codes = list(byc)
+            y, lo, hi = trio([byc[x] for x in codes])
+            series[m] = (np.array([c["bytes"][x] for x in codes], float), y, lo, hi)
+        s1 = doc["methods"]["single"][f"recall@{ks[0]}"]
+        plots.recall_vs_bytes(series, pdir / "recall_vs_bytes.png", baseline=(s1["mean"], *s1["ci95"]), k=ks[0])
+        P["recall_vs_bytes"] = f"{PLOTS_DIR}/recall_vs_bytes.png"

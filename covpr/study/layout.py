@@ -1,0 +1,32 @@
+"""The names of everything in a study folder (``covpr bench --out OUT``), in one place::
+
+    OUT/bench.json                  the resolved preset (a rerun with another preset is refused)
+    OUT/stages/<stage>.json         the stamp of a finished stage (its wall time and info)
+    OUT/runs/<run>/                 a training run (config.toml, log.jsonl, checkpoints/, metrics.json)
+    OUT/evals/<run>/<role>/         an evaluation (metrics.json, per_query.jsonl, extra_hits.jsonl.gz, ranked.npz)
+    OUT/per_query/                  groups_<role>.jsonl.gz, hits_s<seed>.jsonl.gz: the source of every number
+    OUT/study.json                  what the analysis needs besides the per-query files (hashes, counts, runs)
+    OUT/grids.json, OUT/plots/qualitative.png, OUT/plots/failures.png
+                                    the retrieval grids (drawn from the datasets by the ``grids`` stage)
+    OUT/results.json                every number with its interval (:mod:`covpr.study.analysis`)
+    OUT/report.md, OUT/plots/*.png  the report (:mod:`covpr.study.report`)
+    OUT/runs/study_<i>.json         in a merged folder: the study.json of each merged run
+"""
+
+BENCH_JSON = "bench.json"
+STUDY_JSON = "study.json"
+RESULTS_JSON = "results.json"
+GRIDS_JSON = "grids.json"
+REPORT_MD = "report.md"
+STAGES_DIR = "stages"
+PLOTS_DIR = "plots"
+PER_QUERY_DIR = "per_query"
+RUNS_DIR = "runs"
+EVALS_DIR = "evals"
+RANKED_NPZ = "ranked.npz"
+EXTRA_HITS = "extra_hits.jsonl.gz"
+GROUPS_FILE = "groups_{role}.jsonl.gz"
+HITS_FILE = "hits_s{seed}.jsonl.gz"
+GRID_PLOTS = ("qualitative", "failures")
+FORMAT = "covpr-bench"
+VERSION = 2

@@ -1,0 +1,235 @@
+"""The study's portable per-query files, the one input of the analysis.
+
+Two kinds of files, gzipped JSON lines written byte-reproducibly (gzip mtime 0, sorted keys):
+
+- ``groups_<dataset>.jsonl.gz``: one :class:`GroupInfo` per test query group (its id, its building, and what
+  the analyses split on: distance and heading bins, team size, view overlap, same room, visibility, the ego
+  view's median depth, query-time conditions). The same for every seed of a study.
+- ``hits_s<seed>.jsonl.gz``: one line per (dataset, group, trained model, evaluated method) with hit@1/5/10
+  (0/1) and the seed. ``trained`` names the model by its role in the study (``none`` = single-agent,
+  ``avg``, ``srf``, ``none-ft`` = single-agent trained as long as the fusion models, ``srf-far`` = SRF
+  trained with distant collaborators, ``gem-none`` ...); ``method`` is the evaluation method, optionally
+  with a suffix: ``srf@first2`` (only the first 2 collaborators used), ``srf|pca256-int8`` (collaborators'
+  descriptors compressed as shared).
+
+:meth:`Study.load` checks what it reads, so a damaged or hand-edited file cannot give a wrong number: every
+row's seed is its file's, every hit is 0 or 1, every series of a dataset holds each of its groups exactly
+once for every seed (``@first<n>`` series: the same subset for every seed), and a truncated gzip, a garbage line or a row without a field is one clear error.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import io
+import json
+import re
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import UsageError
+from .layout import GROUPS_FILE, HITS_FILE
+
+SUBSET_MARK = "@first"
+"""Methods ``<method>@first<n>`` are evaluated on the largest groups only: their rows cover that subset."""
+
+
+def write_jsonl_gz(path: str | Path, rows: Iterable[Mapping[str, Any]]) -> None:
+    """Rows as sorted-key JSON lines, gzipped with mtime 0 (the same rows give the same bytes); atomic."""
+    from covpr_sim.records import write_atomic
+
+    raw = "".join(json.dumps(r, sort_keys=True, separators=(",", ":")) + "\n" for r in rows).encode()
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0, compresslevel=9) as f:
+        f.write(raw)
+    write_atomic(Path(path), buf.getvalue())
+
+
+def read_jsonl_gz(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a gzipped JSON-lines file; a truncated or corrupt file or a line that is not a JSON
+    object is a :class:`UsageError` naming the file (and the line)."""
+    path = Path(path)
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            text = f.read()
+    except (OSError, EOFError, zlib.error, UnicodeDecodeError) as e:
+        raise UsageError(f"{path}: not a readable gzip file ({type(e).__name__}: {e})") from None
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            raise UsageError(f"{path}: line {i} is not JSON") from None
+        if not isinstance(row, dict):
+            raise UsageError(f"{path}: line {i} is not a JSON object")
+        rows.append(row)
+    return rows
+
+
+def sha256_file(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class GroupInfo:
+    """What the analyses know of one test query group (None: not recorded by the dataset).
+
+    scene: its building (the unit the intervals resample); distance_m: largest ego-to-collaborator
+    distance, metres; overlap: mean over collaborators of the fraction of the ego's view each also sees;
+    ego_sees: the ego sees every collaborator's body; ego_view_depth_m: median depth of the ego view, metres.
+    """
+
+    group: str
+    scene: str
+    agents: int
+    distance_m: float | None = None
+    distance_bin_m: float | None = None
+    heading_bin_deg: float | None = None
+    team_size: int | None = None
+    overlap: float | None = None
+    same_room: bool | None = None
+    ego_sees: bool | None = None
+    ego_view_depth_m: float | None = None
+    occluder: bool | None = None
+    light_changed: bool | None = None
+    moved: bool | None = None
+
+    @classmethod
+    def from_query_group(cls, q) -> GroupInfo:
+        c = q.condition
+        n = len(q.agents)
+
+        def flag(k):
+            return None if k not in c else bool(c[k])
+
+        return cls(q.query_id, q.scene_id, n, max(q.distance_m) if q.distance_m else None,
+                   c.get("distance_bin_m"), c.get("heading_bin_deg"), int(c.get("team_size", n)),
+                   float(np.mean(q.overlap)) if q.overlap else None, flag("same_room"),
+                   bool(all(q.sees[0][1:])) if n > 1 else None, c.get("ego_view_depth_m"),
+                   flag("occluder"), flag("light_changed"), flag("moved"))
+
+    @classmethod
+    def from_row(cls, row: Mapping[str, Any], where: str) -> GroupInfo:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(row) - names)
+        missing = [n for n in ("group", "scene", "agents") if n not in row]
+        if unknown or missing:
+            raise UsageError(f"{where}: {'unknown field ' + unknown[0] if unknown else 'no field ' + missing[0]}")
+        if not isinstance(row["group"], str) or not isinstance(row["scene"], str):
+            raise UsageError(f"{where}: group and scene must be strings")
+        return cls(**row)
+
+
+def groups_of_split(split) -> list[dict[str, Any]]:
+    """The ``groups_<dataset>.jsonl.gz`` rows of a :class:`~covpr.data.reader.DatasetSplit`."""
+    return [asdict(GroupInfo.from_query_group(q)) for q in split.queries]
+
+
+def hit_rows(dataset: str, seed: int, trained: str, method: str, group_ids: Sequence[str], hits: np.ndarray,
+             ks: Sequence[int]) -> list[dict[str, Any]]:
+    """(Q, len_K) hits -> the lines of ``hits_s<seed>.jsonl.gz``."""
+    return [{"dataset": dataset, "seed": int(seed), "trained": trained, "method": method, "group": g,
+             **{f"hit@{k}": int(bool(h[j])) for j, k in enumerate(ks)}} for g, h in zip(group_ids, hits, strict=True)]
+
+
+@dataclass
+class Study:
+    """Per-query hits of several seeds. ``groups[dataset]`` fixes each dataset's group order; ``hits[dataset]
+    [(trained, method)]`` is (S, Q, len_K) bool over ``seeds``."""
+
+    ks: tuple[int, ...]
+    seeds: tuple[int, ...]
+    groups: dict[str, tuple[GroupInfo, ...]]
+    hits: dict[str, dict[tuple[str, str], np.ndarray]] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, folder: str | Path, ks: Sequence[int], seeds: Sequence[int] | None = None) -> Study:
+        """Read and check every ``groups_*.jsonl.gz`` and ``hits_s*.jsonl.gz`` of ``folder`` (only the hits of
+        ``seeds`` when given)."""
+        folder = Path(folder)
+        ks = tuple(int(k) for k in ks)
+        groups: dict[str, tuple[GroupInfo, ...]] = {}
+        prefix, suffix = GROUPS_FILE.split("{role}")
+        for p in sorted(folder.glob(GROUPS_FILE.format(role="*"))):
+            name = p.name[len(prefix):-len(suffix)]
+            gs = tuple(GroupInfo.from_row(r, f"{p} line {i}") for i, r in enumerate(read_jsonl_gz(p), 1))
+            if len({g.group for g in gs}) != len(gs):
+                raise UsageError(f"{p}: a group id is listed twice")
+            groups[name] = gs
+        pattern = re.compile(re.escape(HITS_FILE).replace(re.escape("{seed}"), r"(\d+)"))
+        per_seed: dict[int, tuple[Path, list[dict[str, Any]]]] = {}
+        for p in sorted(folder.glob(HITS_FILE.format(seed="*"))):
+            m = pattern.fullmatch(p.name)
+            if m and (seeds is None or int(m.group(1)) in seeds):
+                per_seed[int(m.group(1))] = (p, read_jsonl_gz(p))
+        seeds = tuple(sorted(per_seed))
+        index = {d: {g.group: i for i, g in enumerate(gs)} for d, gs in groups.items()}
+        keys = ("dataset", "seed", "trained", "method", "group", *[f"hit@{k}" for k in ks])
+        acc: dict[str, dict[tuple[str, str], dict[int, np.ndarray]]] = {d: {} for d in groups}
+        seen: dict[str, dict[tuple[str, str], dict[int, np.ndarray]]] = {d: {} for d in groups}
+        for s, (path, rows) in per_seed.items():
+            for i, r in enumerate(rows, 1):
+                where = f"{path} line {i}"
+                missing = [k for k in keys if k not in r]
+                if missing:
+                    raise UsageError(f"{where}: no field {missing[0]!r}")
+                if r["seed"] != s or isinstance(r["seed"], bool):
+                    raise UsageError(f"{where}: seed {r['seed']!r} in the file of seed {s} (a renamed file?)")
+                d = r["dataset"]
+                if d not in index:
+                    raise UsageError(f"{where}: dataset {d!r} has no {GROUPS_FILE.format(role=d)}")
+                gi = index[d].get(r["group"]) if isinstance(r["group"], str) else None
+                if gi is None:
+                    raise UsageError(f"{where}: group {r['group']!r} is not in {GROUPS_FILE.format(role=d)}")
+                vals = [r[f"hit@{k}"] for k in ks]
+                if any(v not in (0, 1) or isinstance(v, float) for v in vals):
+                    raise UsageError(f"{where}: hit values must be 0 or 1, got {vals}")
+                key = (str(r["trained"]), str(r["method"]))
+                arr = acc[d].setdefault(key, {}).setdefault(s, np.zeros((len(groups[d]), len(ks)), bool))
+                got = seen[d].setdefault(key, {}).setdefault(s, np.zeros(len(groups[d]), bool))
+                if got[gi]:
+                    raise UsageError(f"{where}: group {r['group']!r} of {key[0]}/{key[1]} is listed twice")
+                got[gi] = True
+                arr[gi] = [bool(v) for v in vals]
+        hits: dict[str, dict[tuple[str, str], np.ndarray]] = {}
+        for d, series in acc.items():
+            hits[d] = {}
+            for key, by in series.items():
+                for s in seeds:
+                    if s not in by:
+                        raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)} has no rows of {d} {key[0]}/{key[1]} "
+                                         "that the other seeds have")
+                    n = int(seen[d][key][s].sum())
+                    if SUBSET_MARK not in key[1] and n != len(groups[d]):
+                        raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)}: {d} {key[0]}/{key[1]} has {n} of "
+                                         f"the {len(groups[d])} groups of {GROUPS_FILE.format(role=d)}")
+                    if not np.array_equal(seen[d][key][s], seen[d][key][seeds[0]]):
+                        raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)}: {d} {key[0]}/{key[1]} holds other "
+                                         f"groups than {HITS_FILE.format(seed=seeds[0])}")
+                hits[d][key] = np.stack([by[s] for s in seeds])
+        return cls(ks, seeds, groups, hits)
+
+    def has(self, dataset: str, trained: str, method: str) -> bool:
+        return (trained, method) in self.hits.get(dataset, {})
+
+    def get(self, dataset: str, trained: str, method: str, k: int) -> np.ndarray:
+        """(S, Q) 0/1 hits at K."""
+        return self.hits[dataset][(trained, method)][:, :, self.ks.index(k)].astype(np.float32)
+
+    def column(self, dataset: str, name: str) -> np.ndarray:
+        """(Q,) object array of one GroupInfo field."""
+        return np.array([getattr(g, name) for g in self.groups[dataset]], dtype=object)
+
+    def buildings(self, dataset: str) -> np.ndarray:
+        """(Q,) the building (scene id) of every group: the clusters of the bootstrap."""
+        return np.array([g.scene for g in self.groups[dataset]], dtype=object)
+
+
+__all__ = ["GroupInfo", "Study", "groups_of_split", "hit_rows", "read_jsonl_gz", "sha256_file", "write_jsonl_gz"]
