@@ -1,0 +1,29 @@
+"""train.precision = "bf16" on a CPU without native bfloat16 (AVX2 only: oneDNN falls back to reference
+kernels, about 10x slower than fp32) warns, and the run's start line records ``bf16_native``."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from synthetic_data import write_synthetic_dataset
+
+from covpr.config import load_config
+from covpr.models.precision import native_bf16
+from covpr.training import trainer as T
+
+
+def test_native_bf16_is_a_bool():
+    assert isinstance(native_bf16(), bool) and isinstance(native_bf16("cpu"), bool)
+
+
+def test_bf16_without_native_support_warns_and_is_logged(tmp_path, monkeypatch):
+    data = write_synthetic_dataset(tmp_path / "syn", scenes={"train": 2, "test": 1}, size=32, room_m=(4.0, 3.0),
+                                   yaws=2, queries_per_scene=2, max_collaborators=1)
+    monkeypatch.setattr(T, "native_bf16", lambda device="cpu": False)
+    cfg = load_config("smoke", ["train.precision=bf16", "train.kmeans_images=8", "train.kmeans_features_per_image=8",
+                                "data.image_size=32", "data.val_fraction=0", "train.num_threads=1"])
+    with pytest.warns(UserWarning, match="without native bfloat16"):
+        T.Trainer(cfg, data, tmp_path / "run", progress=False)
+    start = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[0])
+    assert start["event"] == "start" and start["bf16_native"] is False
