@@ -275,17 +275,27 @@ def generate(
     progress: bool = True,
     executor: str = "local",
     address: str | None = None,
+    wait_for_lock: bool = False,
 ) -> Manifest:
     """Build the dataset described by ``spec`` into ``out``; return its manifest.
 
     workers : worker processes (1 = in this process). resume : continue an interrupted run.
     mesh_base_dir : folder that relative ``scenes.meshes`` paths are relative to (the spec's folder).
     executor : "local" or "ray" (units as Ray tasks, see :mod:`covpr_sim.executors`); address : Ray cluster.
+    wait_for_lock : another process writing ``out`` makes this call wait for it (then resume or return
+    the finished dataset) instead of refusing (the benchmark's runs of one study share their datasets).
     """
     if workers < 1 or workers > 64:
         raise UsageError(f"--workers: expected 1..64, got {workers}")
     check_executor(executor, address)
-    out = Path(out)
+    from .commands._common import writer_lock
+
+    with writer_lock(out, wait=wait_for_lock):  # one writer per folder for the whole run
+        return _generate(spec, Path(out), workers, resume, mesh_base_dir, progress, executor, address)
+
+
+def _generate(spec: DatasetSpec, out: Path, workers: int, resume: bool, mesh_base_dir: str, progress: bool,
+              executor: str, address: str | None) -> Manifest:
     sha = spec.sha256()
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")

@@ -35,7 +35,11 @@ class AffinityPool:
 
     def __init__(self, workers: int) -> None:
         ctx = mp.get_context("spawn")
-        self.executors = [ProcessPoolExecutor(max_workers=1, mp_context=ctx) for _ in range(workers)]
+        from .commands._common import die_with_parent
+
+        # a worker stops when this process dies (a killed parent must not leave 300 MB workers behind)
+        self.executors = [ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=die_with_parent)
+                          for _ in range(workers)]
 
     def shutdown(self) -> None:
         for ex in self.executors:

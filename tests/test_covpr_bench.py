@@ -132,8 +132,11 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert set(comp["codes"]) == {"fp16", "pca16-int8", "pca16-sign"} and "srf" in comp["recall"]
     assert comp["bytes"]["pca16-sign"] < comp["bytes"]["pca16-int8"] < comp["bytes"]["fp16"] < comp["bytes"]["none"]
     assert comp["link"]["rows"] and "p_value" in comp["gain"]["srf"]["fp16"]
-    eq = res["controls"]["equal_training"]
-    assert "srf" in eq["gain@1"] and "p_value" in eq["gain@1"]["srf"]
+    eq = res["controls"]["equal_training"]["datasets"]
+    assert set(eq) == {"gibson_like", "sweep", "team", "heading"}   # evaluated wherever a fusion gain is reported
+    assert "srf" in eq["gibson_like"]["gain@1"] and "p_value" in eq["gibson_like"]["gain@1"]["srf"]
+    assert "srf" in eq["sweep"]["per_bin"]["gain"]
+    assert "gain_vs_equal_training@1" in res["methods"]["srf"]
     td = res["controls"]["training_distance"]
     assert {"srf", "srf-far", "difference"} == set(td["slope@1"])
     d = res["distance_sweep"]
@@ -148,8 +151,16 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert set(res["datasets"]) == {"gibson_like", "sweep", "team", "heading"}
     assert set(res["training_data"]) == {"gibson_far"}
     assert len(res["datasets"]["gibson_like"]["spec_sha256"]) == 64
-    assert res["datasets"]["gibson_like"]["min_detectable_gain"]["@1"] is not None
-    assert {c["verdict"] for c in res["claims"]} <= {"reproduced", "contradicted", "not decided at this size"}
+    assert res["datasets"]["gibson_like"]["detectable_gain"]["@1"] is not None
+    assert res["datasets"]["gibson_like"]["scheme"] == "groups"   # one test building: groups resampled
+    assert [c["name"] for c in res["claims"]] == ["error_reduction", "avg_below_srf", "reorder_hurts",
+                                                  "gain_shrinks_with_distance"]
+    assert {c["verdict"] for c in res["claims"]} <= {"reproduced", "contradicted", "not reproduced at this budget",
+                                                      "not decided at this size"}
+    assert all(c["regime"].startswith("random initialisation, 32 px") for c in res["claims"])
+    assert all(r["optimizer_steps"] > 0 and r["stop_reason"] for r in res["training"].values())
+    assert res["distance_sweep"]["family"]["size"] == len(res["distance_sweep"]["values"]) * 3
+    assert all("p_adjusted" in e for e in res["distance_sweep"]["gain"]["srf"]["@1"])
     assert all(len(r["recipe_sha256"]) == 64 for r in res["training"].values())
     for key in PLOTS:
         png = out / res["plots"][key]

@@ -63,3 +63,17 @@ def test_pre_commit_runs_the_ruff_version_pinned_for_ci():
 @pytest.mark.parametrize("path", sorted((REPO / "datasets").glob("*.toml")), ids=lambda p: p.name)
 def test_every_committed_spec_loads(path):
     load_spec(path)  # strict: an unknown key or a bad value raises, naming it
+
+
+def test_readme_results_block_is_generated_from_the_committed_study():
+    """The README's results tables are the committed study's, by construction: ``covpr bench rebuild
+    docs/results/cpu --readme README.md`` writes the block, and it must equal what the records give."""
+    import json
+
+    from covpr.study.report import README_BEGIN, README_END, readme_summary
+
+    text = (REPO / "README.md").read_text()
+    begin = README_BEGIN.format(folder="docs/results/cpu")
+    block = text[text.index(begin) + len(begin) + 1: text.index(README_END)]
+    results = json.loads((REPO / "docs" / "results" / "cpu" / "results.json").read_text())
+    assert block == readme_summary(results)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from covpr_sim.commands._common import output_folder
+from covpr_sim.commands._common import output_folder, writer_lock
 
 from ..errors import UsageError
 
-__all__ = ["check_device", "output_folder", "parse_methods"]
+__all__ = ["check_device", "output_folder", "parse_methods", "writer_lock"]
 
 
 def check_device(name: str, flag: str = "--device") -> None:

@@ -32,6 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--address", default=None, metavar="auto|HOST:PORT",
                    help="with --executor ray: join this Ray cluster (default: start a local one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--readme", default=None, metavar="FILE",
+                   help="with rebuild: also rewrite FILE's generated results block of the folder (README.md)")
     p.set_defaults(run=run)
 
 
@@ -62,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     elif action and action[0] == "rebuild":
         if len(action) != 2:
             raise UsageError("bench rebuild: give one merged folder")
-        report = rebuild_report(Path(action[1]))
+        report = rebuild_report(Path(action[1]), Path(args.readme) if args.readme else None)
     elif action:
         raise UsageError(f"bench: unknown action {action[0]!r} (expected merge or rebuild, or none)")
     else:

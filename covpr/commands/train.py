@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from ..models.placenet import resolve_device
     from ..training.distributed import init_from_env
     from ..training.trainer import CKPT_DIR, train
+    from ._common import writer_lock
 
     if args.resume and args.force:
         raise UsageError("--resume and --force exclude each other")
@@ -46,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.resume:
             dist.on_main(_check_resume, args)  # only rank 0 touches the run folder
-            s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
+            with writer_lock(args.out) if dist.is_main else contextlib.nullcontext():
+                s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
         else:
             # rank 0 owns the output folder: a failure before the first epoch removes what it created
             folder = output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file()) \

@@ -150,7 +150,8 @@ def metrics_dict(result: EvalResult, extra: Mapping[str, Any] | None = None) -> 
     """The ``metrics.json`` content: ``{"methods": {m: {"recall@K": ..., "error@K": ..., "ci95": {"recall@K":
     [lo, hi]}, "n": Q, "gain@K": {"mean", "ci95", "p_value", "n"}}}, "threshold_m", "num_queries", "ks",
     ...extra}``: 95% paired-bootstrap intervals over the queries, gains against ``single`` (when evaluated)
-    with the exact McNemar p-value (see :mod:`covpr.evaluation.stats`)."""
+    with the exact sign-flip p-value, which for one model is the exact McNemar test (see
+    :mod:`covpr.evaluation.stats`)."""
     ci = interval_records(result) if result.num_queries else {}
     methods = {m: {**{f"recall@{k}": v for k, v in r.items()}, **{f"error@{k}": 1.0 - v for k, v in r.items()},
                    **ci.get(m, {})} for m, r in result.recall.items()}
@@ -177,7 +178,8 @@ def markdown_table(result: EvalResult, title: str = "") -> str:
                      + " | ".join(f"{1 - r[k]:.3f}" for k in result.ks) + " |")
     lines.append("")
     lines.append(f"{result.num_queries} queries; correct = a top-K item within {result.threshold_m} m of the ego; "
-                 "intervals: 95% bootstrap over the queries, gains paired with an exact McNemar p-value.")
+                 "intervals: 95% bootstrap over the queries, gains paired with an exact McNemar p-value "
+                 "(the sign-flip test of one model).")
     return "\n".join(lines) + "\n"
 
 

@@ -355,6 +355,9 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
                "groups": e.n, "buildings": e.buildings, "seeds": len(study.seeds)}
         if v == "not decided at this size":
             rec["detectable"] = _f(detectable_gain(power_of))
+        if rs.scheme == "groups":
+            rec["caveat"] = (f"{rs.buildings_in()} buildings: groups resampled as if independent, so the "
+                             "between-building variance is not in the interval")
         if secondary:
             rec["secondary"] = secondary
         out.append(rec)

@@ -169,9 +169,14 @@ def _check_meta(meta: Mapping[str, Any], where: str) -> None:
             raise UsageError(f"{where}: dataset {role!r} lacks spec_sha256 or test")
 
 
-def rebuild_report(folder: Path) -> Path:
+def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
     """Recompute results.json, plots and report.md of a merged (or committed) folder from its per_query/
-    files and the study.json of every run it merged (``folder/runs/study_<i>.json``)."""
+    files and the study.json of every run it merged (``folder/runs/study_<i>.json``); with ``readme``, also
+    rewrite that file's results block of this folder (:func:`~covpr.study.report.readme_summary`)."""
+    from .report import readme_summary, replace_readme_block
+
+    if readme is not None and not readme.is_file():
+        raise UsageError(f"--readme: {readme} is not a file")
     metas = sorted((folder / RUNS_DIR).glob("study_*.json"), key=lambda p: int(p.stem.split("_")[1])) \
         if (folder / RUNS_DIR).is_dir() else []
     if not metas or not (folder / PER_QUERY_DIR).is_dir():
@@ -179,7 +184,13 @@ def rebuild_report(folder: Path) -> Path:
     docs = [_read_json(p, "bench rebuild: ") for p in metas]
     for p, m in zip(metas, docs, strict=True):
         _check_meta(m, f"bench rebuild: {p}")
-    finish_report(folder, docs)
+    doc = finish_report(folder, docs)
+    if readme is not None:
+        try:
+            text = replace_readme_block(readme.read_text(encoding="utf-8"), folder.as_posix(), readme_summary(doc))
+        except ValueError as e:
+            raise UsageError(f"--readme: {readme}: {e}") from None
+        write_atomic(readme, text)
     return folder / REPORT_MD
 
 
@@ -234,6 +245,13 @@ def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, fo
             if not (r / PER_QUERY_DIR / HITS_FILE.format(seed=s)).is_file():
                 raise UsageError(f"bench merge: {r}: missing {PER_QUERY_DIR}/{HITS_FILE.format(seed=s)}")
         Study.load(r / PER_QUERY_DIR, m["ks"], seeds=m["seeds"])   # complete and consistent, or refused
+    from covpr_sim.commands._common import writer_lock
+
+    with writer_lock(out):
+        return _write_merge(runs, metas, out, force)
+
+
+def _write_merge(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: Path, force: bool) -> Path:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         if not force:
             raise UsageError(f"--out: {out} is not empty; pass --force to overwrite")

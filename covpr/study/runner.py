@@ -81,7 +81,7 @@ class RayRunner:
         from covpr_sim.errors import UsageError as SimUsageError
         from covpr_sim.executors import check_reachable, import_ray, start_ray
 
-        from .errors import UsageError
+        from ..errors import UsageError
 
         names = [s.name for s in stages]
         for s in stages:
@@ -144,7 +144,7 @@ class RayRunner:
 
 
 def make_runner(executor: str, address: str | None = None, num_cpus: int | None = None) -> LocalRunner | RayRunner:
-    from .errors import UsageError
+    from ..errors import UsageError
 
     if executor not in RUNNERS:
         raise UsageError(f"--executor: expected one of {', '.join(RUNNERS)}, got {executor!r}")

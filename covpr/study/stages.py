@@ -174,7 +174,13 @@ class Bench:
         return st
 
     def run(self, force: bool = False) -> Path:
-        """Run every unfinished stage; returns the path of ``report.md``."""
+        """Run every unfinished stage, holding the folder's one-writer lock; returns the path of ``report.md``."""
+        from covpr_sim.commands._common import writer_lock
+
+        with writer_lock(self.out):
+            return self._run(force)
+
+    def _run(self, force: bool) -> Path:
         self.prepare(force)
         stages = self.stages()
         self.log(f"bench {self.preset.name}: {len(stages)} stages in {self.out}"
@@ -207,7 +213,8 @@ class Bench:
         try:
             spec = load_spec(path, flatten_overrides(entry.set))
             manifest = generate(spec, self.data_dir(role), workers=self.workers, resume=True,
-                                mesh_base_dir=str(path.parent), progress=self.progress, executor=self.executor)
+                                mesh_base_dir=str(path.parent), progress=self.progress, executor=self.executor,
+                                wait_for_lock=True)
         except (RecordsConfigError, SimUsageError, PlacementError, SpecError) as e:
             raise UsageError(f"datasets.{role} ({path.name}): {str(e).splitlines()[0] if str(e) else repr(e)}") from None
         return {"spec": str(path.name), "spec_sha256": manifest.spec_sha256, "counts": manifest.counts}

@@ -195,6 +195,9 @@ def init_from_env(device: torch.device, timeout_min: float = 30.0) -> DistContex
     if world <= 1:
         return SINGLE
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    from covpr_sim.commands._common import die_with_parent
+
+    die_with_parent()  # a killed torchrun agent takes its ranks with it instead of leaving them training
     backend = "nccl" if device.type == "cuda" else "gloo"
     if backend == "nccl":
         torch.cuda.set_device(local)

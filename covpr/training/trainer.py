@@ -197,7 +197,6 @@ class Trainer:
         check_precision(t.precision, self.device)
         self.precision = t.precision
         self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
-        prepare_model(self.model, t.precision)
         if t.precision == "bf16" and not native_bf16(self.device):
             warnings.warn(f"train.precision = 'bf16' on a {self.device.type} without native bfloat16 (no AVX-512 BF16 / "
                           "AMX): its convolutions fall back to reference kernels, about 10x slower than fp32",
@@ -230,6 +229,9 @@ class Trainer:
             elif cfg.model.aggregator == "netvlad":  # GeM needs no data-driven initialisation
                 alpha = init_centroids(self.model, self.images.database, cfg, self.rng)
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
+        # after the initialisation: the k-means features are then computed in the default memory format for
+        # every precision, so an fp32 and a bf16 run of one seed start from identical weights (a paired test)
+        prepare_model(self.model, t.precision)
         if dist.active:
             dist.broadcast_model(self.model)
             self._log(dist.describe(t.batch_size, t.lr))

@@ -1,0 +1,123 @@
+"""The study's analysis, report and merge on per-query files written in the test: a known effect is found,
+verdicts do not move with the bootstrap seed, no p-value is 0, bold needs the test and the interval, and
+damaged or inconsistent per-query files are refused (one line, exit 2, nothing written)."""
+
+import gzip
+import json
+import shutil
+
+import pytest
+from synthetic_study import KS, write_study
+
+from covpr.cli import main
+from covpr.errors import UsageError
+from covpr.study.analysis import build_results
+from covpr.study.merge import merge_runs
+from covpr.study.per_query import Study
+from covpr.study.report import claims_table
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory):
+    return write_study(tmp_path_factory.mktemp("study") / "run")
+
+
+def _p_values(node):
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k in ("p_value", "p_adjusted"):
+                yield v
+            else:
+                yield from _p_values(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _p_values(v)
+
+
+def test_known_step_is_found_and_verdicts_are_stable_across_bootstrap_seeds(study_dir):
+    study = Study.load(study_dir / "per_query", KS)
+    methods = ("single", "avg", "reorder", "srf")
+    docs = [build_results(study, methods, 2000, bootstrap_seed=s) for s in range(20)]
+    claims = {c["name"]: c for c in docs[0]["claims"]}
+    assert claims["gain_shrinks_with_distance"]["verdict"] == "reproduced"        # +0.25 near, 0 far
+    assert claims["gain_shrinks_with_distance"]["buildings"] == 9
+    assert docs[0]["datasets"]["gibson_like"]["scheme"] == "buildings"
+    assert docs[0]["datasets"]["gibson_like"]["buildings"] == 12
+    for d in docs[1:]:
+        assert [c["verdict"] for c in d["claims"]] == [c["verdict"] for c in docs[0]["claims"]]
+        for a, b in zip(d["distance_sweep"]["gain"]["srf"]["@1"], docs[0]["distance_sweep"]["gain"]["srf"]["@1"],
+                        strict=True):
+            assert a["decided"] == b["decided"]
+    near = docs[0]["distance_sweep"]["gain"]["srf"]["@1"]
+    assert near[0]["decided"] == 1 and near[-1]["decided"] == 0
+    assert all(p > 0 for p in _p_values(docs[0]))
+    fam = docs[0]["distance_sweep"]["family"]
+    assert fam["size"] == 6 * 3 and fam["adjustment"] == "holm"
+
+
+def test_a_small_dataset_is_never_bold_when_test_and_interval_disagree(tmp_path):
+    from covpr.study.report import fmt
+
+    rec = {"mean": 0.08, "ci95": [0.01, 0.17], "n": 12, "p_value": 0.12, "decided": 0}
+    assert not fmt(rec, signed=True, p=True).startswith("**")
+    assert fmt({**rec, "p_value": 0.01, "decided": 1}, signed=True, p=True).startswith("**")
+
+
+def _rewrite_hits(path, edit):
+    rows = [json.loads(x) for x in gzip.open(path, "rt")]
+    rows = edit(rows)
+    with gzip.open(path, "wt") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in rows))
+
+
+@pytest.mark.parametrize("damage,message", [
+    (lambda p: _rewrite_hits(p, lambda rows: rows[::2]), "groups of"),
+    (lambda p: _rewrite_hits(p, lambda rows: [{**r, "hit@1": 7} for r in rows]), "must be 0 or 1"),
+    (lambda p: _rewrite_hits(p, lambda rows: rows + rows[:1]), "listed twice"),
+    (lambda p: _rewrite_hits(p, lambda rows: [{k: v for k, v in r.items() if k != "group"} for r in rows]),
+     "no field 'group'"),
+    (lambda p: p.write_bytes(p.read_bytes()[:200]), "not a readable gzip"),
+    (lambda p: p.write_bytes(gzip.compress(b"{not json\n")), "not JSON"),
+    (lambda p: p.rename(p.with_name("hits_s7.jsonl.gz")), "a renamed file"),
+])
+def test_damaged_per_query_files_are_refused(tmp_path, damage, message):
+    run = write_study(tmp_path / "run", seeds=(0,))
+    damage(run / "per_query" / "hits_s0.jsonl.gz")
+    with pytest.raises(UsageError, match=message):
+        Study.load(run / "per_query", KS)
+
+
+def test_merge_checks_what_it_merges_and_writes_nothing_when_refused(tmp_path, capsys):
+    a, b = write_study(tmp_path / "a", seeds=(0,)), write_study(tmp_path / "b", seeds=(1,))
+    merged = json.loads(merge_runs([a, b], tmp_path / "m").with_name("results.json").read_text())
+    assert merged["seeds"] == [0, 1] and merged["claims"]
+    # a run whose hits lack half the groups of one series: refused before --out is touched
+    _rewrite_hits(b / "per_query" / "hits_s1.jsonl.gz", lambda rows: [r for i, r in enumerate(rows)
+                                                                       if r["method"] != "srf" or i % 2])
+    assert main(["bench", "merge", str(a), str(b), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "groups of" in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
+    # --out is one of the inputs (with --force it used to delete the input first)
+    shutil.rmtree(b)
+    write_study(b, seeds=(1,))
+    assert main(["bench", "merge", str(a), str(b), "--out", str(a), "--force"]) == 2
+    assert "input run" in capsys.readouterr().err and (a / "per_query" / "hits_s0.jsonl.gz").is_file()
+    # a study.json that is a list, or lacks a key
+    (b / "study.json").write_text("[1, 2]")
+    assert main(["bench", "merge", str(a), str(b), "--out", str(tmp_path / "y")]) == 2
+    assert "expected a JSON object" in capsys.readouterr().err
+    meta = json.loads((a / "study.json").read_text())
+    del meta["training"]
+    (b / "study.json").write_text(json.dumps(meta))
+    assert main(["bench", "merge", str(a), str(b), "--out", str(tmp_path / "y")]) == 2
+    assert "no field 'training'" in capsys.readouterr().err
+
+
+def test_rebuild_reproduces_the_merged_document_and_the_claims_table(tmp_path):
+    a, b = write_study(tmp_path / "a", seeds=(0,)), write_study(tmp_path / "b", seeds=(1,))
+    merge_runs([a, b], tmp_path / "m")
+    before = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert main(["bench", "rebuild", str(tmp_path / "m")]) == 0
+    after = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert after["claims"] == before["claims"] and after["distance_sweep"] == before["distance_sweep"]
+    assert claims_table(after) in (tmp_path / "m" / "report.md").read_text()
