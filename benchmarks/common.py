@@ -99,3 +99,33 @@ def rate(t: np.ndarray) -> float:
 def with_interval(est: tuple[float, float, float]) -> str:
     """``0.91 [0.83, 0.99]``; ``-`` for a missing estimate."""
     return "-" if np.isnan(est[0]) else f"{est[0]:.2f} [{est[1]:.2f}, {est[2]:.2f}]"
+
+
+def cpu_features() -> dict[str, object]:
+    """What decides whether bf16 is fast on this CPU: torch's vector ISA (``cpu_capability``), whether oneDNN
+    runs bfloat16 natively here (``onednn_bf16``; without it autocast's bf16 convolutions fall back to slow
+    reference kernels), and the CPU flags behind it. ``machine_info`` names the model, not these."""
+    import torch
+
+    from covpr.models.precision import native_bf16
+
+    flags: set[str] = set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "onednn_bf16": native_bf16(),
+            "flags": sorted(f for f in flags if f.startswith(("avx512f", "avx512_bf16", "amx")) or f == "avx2")}
+
+
+def mean_ratio_interval(values: np.ndarray, seed: int = 0, reps: int = 2000) -> tuple[float, float, float]:
+    """(mean, lo, hi) of per-item ratios with a 95 % percentile bootstrap interval over items."""
+    v = np.asarray(values, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    boots = v[rng.integers(0, len(v), (reps, len(v)))].mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(v.mean()), float(lo), float(hi)

@@ -1,89 +1,207 @@
-"""Does bf16 training (``train.precision = "bf16"``) keep recall? fp32 and bf16 runs side by side.
+"""Is bf16 training (``train.precision = "bf16"``) equivalent to fp32 in recall? A paired equivalence test.
 
-Trains the same config twice on the same dataset (same seed, same data; only ``train.precision``
-differs), evaluates both checkpoints in fp32 on the test split (method ``single``) and reports R@1/5/10 of
-each, the paired R@1 difference (bf16 - fp32) with its 95 % paired-bootstrap interval over the test queries
-and exact McNemar p-value (``covpr.evaluation.stats``), and the training rate of each run. Without ``--data`` a small dataset with the
-smoke preset's sizes is generated first (``gibson_like`` at 64 px, 3 train / 1 test scenes; ``--quick``: fewer
-queries). Usage: .venv/bin/python benchmarks/precision_recall.py [--data DIR] [--quick] [--json PATH]
+Two runs of one config on one dataset, differing only in ``train.precision``: the same seed gives the same
+initial weights (checked: the weights after the k-means centroid initialisation, which runs in fp32, must
+hash equal before either arm trains), the same data and the same query order. Each arm is then evaluated
+in its own precision (the bf16 arm embeds the test split under bf16 autocast, the fp32 arm in fp32;
+method ``single``), and per test query group the R@1 hits are paired: ``d_q = hit_bf16(q) - hit_fp32(q)``.
+The statistic is mean(d_q) = R@1(bf16) - R@1(fp32) with the project's paired bootstrap interval
+(``covpr.evaluation.stats``: buildings then groups when the test split has >= 5 scenes, else groups) and its
+exact sign-flip (McNemar) p-value.
+
+With ``--seeds S`` both arms train once per seed (train.seed = 0..S-1) and the difference is the seed-averaged
+per-query one, resampled over seeds too (the hierarchical bootstrap of ``covpr.evaluation.stats``).
+
+Verdict (an equivalence test, two one-sided tests at 2.5 % each = the 95 % interval inside the margin):
+- ``equivalent``: the interval lies inside +-``--margin`` (default 0.03 = 3 R@1 points) AND at least
+  ``--min-groups`` (default 1,000) test groups were evaluated -> bf16 may become the preset's default at
+  this image size (together with the speed benchmark, benchmarks/train_throughput.py);
+- ``not equivalent``: the interval lies wholly outside the margin;
+- ``not decided at this size``: otherwise, including every run with fewer than ``--min-groups`` groups (a
+  ``--quick`` run shows that the machinery works; it decides nothing).
+
+Data: ``--data DIR`` (an existing dataset with train and test splits, and a val split for early stopping),
+else one is generated: ``gibson_like`` apartments at ``--size`` px with ``--test-queries`` test groups over
+``--test-scenes`` scenes (the study-size run), or with ``--quick`` a tiny synthetic dataset
+(tests/synthetic_data.py, no GL, seconds). The training config is ``--preset`` (default cpu) at
+``data.image_size = --size`` plus ``--set`` overrides. Usage:
+
+  .venv/bin/python benchmarks/precision_recall.py --quick --json /tmp/pr.json       # minutes: machinery only
+  .venv/bin/python benchmarks/precision_recall.py --size 128 --test-queries 1008 --test-scenes 12 \\
+      --json docs/results/speed/precision_recall_128px.json                         # the decision at 128 px
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from common import add_result_args, machine_info, markdown_table, write_results_json  # noqa: E402
+from common import add_result_args, cpu_features, machine_info, markdown_table, write_results_json  # noqa: E402
 
 from covpr.config import load_config  # noqa: E402
-from covpr.data.reader import open_split  # noqa: E402
-from covpr.evaluation.evaluate import evaluate_model  # noqa: E402
-from covpr.evaluation.stats import Estimate, Resample, gain_estimate  # noqa: E402
+from covpr.data.reader import available_splits, open_split  # noqa: E402
+from covpr.data.torch_data import load_split_images  # noqa: E402
+from covpr.evaluation.descriptors import Descriptors, embed  # noqa: E402
+from covpr.evaluation.evaluate import evaluate_descriptors  # noqa: E402
+from covpr.evaluation.stats import Estimate, Resample, gain_estimate, recall_estimate  # noqa: E402
 from covpr.training.trainer import Trainer  # noqa: E402
 
+PRECISIONS = ("fp32", "bf16")
 
-def generate_dataset(out: Path, quick: bool) -> Path:
+
+def generate_dataset(out: Path, size: int, train_queries: int, test_queries: int, test_scenes: int) -> Path:
     from covpr_sim.generate import generate
     from covpr_sim.spec import load_spec
 
     root = Path(__file__).resolve().parents[1]
-    train_q, test_q = (60, 60) if quick else (90, 120)
     spec = load_spec(root / "datasets" / "gibson_like.toml",
-                     ["camera={width=64,height=64}", "scenes={train=3,val=0,test=1}",
-                      f"queries={{train={train_q},test={test_q}}}", "database={spacing_m=1.25}"])
-    generate(spec, out, workers=1)
+                     [f"camera.width={size}", f"camera.height={size}", "scenes.train=6", "scenes.val=2",
+                      f"scenes.test={test_scenes}", f"queries.train={train_queries}", "queries.val=100",
+                      f"queries.test={test_queries}"])
+    generate(spec, out, workers=min(2, os.cpu_count() or 1))
     return out
 
 
-def paired_r1(h32: np.ndarray, h16: np.ndarray) -> Estimate:
-    """Per-query R@1 hits (Q,) of the two runs -> the paired gain bf16 - fp32 (project's stats module)."""
-    return gain_estimate(h16[None], h32[None], Resample.draw(1, len(h32)))
+def quick_dataset(out: Path, size: int) -> Path:
+    from synthetic_data import write_synthetic_dataset
+
+    return write_synthetic_dataset(out, scenes={"train": 2, "val": 1, "test": 5}, size=size, queries_per_scene=12,
+                                   max_collaborators=1)
+
+
+def weights_sha(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def evaluate_in(model: torch.nn.Module, split, images, precision: str, cfg) -> list:
+    """Per-query results of method ``single`` with descriptors embedded in ``precision``."""
+    e = cfg.eval
+    db = embed(model, images.database, e.batch_size, precision).numpy()
+    ego = images.agent_index[:, 0]  # (Q,) ego image rows
+    agents = torch.zeros(*images.agent_index.shape, db.shape[1])
+    agents[:, 0] = embed(model, images.agents, e.batch_size, precision, rows=ego)
+    valid = torch.zeros(images.agent_index.shape, dtype=torch.bool)
+    valid[:, 0] = True
+    desc = Descriptors(db.astype(np.float32), agents.numpy(), valid.numpy())
+    res = evaluate_descriptors(desc, split, ["single"], e.ks, e.threshold_m, model.num_clusters, e.reorder_depth)
+    return list(res.per_query)
+
+
+def verdict(g: Estimate, n: int, margin: float, min_groups: int) -> str:
+    lo, hi = g.ci95
+    if n >= min_groups and -margin < lo and hi < margin:
+        return "equivalent"
+    if n >= min_groups and (hi < -margin or lo > margin):
+        return "not equivalent"
+    return "not decided at this size"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=None, help="an existing dataset (else one is generated)")
-    ap.add_argument("--preset", default="smoke")
-    ap.add_argument("--epochs", type=int, default=None, help="default 2 (--quick: 1)")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--size", type=int, default=None, help="image size in px (default 128; --quick: 32)")
+    ap.add_argument("--epochs", type=int, default=None, help="train.epochs (default: the preset's; --quick: 1)")
+    ap.add_argument("--train-queries", type=int, default=350, help="generated dataset: training groups")
+    ap.add_argument("--test-queries", type=int, default=1008, help="generated dataset: test groups")
+    ap.add_argument("--test-scenes", type=int, default=12, help="generated dataset: test apartments")
+    ap.add_argument("--margin", type=float, default=0.03, help="equivalence margin on R@1 (default 0.03)")
+    ap.add_argument("--min-groups", type=int, default=1000, help="fewest test groups that can decide")
+    ap.add_argument("--seeds", type=int, default=1, help="training seeds (train.seed = 0..N-1), paired per seed")
+    ap.add_argument("--threads", type=int, default=0, help="train.num_threads (0: torch's default)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more config overrides")
     add_result_args(ap)
     args = ap.parse_args()
-    epochs = args.epochs or (1 if args.quick else 2)
+    size = args.size or (32 if args.quick else 128)
+    epochs = args.epochs or (1 if args.quick else None)
+    sets = [f"data.image_size={size}", f"train.num_threads={args.threads}", *args.set]
+    if epochs:
+        sets.append(f"train.epochs={epochs}")
+    if args.quick:
+        sets += ["train.kmeans_images=20", "train.kmeans_features_per_image=16", "train.max_queries_per_epoch=8",
+                 "model.num_clusters=8"]
+    load_before = list(os.getloadavg())
     with tempfile.TemporaryDirectory() as tmp:
-        data = Path(args.data) if args.data else generate_dataset(Path(tmp) / "data", args.quick)
+        t0 = time.perf_counter()
+        if args.data:
+            data = Path(args.data)
+        elif args.quick:
+            data = quick_dataset(Path(tmp) / "data", size)
+        else:
+            data = generate_dataset(Path(tmp) / "data", size, args.train_queries, args.test_queries, args.test_scenes)
+        gen_s = time.perf_counter() - t0
+        if "test" not in available_splits(data):
+            raise SystemExit(f"{data}: no test split")
         test = open_split(data, "test")
-        rows, hits, rates = [], {}, {}
-        for prec in ("fp32", "bf16"):
-            cfg = load_config(args.preset, [f"train.precision={prec}", f"train.epochs={epochs}",
-                                            "data.val_fraction=0"])
-            t0 = time.perf_counter()
-            tr = Trainer(cfg, data, Path(tmp) / f"run_{prec}", progress=False)
-            summary = tr.run()
-            seconds = time.perf_counter() - t0
-            res, _ = evaluate_model(tr.model, test, ["single"], cfg.data.image_size, cfg.eval.ks,
-                                    cfg.eval.threshold_m, cfg.eval.batch_size)
-            hits[prec] = np.array([r.hits[0] for r in res.per_query])
-            rates[f"train_img_s_{prec}"] = summary.images_per_s
-            rows.append([prec, epochs, summary.train_queries, f"{summary.images_per_s:.1f}", f"{seconds:.0f}",
-                         *(f"{res.recall['single'][k]:.3f}" for k in cfg.eval.ks)])
-            rates[f"recall@1_{prec}"] = res.recall["single"][1]
-        g = paired_r1(hits["fp32"], hits["bf16"])
-        diff, ci, p = g.value, g.ci95, g.p_value
+        test_images = load_split_images(test, size)
+        rows, rates, init = [], {}, {}
+        hits = {p: [] for p in PRECISIONS}  # precision -> per seed (Q, len(ks)) 0/1
+        ids = None
+        for seed in range(args.seeds):
+            for prec in PRECISIONS:
+                cfg = load_config(args.preset, [*sets, f"train.seed={seed}", f"train.precision={prec}"])
+                t0 = time.perf_counter()
+                tr = Trainer(cfg, data, Path(tmp) / f"run_{prec}_{seed}", progress=False)
+                init[prec, seed] = weights_sha(tr.model)  # after k-means: what both arms start from
+                summary = tr.run()
+                train_s = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                per_query = evaluate_in(tr.model, test, test_images, prec, cfg)
+                eval_s = time.perf_counter() - t0
+                if ids is None:
+                    ids, scenes = [r.query_id for r in per_query], [r.scene_id for r in per_query]
+                if [r.query_id for r in per_query] != ids:
+                    raise SystemExit("the arms' test queries differ in order; the comparison is not paired")
+                hits[prec].append(np.array([r.hits for r in per_query], dtype=np.float64))
+                for name, value in (("train_img_s", summary.images_per_s), ("train_s", train_s), ("eval_s", eval_s)):
+                    rates[f"{name}_{prec}"] = rates.get(f"{name}_{prec}", 0.0) + value / args.seeds
+                rows.append([prec, seed, summary.epochs, summary.stop_reason, summary.train_queries,
+                             f"{summary.images_per_s:.1f}", f"{train_s:.0f}", f"{eval_s:.0f}",
+                             *(f"{hits[prec][-1][:, j].mean():.3f}" for j in range(len(cfg.eval.ks)))])
+            if init["fp32", seed] != init["bf16", seed]:
+                raise SystemExit(f"seed {seed}: the two arms did not start from the same weights; not paired")
+        h = {p: np.stack(hits[p])[:, :, 0] for p in PRECISIONS}  # (S, Q) R@1 hits
+        rs = Resample.draw(args.seeds, scenes)
+        n = len(ids)
+        g = gain_estimate(h["bf16"], h["fp32"], rs)
+        r32 = recall_estimate(h["fp32"], rs)
+        v = verdict(g, n, args.margin, args.min_groups)
+    cpu = cpu_features()
     print(machine_info(with_torch=True))
-    print(f"preset {args.preset}, single-agent, {len(hits['fp32'])} test queries; shared machine")
-    print(markdown_table(["precision", "epochs", "train queries", "train img/s", "wall s", "R@1", "R@5", "R@10"], rows))
-    print(f"R@1 bf16 - fp32 = {diff:+.3f}, 95% paired bootstrap CI [{ci[0]:+.3f}, {ci[1]:+.3f}], "
-          f"McNemar p = {p:.3f} (n = {len(hits['fp32'])})")
+    print(f"cpu {cpu}; load average before {load_before}, after {list(os.getloadavg())}")
+    print(f"preset {args.preset} at {size} px, single-agent, {n} test groups in {len(set(scenes))} scenes "
+          f"(bootstrap over {rs.scheme}), {args.seeds} seed(s); dataset ready in {gen_s:.0f} s; each seed's arms "
+          "start from the same weights")
+    print(markdown_table(["precision", "seed", "epochs", "stopped", "train queries", "train img/s", "train s", "eval s",
+                          *(f"R@{k}" for k in cfg.eval.ks)], rows))
+    print(f"R@1 bf16 - fp32 = {g.value:+.3f}, 95% paired bootstrap CI [{g.ci95[0]:+.3f}, {g.ci95[1]:+.3f}], "
+          f"sign-flip p = {g.p_value:.3g} (n = {n}); margin +-{args.margin:.3f}, at least {args.min_groups} groups "
+          f"-> {v}")
     write_results_json(args.json, "precision_recall", rates,
-                       {"bf16_vs_fp32_train": rates["train_img_s_bf16"] / rates["train_img_s_fp32"]},
-                       recall_at_1_diff={"bf16_minus_fp32": diff, "ci95": list(ci), "p_value": p,
-                                         "n": int(len(hits["fp32"]))})
+                       {"bf16_vs_fp32_train": rates["train_img_s_bf16"] / max(rates["train_img_s_fp32"], 1e-12)},
+                       preset=args.preset, image_size=size, quick=bool(args.quick), cpu=cpu,
+                       load_average_before=load_before, seeds=args.seeds,
+                       init_weights_sha256=[init["fp32", s] for s in range(args.seeds)],
+                       recall_at_1={p: float(h[p].mean()) for p in PRECISIONS},
+                       recall_at_1_fp32=r32.to_dict(),
+                       recall_at_1_diff={"bf16_minus_fp32": g.value, "ci95": list(g.ci95), "p_value": g.p_value,
+                                         "n": n, "scenes": len(set(scenes)), "bootstrap": rs.scheme},
+                       margin=args.margin, min_groups=args.min_groups, verdict=v)
 
 
 if __name__ == "__main__":

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from synthetic_data import write_synthetic_dataset
 
-from covpr.study.preset import load_bench_preset
 from covpr.cli import main
 from covpr.errors import ConfigError
+from covpr.study.preset import load_bench_preset
 
 pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parents[1]

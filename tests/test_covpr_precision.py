@@ -27,3 +27,26 @@ def test_bf16_without_native_support_warns_and_is_logged(tmp_path, monkeypatch):
         T.Trainer(cfg, data, tmp_path / "run", progress=False)
     start = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[0])
     assert start["event"] == "start" and start["bf16_native"] is False
+
+
+def test_fp32_and_bf16_runs_of_one_seed_start_from_the_same_weights(tmp_path):
+    """The k-means centroid init runs before the bf16 model goes channels_last, so the two arms of the
+    paired recall test (benchmarks/precision_recall.py) start from identical weights."""
+    import warnings
+
+    import torch
+
+    data = write_synthetic_dataset(tmp_path / "syn", scenes={"train": 2, "test": 1}, size=32, room_m=(4.0, 3.0),
+                                   yaws=2, queries_per_scene=2, max_collaborators=1)
+    states = {}
+    for prec in ("fp32", "bf16"):
+        cfg = load_config("smoke", [f"train.precision={prec}", "train.kmeans_images=8",
+                                    "train.kmeans_features_per_image=8", "data.image_size=32", "data.val_fraction=0",
+                                    "train.num_threads=1"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            tr = T.Trainer(cfg, data, tmp_path / prec, progress=False)
+        states[prec] = tr.model.state_dict()
+    assert tr.model.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+    for k, v in states["fp32"].items():
+        assert torch.equal(v, states["bf16"][k]), k
