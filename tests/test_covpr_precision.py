@@ -50,3 +50,18 @@ def test_fp32_and_bf16_runs_of_one_seed_start_from_the_same_weights(tmp_path):
     assert tr.model.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last)
     for k, v in states["fp32"].items():
         assert torch.equal(v, states["bf16"][k]), k
+
+
+def test_precision_recall_verdict_needs_the_interval_inside_the_margin_and_enough_groups():
+    import sys
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from precision_recall import verdict
+
+    est = lambda lo, hi: SimpleNamespace(ci95=(lo, hi))  # noqa: E731
+    assert verdict(est(-0.02, 0.025), 1000, 0.03, 1000) == "equivalent"
+    assert verdict(est(-0.02, 0.025), 999, 0.03, 1000) == "not decided at this size"  # too few groups
+    assert verdict(est(-0.04, 0.01), 5000, 0.03, 1000) == "not decided at this size"  # crosses the margin
+    assert verdict(est(-0.09, -0.04), 5000, 0.03, 1000) == "not equivalent"
