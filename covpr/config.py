@@ -40,7 +40,8 @@ class ModelConfig:
     num_clusters: int = 32
     """NetVLAD clusters K."""
     weights: str = "none"
-    """Backbone initialisation: "none" (random), "imagenet" (downloaded only when asked) or a file path."""
+    """Backbone initialisation: "none" (random), "imagenet" (downloaded only when asked), "covpr-indoor" (the
+    shipped indoor backbone, layer3 only; docs/covpr_indoor.md) or a file path."""
     aggregator: str = "netvlad"
     """Pooling of the backbone's feature map: "netvlad" (k-means initialised) or "gem" (learned-p generalised
     mean + a linear projection to gem_dim; has no cluster blocks, so no srf-cluster)."""

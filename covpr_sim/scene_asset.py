@@ -69,11 +69,17 @@ def build_scene_asset(spec: DatasetSpec, scene_id: str, index: int, mesh_base_di
         sources = tuple(os.path.relpath(f, mesh_base_dir).replace(os.sep, "/") for f in ext.sources)
         return SceneAsset(scene_id, ext.mesh, ext.lights, ext.free, None, True, ", ".join(sources),
                           scan=ext, objects=objects, sources=sources)
-    sspec = scenes.load_preset(spec.scenes.family, spec.scenes.overrides)
-    layout = scenes.generate_layout(sspec, np.random.default_rng(derive_seed(spec.seed, scene_id, "layout")))
+    family = spec.scenes.family_of(index)
+    sspec = scenes.load_preset(family, spec.scenes.overrides)
+    layout = scenes.generate_layout(sspec, np.random.default_rng(layout_seed(spec, scene_id)))
     free = scenes.free_space(layout, r).largest_component()
-    return SceneAsset(scene_id, scenes.build_mesh(layout), tuple(layout.lights), free, layout, False,
-                      spec.scenes.family)
+    return SceneAsset(scene_id, scenes.build_mesh(layout), tuple(layout.lights), free, layout, False, family)
+
+
+def layout_seed(spec: DatasetSpec, scene_id: str) -> int:
+    """The seed of a procedural scene's layout: with its family and overrides it names the building (two
+    specs share a building exactly when these agree)."""
+    return derive_seed(spec.seed, scene_id, "layout")
 
 
 def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object] | None:

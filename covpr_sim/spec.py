@@ -39,6 +39,10 @@ class ScenesSpec:
     """Number of validation scenes."""
     test: int = 1
     """Number of test scenes."""
+    families: tuple[str, ...] = ()
+    """Several procedural families, cycled over the scenes (scene ``i``, counted over train, val, test in
+    order, is ``families[i % len]``); empty = every scene is ``family``. A pretraining set that should not
+    learn one family's look uses all three."""
     overrides: dict = field(default_factory=dict)
     """Scene spec overrides passed to ``scenes.load_preset`` (e.g. ``{aliasing = 0.5}``)."""
     meshes: tuple[str | tuple[str, ...], ...] = ()
@@ -60,6 +64,10 @@ class ScenesSpec:
     """Scans: intensity (pyrender units, as the presets' light_intensity) of the default ceiling lights,
     one per ~12 m^2 of free space 0.3 m below the ceiling; 0 = ambient and fill light only."""
 
+    def family_of(self, index: int) -> str:
+        """The family of scene ``index`` (train, val, test order)."""
+        return self.families[index % len(self.families)] if self.families else self.family
+
     def __post_init__(self) -> None:
         for split in ("train", "val", "test"):
             n = getattr(self, split)
@@ -72,8 +80,10 @@ class ScenesSpec:
             from scenes.errors import SpecError
             from scenes.spec import load_preset
 
+            _check("mesh" not in self.families, "scenes.families", "procedural families only", list(self.families))
             try:
-                load_preset(self.family, self.overrides)
+                for fam in self.families or (self.family,):
+                    load_preset(fam, self.overrides)
             except SpecError as e:
                 msg = str(e)
                 if msg.startswith("family:"):
@@ -81,6 +91,8 @@ class ScenesSpec:
                 where = "scenes.overrides: " if msg.startswith("unknown key") else "scenes.overrides."
                 raise ConfigError(where + msg) from None
         _check(0.0 <= self.max_step_m <= 1.0, "scenes.max_step_m", "metres in 0..1", self.max_step_m)
+        _check(not self.families or self.family != "mesh", "scenes.families", "unset when family = \"mesh\"",
+               list(self.families))
         _check(self.storey is None or 0 <= self.storey <= 100, "scenes.storey", "a storey index >= 0 or unset",
                self.storey)
         _check(0.0 <= self.scan_light_intensity <= 100.0, "scenes.scan_light_intensity", "a value in 0..100",

@@ -151,20 +151,50 @@ def _load_state_file(path: str, what: str) -> Mapping[str, torch.Tensor]:
                          ) from None
     if isinstance(state, Mapping) and "state_dict" in state:
         state = state["state_dict"]
-    if not isinstance(state, Mapping):
-        raise UsageError(f"{what}: {path!r} holds a {type(state).__name__}, expected a state dict")
+    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in
+                                                 (state.get("backbone", state)).values()):
+        raise UsageError(f"{what}: {path!r} holds a {type(state).__name__}, expected a state dict of tensors")
     return state
 
 
+INDOOR_WEIGHTS = "covpr-indoor"
+INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights",
+                           "covpr_indoor_resnet18_layer3.pt")
+"""The shipped indoor backbone: ResNet18 to layer3 pretrained as a single-agent PlaceNet on
+``datasets/pretrain.toml`` (60 procedural buildings of all three families), stored in fp16; model card:
+docs/covpr_indoor.md. Rebuilt by ``scripts/pretrain_indoor.py``."""
+INDOOR_SHA256: str | None = None
+"""sha256 of :data:`INDOOR_FILE` as committed (None: the weights are not in this checkout yet). The file is
+refused unless it matches, so a corrupt or substituted file never initialises a model."""
+
+
+def _indoor_state() -> Mapping[str, torch.Tensor]:
+    what = f"model.weights = {INDOOR_WEIGHTS!r}"
+    if INDOOR_SHA256 is None or not os.path.isfile(INDOOR_FILE):
+        raise UsageError(f"{what}: the shipped weights are not in this checkout ({INDOOR_FILE}); build them with "
+                         "scripts/pretrain_indoor.py, or use 'none', 'imagenet' or a file path")
+    digest = _sha256(INDOOR_FILE)
+    if digest != INDOOR_SHA256:
+        raise UsageError(f"{what}: {INDOOR_FILE} has sha256 {digest[:16]}..., expected {INDOOR_SHA256[:16]}... "
+                         "(a corrupt or replaced file); restore it from the repository")
+    doc = _load_state_file(INDOOR_FILE, what)
+    state = doc.get("backbone", doc)
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
 def load_backbone_weights(net: ResNet18, weights: str) -> None:
-    """``weights``: "none" (random init), "imagenet" (torch.hub download, only when asked; hash-checked) or a
-    file path to a torchvision-layout state dict. Every file is loaded with ``weights_only=True``."""
+    """``weights``: "none" (random init), "imagenet" (torch.hub download, only when asked; hash-checked),
+    "covpr-indoor" (the shipped indoor backbone, hash-checked) or a file path to a torchvision-layout state
+    dict. Every file is loaded with ``weights_only=True``."""
     if weights == "none":
         return
     if weights == "imagenet":
         state = _imagenet_state()
+    elif weights == INDOOR_WEIGHTS:
+        state = _indoor_state()
     else:
         if not os.path.isfile(weights):
-            raise UsageError(f"model.weights: expected 'none', 'imagenet' or an existing file, got {weights!r}")
+            raise UsageError(f"model.weights: expected 'none', 'imagenet', {INDOOR_WEIGHTS!r} or an existing file, "
+                             f"got {weights!r}")
         state = _load_state_file(weights, "model.weights")
     net.load_torchvision_state_dict(state)

@@ -1,0 +1,103 @@
+"""Rebuild the shipped indoor backbone (``model.weights = "covpr-indoor"``), resumable at every step:
+
+    python scripts/pretrain_indoor.py [--data out/pretrain_data] [--run out/pretrain_run] [--workers 2]
+
+1. generate ``datasets/pretrain.toml`` into ``--data`` (resumes an interrupted generation);
+2. train ``covpr/configs/pretrain.toml`` on it into ``--run`` (resumes from ``last.pt``; stops on a plateau
+   of val recall@1 or after ``train.epochs``);
+3. export the backbone of ``best.pt`` in fp16 to ``covpr/weights/covpr_indoor_resnet18_layer3.pt``, set
+   its sha256 in ``covpr/models/backbone.py`` (``INDOOR_SHA256``), and write the card's numbers to
+   ``docs/results/covpr_indoor/training.json`` (per-epoch loss and val recall, wall time, machine).
+
+Each step is skipped when its output is complete, so rerunning the command after any interruption goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SPEC = REPO / "datasets" / "pretrain.toml"
+CONFIG = REPO / "covpr" / "configs" / "pretrain.toml"
+CARD_JSON = REPO / "docs" / "results" / "covpr_indoor" / "training.json"
+BACKBONE_PY = REPO / "covpr" / "models" / "backbone.py"
+
+
+def _run(cmd: list[str]) -> None:
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=REPO)
+
+
+def export(run: Path, data: Path, wall_s: dict[str, float]) -> str:
+    """best.pt's backbone in fp16 -> the shipped file; returns its sha256."""
+    import torch
+
+    from covpr.machine import machine_info
+    from covpr.models.backbone import INDOOR_FILE
+    from covpr.models.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(run / "checkpoints" / "best.pt")
+    backbone = {k[len("backbone."):]: v.half() if v.is_floating_point() else v
+                for k, v in ck.model.items() if k.startswith("backbone.")}
+    summary = json.loads((run / "summary.json").read_text())
+    meta = {"spec": SPEC.name, "config": CONFIG.name, "layer": ck.config.model.layer,
+            "image_size": ck.config.data.image_size, "best_epoch": summary["best_epoch"],
+            "best_val_recall@1": summary["best_val_recall@1"], "stopped": summary["stopped"]}
+    Path(INDOOR_FILE).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(INDOOR_FILE + ".tmp")
+    torch.save({"backbone": backbone, "meta": meta}, tmp)
+    tmp.replace(INDOOR_FILE)
+    digest = hashlib.sha256(Path(INDOOR_FILE).read_bytes()).hexdigest()
+    text = BACKBONE_PY.read_text()
+    text = re.sub(r'^INDOOR_SHA256: str \| None = .*$', f'INDOOR_SHA256: str | None = "{digest}"', text, count=1,
+                  flags=re.M)
+    BACKBONE_PY.write_text(text)
+    manifest = json.loads((data / "manifest.json").read_text())
+    CARD_JSON.parent.mkdir(parents=True, exist_ok=True)
+    CARD_JSON.write_text(json.dumps({**meta, "sha256": digest, "bytes": Path(INDOOR_FILE).stat().st_size,
+                                     "epochs": summary["epochs"], "epochs_run": summary["epochs_run"],
+                                     "wall_s": wall_s, "machine": machine_info(with_torch=True),
+                                     "dataset_counts": manifest["counts"]},
+                                    indent=2) + "\n")
+    return digest
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(REPO / "out" / "pretrain_data"))
+    ap.add_argument("--run", default=str(REPO / "out" / "pretrain_run"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], help="training overrides (covpr train --set)")
+    a = ap.parse_args(argv)
+    data, run = Path(a.data), Path(a.run)
+    bin_ = Path(sys.executable).parent
+    wall: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if not (data / "manifest.json").is_file():
+        _run([str(bin_ / "covpr-sim"), "generate", str(SPEC), "--out", str(data), "--workers", str(a.workers)]
+             + (["--resume"] if data.exists() else []))
+    wall["generate_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    summary = run / "summary.json"
+    done = summary.is_file() and json.loads(summary.read_text()).get("stopped") in ("plateau", "max_epochs")
+    if not done:
+        resume = (run / "checkpoints" / "last.pt").is_file()
+        _run([str(bin_ / "covpr"), "train", str(CONFIG), "--data", str(data), "--out", str(run), "--no-progress"]
+             + (["--resume"] if resume else []) + [x for s in a.set for x in ("--set", s)])
+    wall["train_s"] = time.perf_counter() - t0
+    digest = export(run, data, wall)
+    print(f"covpr-indoor weights: {digest}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""The shipped indoor backbone: its file is loaded only when its sha256 matches (a corrupt or substituted
+file is one clear error), fp16 storage loads into the fp32 network, and its pretraining buildings are
+shared with no other committed spec."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+import torch
+
+from covpr.errors import UsageError
+from covpr.models import backbone
+from covpr.models.backbone import ResNet18, load_backbone_weights
+from covpr_sim.scene_asset import layout_seed
+from covpr_sim.spec import load_spec
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _ship(tmp_path, monkeypatch) -> tuple[Path, dict[str, torch.Tensor]]:
+    torch.manual_seed(0)
+    net = ResNet18("layer3")
+    state = {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+    path = tmp_path / "covpr_indoor.pt"
+    torch.save({"backbone": state, "meta": {"image_size": 128}}, path)
+    monkeypatch.setattr(backbone, "INDOOR_FILE", str(path))
+    monkeypatch.setattr(backbone, "INDOOR_SHA256", hashlib.sha256(path.read_bytes()).hexdigest())
+    return path, state
+
+
+def test_shipped_weights_load_when_their_hash_matches(tmp_path, monkeypatch):
+    _, state = _ship(tmp_path, monkeypatch)
+    net = ResNet18("layer3")
+    load_backbone_weights(net, "covpr-indoor")
+    for k, v in net.state_dict().items():
+        assert v.dtype == state[k].float().dtype if v.is_floating_point() else True
+        assert torch.equal(v, state[k].float() if v.is_floating_point() else state[k]), k
+
+
+def test_corrupt_or_replaced_weights_are_one_clear_error(tmp_path, monkeypatch):
+    path, _ = _ship(tmp_path, monkeypatch)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(UsageError, match="sha256") as e:
+        load_backbone_weights(ResNet18("layer3"), "covpr-indoor")
+    assert "\n" not in str(e.value)
+    torch.save({"backbone": {}}, path)                     # a well-formed but other file
+    with pytest.raises(UsageError, match="corrupt or replaced"):
+        load_backbone_weights(ResNet18("layer3"), "covpr-indoor")
+    monkeypatch.setattr(backbone, "INDOOR_SHA256", None)   # a checkout without the weights
+    with pytest.raises(UsageError, match="pretrain_indoor.py"):
+        load_backbone_weights(ResNet18("layer3"), "covpr-indoor")
+
+
+def _buildings(spec) -> set[tuple[str, str, int]]:
+    sc = spec.scenes
+    ids = [f"{split}_{i}" for split in ("train", "val", "test") for i in range(getattr(sc, split))]
+    over = repr(sorted(sc.overrides.items()))
+    return {(sc.family_of(i), over, layout_seed(spec, sid)) for i, sid in enumerate(ids)}
+
+
+def test_pretraining_buildings_are_shared_with_no_other_spec():
+    pre = load_spec(REPO / "datasets" / "pretrain.toml")
+    assert pre.scenes.train >= 60 and pre.queries.train >= 5000 and pre.queries.val >= 300
+    assert {pre.scenes.family_of(i) for i in range(pre.scenes.train)} == {"apartment", "office", "hall"}
+    mine = _buildings(pre)
+    assert len(mine) == pre.scenes.train + pre.scenes.val
+    for other in sorted((REPO / "datasets").glob("*.toml")):
+        if other.name == "pretrain.toml":
+            continue
+        spec = load_spec(other)
+        if spec.scenes.family == "mesh":
+            continue
+        assert not mine & _buildings(spec), other.name
