@@ -1,4 +1,5 @@
-"""Query-time appearance change: lighting, moved furniture, person-sized occluders (DatasetSpec.appearance).
+"""Query-time appearance change: lighting, moved furniture, person-sized occluders, and the positive
+control's degraded ego image (DatasetSpec.appearance).
 
 Draws are made from the query group's own generator, so they depend only on the spec seed and the group.
 """
@@ -56,3 +57,15 @@ def occluder_xy(x_m: float, y_m: float, yaw_rad: float, distance_m: float, offse
     """Floor position of an occluder ``distance_m`` in front of a camera and ``offset_m`` to its left."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     return (x_m + distance_m * c - offset_m * s, y_m + distance_m * s + offset_m * c)
+
+
+def degrade_ego(rgb: np.ndarray, spec: AppearanceSpec) -> np.ndarray:
+    """The ego image ``rgb`` (H, W, 3) uint8 degraded as ``spec.ego_degrade`` says (a new array)."""
+    if spec.ego_degrade == "dark":
+        return np.clip(np.rint(rgb.astype(np.float32) * spec.ego_degrade_strength), 0, 255).astype(np.uint8)
+    if spec.ego_degrade == "blur":
+        import cv2
+
+        sigma = spec.ego_degrade_strength * rgb.shape[1]
+        return cv2.GaussianBlur(rgb, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
+    return rgb

@@ -201,6 +201,9 @@ class QueriesSpec:
     cycles once per full cycle of distance bins."""
     heading_bin_halfwidth_deg: float = 10.0
     """Half-width of a heading bin, degrees."""
+    min_overlap: float = 0.0
+    """Every collaborator must see at least this fraction of the ego's view (``overlap``); placement retries
+    otherwise (0 = no requirement; the positive control asks 0.5)."""
     min_view_depth_m: float = 0.0
     """Front views: the ego view's median depth (over pixels that hit a surface) must be at least this,
     metres; placement retries otherwise (0 = no requirement). Every group records the value it got as
@@ -223,6 +226,7 @@ class QueriesSpec:
                "yaw differences in degrees, 0..180", list(self.heading_bins_deg))
         _check(0 <= self.heading_bin_halfwidth_deg <= 45, "queries.heading_bin_halfwidth_deg", "degrees in 0..45",
                self.heading_bin_halfwidth_deg)
+        _check(0 <= self.min_overlap <= 1, "queries.min_overlap", "a fraction in [0, 1]", self.min_overlap)
         _check(0 <= self.min_view_depth_m <= 20, "queries.min_view_depth_m", "metres in 0..20",
                self.min_view_depth_m)
         _check(1 <= self.max_tries <= 100_000, "queries.max_tries", "an integer in 1..100000", self.max_tries)
@@ -267,6 +271,15 @@ class AppearanceSpec:
     """Probability, per agent, of a person-sized obstacle standing in front of its camera."""
     occluder_distance_m: tuple[float, float] = (0.8, 2.0)
     """Range of the occluder's distance in front of the camera, metres."""
+    ego_degrade: Literal["none", "dark", "blur"] = "none"
+    """Positive control: degrade the ego's image only (the collaborators see clearly), in image space after
+    rendering: "dark" scales it by ``ego_degrade_strength`` (a brightness factor, e.g. 0.08), "blur" blurs it
+    with a Gaussian of ``ego_degrade_strength`` x width pixels (e.g. 0.05). Groups record
+    ``condition.ego_degraded``."""
+    ego_degrade_prob: float = 0.0
+    """Probability that a group's ego image is degraded (so one dataset holds both conditions)."""
+    ego_degrade_strength: float = 0.08
+    """The degradation's strength (see ego_degrade)."""
 
     def __post_init__(self) -> None:
         for name in ("light_prob", "move_prob", "occluder_prob", "move_fraction"):
@@ -280,6 +293,10 @@ class AppearanceSpec:
         _check(0 <= self.move_rotate_deg <= 180, "appearance.move_rotate_deg", "degrees in [0, 180]",
                self.move_rotate_deg)
         _check_range("appearance.occluder_distance_m", self.occluder_distance_m, lo=0.3)
+        _check(0.0 <= self.ego_degrade_prob <= 1.0, "appearance.ego_degrade_prob", "a probability in [0, 1]",
+               self.ego_degrade_prob)
+        _check(0.0 < self.ego_degrade_strength <= 1.0, "appearance.ego_degrade_strength", "a value in (0, 1]",
+               self.ego_degrade_strength)
 
 
 @dataclass(frozen=True)

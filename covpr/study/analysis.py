@@ -264,6 +264,10 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                  base, ks=(k1,), adjustment=adjustment)
     if "team" in doc["datasets"]:
         doc["team_size"] = _team(study, rss["team"], methods, base, adjustment)
+    if "control" in doc["datasets"]:
+        col = study.column("control", "ego_degraded")
+        doc["positive_control"] = grouped(study, rss["control"], "control", col, headline_series(study, "control",
+                                          methods), base, order=(False, True), ks=(k1,), adjustment=adjustment)
     single_r1 = doc["datasets"].get(main, {}).get("single_recall", {}).get(f"@{k1}", {}).get("mean")
     doc["regime"] = None if regime is None else {
         "weights": regime.weights, "image_size": regime.image_size, "optimizer_steps": regime.steps,

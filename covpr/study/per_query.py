@@ -100,6 +100,7 @@ class GroupInfo:
     occluder: bool | None = None
     light_changed: bool | None = None
     moved: bool | None = None
+    ego_degraded: bool | None = None
 
     @classmethod
     def from_query_group(cls, q) -> GroupInfo:
@@ -113,7 +114,7 @@ class GroupInfo:
                    c.get("distance_bin_m"), c.get("heading_bin_deg"), int(c.get("team_size", n)),
                    float(np.mean(q.overlap)) if q.overlap else None, flag("same_room"),
                    bool(all(q.sees[0][1:])) if n > 1 else None, c.get("ego_view_depth_m"),
-                   flag("occluder"), flag("light_changed"), flag("moved"))
+                   flag("occluder"), flag("light_changed"), flag("moved"), flag("ego_degraded"))
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any], where: str) -> GroupInfo:

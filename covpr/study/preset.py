@@ -27,8 +27,8 @@ from ..errors import ConfigError, UsageError
 from ..evaluation.stats import ADJUSTMENTS
 
 BENCH_PRESETS = ("smoke", "cpu", "paper")
-ROLES = ("gibson_like", "sweep", "team", "heading", "gibson_far")
-TEST_ROLES = ("gibson_like", "sweep", "team", "heading")
+ROLES = ("gibson_like", "sweep", "team", "heading", "control", "gibson_far")
+TEST_ROLES = ("gibson_like", "sweep", "team", "heading", "control")
 """Roles with a test split that the models are evaluated on (``gibson_far`` only trains)."""
 
 EVAL_ROLES = {"none": TEST_ROLES, "srf": TEST_ROLES, "avg": ("gibson_like",),
@@ -63,6 +63,9 @@ class BenchDatasets:
     sweep: DatasetEntry = field(default_factory=lambda: DatasetEntry("sweep"))
     team: DatasetEntry = field(default_factory=lambda: DatasetEntry("team"))
     heading: DatasetEntry = field(default_factory=DatasetEntry)
+    control: DatasetEntry = field(default_factory=DatasetEntry)
+    """The positive control (``datasets/positive_control.toml``): the ego's view degraded, a collaborator
+    within 1 m seeing the same place (overlap at least 0.5): where fusion must help."""
     gibson_far: DatasetEntry = field(default_factory=DatasetEntry)
 
 
@@ -124,8 +127,11 @@ DEFAULT_ENDPOINTS = (
              direction=-1),
     Endpoint("gain_shrinks_with_distance", "the gain of collaboration shrinks with inter-robot distance",
              "near_far_contrast", dataset="sweep"),
+    Endpoint("positive_control", "positive control: with the ego's view degraded and a collaborator seeing the "
+             "same place, fusion helps (the pipeline can see a gain where one exists)", "gain", dataset="control"),
 )
-"""The paper's four indoor claims with their primary endpoints (R@1); a preset may declare its own."""
+"""The paper's four indoor claims and the positive control, with their primary endpoints (R@1); a preset
+may declare its own. An endpoint whose dataset the study lacks is left out of the claims table."""
 
 
 @dataclass(frozen=True)

@@ -325,6 +325,14 @@ def render_report(results: Mapping[str, Any]) -> str:
                          for i, v in enumerate(first["values"])]) + [""]
         L += _img(results, "team_size", "recall against team size")
 
+    pc = results.get("positive_control")
+    if pc and pc.get("values"):
+        L += ["## Positive control", "",
+              "Dataset `control`: the ego's image degraded (image space, after rendering), a collaborator within "
+              "1 m seeing at least half of the ego's view clearly. Fusion must help here; if it does not, the "
+              "pipeline cannot see a gain where one exists.", ""]
+        L += grouped_table(pc, "ego degraded", k, label=lambda v: "yes" if v else "no", scope=scope(results, "control"))
+
     cond = results.get("conditions") or {}
     if cond:
         L += ["## Query-time conditions and blank walls (main dataset)", "",

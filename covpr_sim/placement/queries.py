@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..appearance import AppearanceDraw, draw_appearance, occluder_xy
+from ..appearance import AppearanceDraw, degrade_ego, draw_appearance, occluder_xy
 from ..geometry import forward_vector, yaw_towards
 from ..records import Pose
 from ..spec import DatasetSpec
@@ -142,6 +142,8 @@ class GroupPlacer:
             view_depth = median_view_depth(group[1][0])
             if view_depth < qs.min_view_depth_m:
                 continue
+            if team > 1 and min(group[4]) < qs.min_overlap:
+                continue
             dist = tuple(round(math.hypot(p.x_m - ego.x_m, p.y_m - ego.y_m), 6) for p in poses[1:])
             geod = tuple(self._geodesic_at(geo, p) for p in poses[1:])
             if any(math.isinf(v) for v in geod):
@@ -157,11 +159,17 @@ class GroupPlacer:
             if same_room is not None:
                 cond["same_room"] = same_room
             rgb, depth, _, sees, overlap = group
+            if spec.appearance.ego_degrade != "none":  # drawn only then: other datasets keep their bytes
+                degraded = bool(rng.random() < spec.appearance.ego_degrade_prob)
+                cond["ego_degraded"] = degraded
+                if degraded:
+                    rgb = (degrade_ego(rgb[0], spec.appearance), *rgb[1:])
             return RenderedGroup(tuple(poses), dist, geod, sees, overlap, cond, rgb, depth)
         raise PlacementError(
             f"scene {self.scene_id} cannot host query group {q}: no placement with queries.distance_m "
             f"[{lo:g}, {hi:g}] m ({qs.measure}), visibility {qs.visibility!r}, team size {team}"
-            + (f" and queries.min_view_depth_m = {qs.min_view_depth_m:g}" if qs.min_view_depth_m else "") + " after "
+            + (f" and queries.min_view_depth_m = {qs.min_view_depth_m:g}" if qs.min_view_depth_m else "")
+            + (f" and queries.min_overlap = {qs.min_overlap:g}" if qs.min_overlap else "") + " after "
             f"queries.max_tries = {qs.max_tries} attempts")
 
     def _same_room(self, poses: list[Pose]) -> bool | None:
