@@ -219,6 +219,8 @@ def measure_shapes(size: int, precisions: list[str], preset: str, batch: int, ro
         key = f"{size}px_{prec}"
         for arm in ("fixed", "variable", "bucketed"):
             rates[f"{arm}_img_s_{key}"] = rate(t[f"{arm}_{prec}"])
+        # the draws' mean: a per-step cost that does not scale with the batch (Adam) favours larger steps
+        rates[f"variable_mean_images_{key}"] = float(t[f"variable_{prec}"][:, 0].mean())
         for arm in ("variable", "bucketed"):
             name = f"{arm}_vs_fixed_{key}"
             ratios[name], ratios[name + "_lo"], ratios[name + "_hi"] = rate_ratio(t[f"{arm}_{prec}"], t[f"fixed_{prec}"])
