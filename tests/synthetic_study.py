@@ -1,6 +1,6 @@
 """A study's per-query files and study.json written directly (no datasets, no training), for the analysis,
-report and merge tests: ``gibson_like`` groups in 12 buildings and a ``sweep`` in 9 whose SRF gain is a
-known step (+0.25 within 1.5 m, 0 from 3 m on)."""
+report and merge tests: ``gibson_like`` groups in 12 buildings, a ``sweep`` in 9 whose SRF gain is a known
+step (+0.25 within 1.5 m, 0 from 3 m on), and a positive ``control`` (ego degraded) where SRF gains +0.4."""
 
 from __future__ import annotations
 
@@ -31,7 +31,8 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0) -> Path:
     """per_query/ and study.json of a finished run of ``seeds`` in ``out``; returns ``out``."""
     pq = out / "per_query"
     pq.mkdir(parents=True, exist_ok=True)
-    groups = {"gibson_like": _groups("g", 12, 25), "sweep": _groups("s", 9, 30, bins=(1, 2, 3, 5, 8, 12))}
+    groups = {"gibson_like": _groups("g", 12, 25), "sweep": _groups("s", 9, 30, bins=(1, 2, 3, 5, 8, 12)),
+              "control": [GroupInfo(**{**g.__dict__, "ego_degraded": True}) for g in _groups("c", 12, 10)]}
     for d, gs in groups.items():
         write_jsonl_gz(pq / f"groups_{d}.jsonl.gz", [g.__dict__ for g in gs])
     for s in seeds:
@@ -42,7 +43,7 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0) -> Path:
             latent = np.random.default_rng(rng_seed).random(q)               # shared by the seeds
             single = (0.6 * latent + 0.4 * srng.random(q)) < 0.55
             near = np.array([(g.distance_bin_m or 0.8) <= 1.5 for g in gs])
-            win = srng.random(q) < np.where(near, 0.5, 0.0)
+            win = srng.random(q) < np.where(near, 0.5 if d != "control" else 0.8, 0.0)
             srf = single | win
             avg = single | (srng.random(q) < 0.05)
             reorder = single & (srng.random(q) > 0.1)

@@ -25,7 +25,7 @@ SECTIONS = ("methods", "cross_evaluation", "controls", "distance_sweep", "headin
             "explain", "datasets", "training_data", "training", "stages", "claims", "failures", "plots", "machines",
             "study_sha256", "statistics", "wall_time_s")
 PLOTS = ("error_rates", "gain_heatmap", "gain_vs_distance", "recall_vs_distance", "gain_vs_heading", "team_size",
-         "conditions", "recall_vs_bytes", "qualitative", "failures")
+         "conditions", "recall_vs_bytes", "qualitative", "failures", "quality_curve_gibson_like", "quality_curve_sweep")
 
 
 def _preset(tmp: Path, controls: bool = True) -> Path:
@@ -51,6 +51,7 @@ methods = ["single", "avg", "reorder", "srf", "srf-cluster"{', "srf-learned"' if
 equal_training = {str(controls).lower()}
 far_training = {str(controls).lower()}
 gem_fusions = {'["none", "srf"]' if controls else '[]'}
+quality_curve = {str(controls).lower()}
 share = {'["fp16", "pca16-int8", "pca16-sign"]' if controls else '[]'}
 bootstrap = 500
 qualitative = 2
@@ -161,6 +162,9 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert all(r["optimizer_steps"] > 0 and r["stop_reason"] for r in res["training"].values())
     assert res["distance_sweep"]["family"]["size"] == len(res["distance_sweep"]["values"]) * 3
     assert all("p_adjusted" in e for e in res["distance_sweep"]["gain"]["srf"]["@1"])
+    qc = res["quality_curve"]                     # every epoch checkpoint of none_s0 (1 epoch here)
+    assert set(qc) == {"gibson_like", "sweep"} and qc["gibson_like"]["epochs"] == [1]
+    assert {"srf", "avg", "reorder"} <= set(qc["sweep"]["gain"])
     assert all(len(r["recipe_sha256"]) == 64 for r in res["training"].values())
     for key in PLOTS:
         png = out / res["plots"][key]

@@ -41,6 +41,8 @@ def test_known_step_is_found_and_verdicts_are_stable_across_bootstrap_seeds(stud
     claims = {c["name"]: c for c in docs[0]["claims"]}
     assert claims["gain_shrinks_with_distance"]["verdict"] == "reproduced"        # +0.25 near, 0 far
     assert claims["gain_shrinks_with_distance"]["buildings"] == 9
+    assert claims["positive_control"]["verdict"] == "reproduced"
+    assert docs[0]["positive_control"]["values"] == [True]
     assert docs[0]["datasets"]["gibson_like"]["scheme"] == "buildings"
     assert docs[0]["datasets"]["gibson_like"]["buildings"] == 12
     for d in docs[1:]:

@@ -264,10 +264,14 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                  base, ks=(k1,), adjustment=adjustment)
     if "team" in doc["datasets"]:
         doc["team_size"] = _team(study, rss["team"], methods, base, adjustment)
+    curve = _quality_curve(study, rss, adjustment)
+    if curve:
+        doc["quality_curve"] = curve
     if "control" in doc["datasets"]:
         col = study.column("control", "ego_degraded")
         doc["positive_control"] = grouped(study, rss["control"], "control", col, headline_series(study, "control",
-                                          methods), base, order=(False, True), ks=(k1,), adjustment=adjustment)
+                                          methods), base, order=[v for v in (False, True) if v in set(col)],
+                                          ks=(k1,), adjustment=adjustment)
     single_r1 = doc["datasets"].get(main, {}).get("single_recall", {}).get(f"@{k1}", {}).get("mean")
     doc["regime"] = None if regime is None else {
         "weights": regime.weights, "image_size": regime.image_size, "optimizer_steps": regime.steps,
@@ -460,6 +464,28 @@ def _explain(study: Study, rs: Resample, d: str, hs: Sequence[Series], base: Ser
                     s.label: _est(slope_estimate(study.get(d, s.trained, s.method, k[0]),
                                                  study.get(d, base.trained, base.method, k[0]), x, rs, m))
                     for s in fused}
+    return out
+
+
+def _quality_curve(study: Study, rss: Mapping[str, Resample], adjustment: str) -> dict[str, Any]:
+    """Per dataset: for every epoch checkpoint of the single-agent model (trained ``none@e<epoch>``), its
+    single-agent R@1 and each query-time method's gain over it, with intervals; each method's cells over
+    the epochs are one family."""
+    out: dict[str, Any] = {}
+    k = study.ks[0]
+    for d in study.groups:
+        epochs = sorted({int(t.split("@e")[1]) for (t, m) in study.hits.get(d, {}) if t.startswith("none@e")})
+        if not epochs:
+            continue
+        rs = rss[d]
+        labels = [f"none@e{e}" for e in epochs]
+        methods = sorted({m for (t, m) in study.hits[d] if t == labels[0] and m != "single"})
+        single = [recall_estimate(study.get(d, t, "single", k), rs) for t in labels]
+        gains = {m: [gain_estimate(study.get(d, t, m, k), study.get(d, t, "single", k), rs) for t in labels]
+                 for m in methods}
+        out[d] = {"epochs": epochs, "k": k, "single_recall": [_est(e) for e in single],
+                  "gain": {m: [_est(e) for e in _adjusted({0: es}, adjustment)[0]] for m, es in gains.items()},
+                  "family": {"size": len(epochs), "adjustment": adjustment, "cells": "epochs of one method"}}
     return out
 
 

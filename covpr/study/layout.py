@@ -25,6 +25,11 @@ RUNS_DIR = "runs"
 EVALS_DIR = "evals"
 RANKED_NPZ = "ranked.npz"
 EXTRA_HITS = "extra_hits.jsonl.gz"
+CURVE_HITS = "curve_hits.jsonl.gz"
+"""In ``OUT/evals/<run>/<role>/``: hits of every epoch checkpoint of a single-agent run (trained label
+``none@e<epoch>``), the quality curve."""
+CURVE_ROLES = ("gibson_like", "sweep")
+CURVE_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
 GROUPS_FILE = "groups_{role}.jsonl.gz"
 HITS_FILE = "hits_s{seed}.jsonl.gz"
 GRID_PLOTS = ("qualitative", "failures")

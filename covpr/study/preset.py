@@ -150,6 +150,9 @@ class BenchSettings:
     """Control: also train ``none-ft``, the single-agent model trained on with the fusion schedule."""
     far_training: bool = False
     """Control: also train ``srf-far``, SRF on the ``gibson_far`` dataset (collaborators far apart)."""
+    quality_curve: bool = False
+    """Evaluate query-time fusion on every epoch checkpoint of each seed's single-agent model, on
+    ``gibson_like`` and the sweep: the gain of collaboration as a function of descriptor quality."""
     gem_fusions: tuple[str, ...] = ()
     """Second aggregator: GeM models, ``"none"`` (trained from scratch) then these fusions from it."""
     share: tuple[str, ...] = ()

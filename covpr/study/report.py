@@ -325,6 +325,19 @@ def render_report(results: Mapping[str, Any]) -> str:
                          for i, v in enumerate(first["values"])]) + [""]
         L += _img(results, "team_size", "recall against team size")
 
+    qc = results.get("quality_curve") or {}
+    if qc:
+        L += ["## Collaboration against descriptor quality", "",
+              "Query-time fusion on every epoch checkpoint of the single-agent model: its single-agent recall and "
+              "each method's gain over it on the same checkpoint (one training run per seed).", ""]
+        for role, c in qc.items():
+            rows = [[str(e), fmt(c["single_recall"][i])] + [fmt(c["gain"][m][i], signed=True, p=True) for m in c["gain"]]
+                    for i, e in enumerate(c["epochs"])]
+            L += _table(["epoch", f"single R@{c['k']}"] + [f"gain {m}" for m in c["gain"]], rows)
+            L += ["", f"{scope(results, role)}; p_adj: adjusted over the {c['family']['size']} epochs of each method.",
+                  ""]
+            L += _img(results, f"quality_curve_{role}", f"gain against single-agent recall, {role}")
+
     pc = results.get("positive_control")
     if pc and pc.get("values"):
         L += ["## Positive control", "",
@@ -481,6 +494,13 @@ def make_plots(out: Path, doc: dict[str, Any]) -> None:
     if both:
         plots.conditions_bars(both, ks, pdir / "conditions.png")
         P["conditions"] = f"{PLOTS_DIR}/conditions.png"
+    for role, qc in (doc.get("quality_curve") or {}).items():
+        x = [r["mean"] for r in qc["single_recall"]]
+        series = {m: tuple(a[:, None] for a in trio(v)) for m, v in qc["gain"].items()}
+        plots.recall_vs_distance(series, x, ks[:1], pdir / f"quality_curve_{role}.png",
+                                 xlabel="single-agent recall@1 of the checkpoint", ylabel="gain",
+                                 title=f"{role}: gain of query-time fusion against descriptor quality (95% intervals)")
+        P[f"quality_curve_{role}"] = f"{PLOTS_DIR}/quality_curve_{role}.png"
     c = doc.get("compression")
     if c and c.get("recall"):
         series = {}

@@ -53,6 +53,9 @@ from ..errors import UsageError
 from ..machine import machine_info as _machine_info
 from .layout import (
     BENCH_JSON,
+    CURVE_HITS,
+    CURVE_METHODS,
+    CURVE_ROLES,
     EVALS_DIR,
     EXTRA_HITS,
     FORMAT,
@@ -169,6 +172,10 @@ class Bench:
         st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r),
                      needs=(f"train-{spec.name(s)}", *dict.fromkeys(made[x] for x in (r, "gibson_like") if x in made)),
                      where="eval") for spec, s in self.runs for r in spec.eval_roles(p)]
+        if p.bench.quality_curve:
+            st += [Stage(f"curve-none_s{s}-{r}", lambda s=s, r=r: self._curve(s, r),
+                         needs=(f"train-none_s{s}", *((made[r],) if r in made else ())), where="eval")
+                   for s in p.bench.seeds for r in CURVE_ROLES if getattr(p.datasets, r).enabled]
         st.append(Stage("grids", self._grids_stage, needs=tuple(x.name for x in st if x.name.startswith("eval-"))))
         st.append(Stage("report", self._report, needs=tuple(x.name for x in st)))
         return st
@@ -291,6 +298,33 @@ class Bench:
                       title=f"{role}: test split, model {name}")
         return {"num_queries": res.num_queries, "recall@1": {m: r[e.ks[0]] for m, r in res.recall.items()}}
 
+    def _curve(self, seed: int, role: str) -> dict[str, Any]:
+        """Query-time methods on every epoch checkpoint of the seed's single-agent run (``none@e<epoch>``)."""
+        from ..data.reader import open_split
+        from ..evaluation.evaluate import evaluate_model, hits_matrix
+        from ..models.checkpoint import load_checkpoint
+        from ..training.trainer import CKPT_DIR
+        from .per_query import hit_rows, write_jsonl_gz
+
+        run = self.run_dir(f"none_s{seed}") / CKPT_DIR
+        split = open_split(self.data_dir(role), "test")
+        ids = [q.query_id for q in split.queries]
+        methods = tuple(m for m in CURVE_METHODS if m in self.preset.methods)
+        rows: list[dict[str, Any]] = []
+        epochs = sorted(run.glob("epoch_*.pt"))
+        for path in epochs:
+            ck = load_checkpoint(path)
+            model = _model_from_checkpoint(ck)
+            e = ck.config.eval
+            res, _ = evaluate_model(model, split, methods, ck.config.data.image_size, e.ks, e.threshold_m,
+                                    e.batch_size, e.reorder_depth)
+            for m in methods:
+                rows += hit_rows(role, seed, f"none@e{ck.epoch}", m, ids, hits_matrix(res, m), e.ks)
+        out = self.eval_dir(f"none_s{seed}", role)
+        out.mkdir(parents=True, exist_ok=True)
+        write_jsonl_gz(out / CURVE_HITS, rows)
+        return {"epochs": len(epochs)}
+
     def _compressed_hits(self, model, cfg, desc, split, spec: RunSpec, seed: int) -> list[dict[str, Any]]:
         """Hits of the model's own fusion method when collaborators send compressed descriptors (PCA fit on
         the training database of the main dataset, embedded with the same model)."""
@@ -363,6 +397,8 @@ class Bench:
                                      "group": r["query_id"], **{f"hit@{k}": int(bool(r["hits"][f"@{k}"])) for k in ks}})
                     if (d / EXTRA_HITS).is_file():
                         rows += read_jsonl_gz(d / EXTRA_HITS)
+                    if spec.label == "none" and (d / CURVE_HITS).is_file():
+                        rows += read_jsonl_gz(d / CURVE_HITS)
             rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
             write_jsonl_gz(pq / HITS_FILE.format(seed=seed), rows)
 
