@@ -162,6 +162,9 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert all(r["optimizer_steps"] > 0 and r["stop_reason"] for r in res["training"].values())
     assert res["distance_sweep"]["family"]["size"] == len(res["distance_sweep"]["values"]) * 3
     assert all("p_adjusted" in e for e in res["distance_sweep"]["gain"]["srf"]["@1"])
+    why = res["why"]["sweep"]                     # collaborator alone and c1, by overlap and distance
+    assert why["distance"]["values"] == d["values"] and why["similarity_c1"]["mean"] is not None
+    assert "collaborator alone" in why["overlap"]["recall"]
     qc = res["quality_curve"]                     # every epoch checkpoint of none_s0 (1 epoch here)
     assert set(qc) == {"gibson_like", "sweep"} and qc["gibson_like"]["epochs"] == [1]
     assert {"srf", "avg", "reorder"} <= set(qc["sweep"]["gain"])
@@ -176,7 +179,8 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
         assert f"]({res['plots'][key]})" in report
     # the per-query files alone reproduce every number
     assert sorted(p.name for p in (out / "per_query").iterdir()) == sorted(
-        [f"groups_{r}.jsonl.gz" for r in ("gibson_like", "heading", "sweep", "team")] + ["hits_s0.jsonl.gz"])
+        [f"groups_{r}.jsonl.gz" for r in ("gibson_like", "heading", "sweep", "team")]
+        + ["hits_s0.jsonl.gz", "values_s0.jsonl.gz"])
 
 
 def test_rerun_skips_every_stage(killed_and_resumed, capsys):

@@ -264,6 +264,10 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                  base, ks=(k1,), adjustment=adjustment)
     if "team" in doc["datasets"]:
         doc["team_size"] = _team(study, rss["team"], methods, base, adjustment)
+    why = {d: _why(study, rss[d], d, adjustment) for d in ("gibson_like", "sweep") if d in doc["datasets"]}
+    why = {d: w for d, w in why.items() if w}
+    if why:
+        doc["why"] = why
     curve = _quality_curve(study, rss, adjustment)
     if curve:
         doc["quality_curve"] = curve
@@ -464,6 +468,32 @@ def _explain(study: Study, rs: Resample, d: str, hs: Sequence[Series], base: Ser
                     s.label: _est(slope_estimate(study.get(d, s.trained, s.method, k[0]),
                                                  study.get(d, base.trained, base.method, k[0]), x, rs, m))
                     for s in fused}
+    return out
+
+
+def _why(study: Study, rs: Resample, d: str, adjustment: str) -> dict[str, Any] | None:
+    """Why fusion helps or not on one dataset: recall of the first collaborator's descriptor alone (judged at
+    the ego's pose) against single, and the mean similarity c1 = Y0 . Y1 that SRF weighs it by, per overlap
+    bin and per distance bin, with intervals."""
+    if not study.has(d, "none", "collab"):
+        return None
+    k = study.ks[0]
+    collab = Series("collaborator alone", "none", "collab")
+    out: dict[str, Any] = {}
+    c1 = (study.values.get(d) or {}).get(("none", "c1"))
+    for by, col in (("overlap", np.array([_overlap_bin(v) for v in study.column(d, "overlap")], dtype=object)),
+                    ("distance", study.column(d, "distance_bin_m") if any(
+                        v is not None for v in study.column(d, "distance_bin_m")) else None)):
+        if col is None:
+            continue
+        g = grouped(study, rs, d, col, [collab], BASE, ks=(k,), adjustment=adjustment)
+        if c1 is not None:
+            g["similarity_c1"] = [_est(recall_estimate(np.nan_to_num(c1), rs, np.array(
+                [v is not None and v == x for v in col]) & np.isfinite(c1).all(axis=0))) for x in g["values"]]
+        out[by] = g
+    if c1 is not None:
+        ok = np.isfinite(c1).all(axis=0)
+        out["similarity_c1"] = _est(recall_estimate(np.nan_to_num(c1), rs, ok))
     return out
 
 

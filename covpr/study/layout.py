@@ -32,6 +32,13 @@ CURVE_ROLES = ("gibson_like", "sweep")
 CURVE_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
 GROUPS_FILE = "groups_{role}.jsonl.gz"
 HITS_FILE = "hits_s{seed}.jsonl.gz"
+VALUES_FILE = "values_s{seed}.jsonl.gz"
+"""Per-query numbers of one seed beside its hits (dataset, trained, group, name, value), e.g. the
+similarity ``c1`` of the ego's and the first collaborator's descriptors."""
+VALUES = "values.jsonl.gz"
+"""In ``OUT/evals/<run>/<role>/``: the evaluation's per-query values (gathered into VALUES_FILE)."""
+WHY_ROLES = ("gibson_like", "sweep")
+"""Where the single-agent model's evaluation also records collaborator-only hits and ``c1``."""
 GRID_PLOTS = ("qualitative", "failures")
 FORMAT = "covpr-bench"
 VERSION = 2

@@ -37,6 +37,7 @@ from .layout import (
     RESULTS_JSON,
     RUNS_DIR,
     STUDY_JSON,
+    VALUES_FILE,
     VERSION,
 )
 from .per_query import Study, sha256_file
@@ -262,7 +263,9 @@ def _write_merge(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: 
         shutil.copyfile(f, pq / f.name)
     for r, m in zip(runs, metas, strict=True):
         for s in m["seeds"]:
-            shutil.copyfile(r / PER_QUERY_DIR / HITS_FILE.format(seed=s), pq / HITS_FILE.format(seed=s))
+            for name in (HITS_FILE.format(seed=s), VALUES_FILE.format(seed=s)):
+                if (r / PER_QUERY_DIR / name).is_file():
+                    shutil.copyfile(r / PER_QUERY_DIR / name, pq / name)
     (out / RUNS_DIR).mkdir(exist_ok=True)
     for i, m in enumerate(metas):
         write_atomic(out / RUNS_DIR / f"study_{i}.json", json.dumps(m, indent=2, sort_keys=True) + "\n")

@@ -33,10 +33,16 @@ from typing import Any
 import numpy as np
 
 from ..errors import UsageError
-from .layout import GROUPS_FILE, HITS_FILE
+from .layout import GROUPS_FILE, HITS_FILE, VALUES_FILE
 
 SUBSET_MARK = "@first"
 """Methods ``<method>@first<n>`` are evaluated on the largest groups only: their rows cover that subset."""
+SUBSET_METHODS = ("collab",)
+"""Methods with rows only for the groups that have a collaborator."""
+
+
+def covers_a_subset(method: str) -> bool:
+    return SUBSET_MARK in method or method in SUBSET_METHODS
 
 
 def write_jsonl_gz(path: str | Path, rows: Iterable[Mapping[str, Any]]) -> None:
@@ -149,6 +155,8 @@ class Study:
     seeds: tuple[int, ...]
     groups: dict[str, tuple[GroupInfo, ...]]
     hits: dict[str, dict[tuple[str, str], np.ndarray]] = field(default_factory=dict)
+    values: dict[str, dict[tuple[str, str], np.ndarray]] = field(default_factory=dict)
+    """``values[dataset][(trained, name)]``: (S, Q) float per-query numbers (nan where not recorded)."""
 
     @classmethod
     def load(cls, folder: str | Path, ks: Sequence[int], seeds: Sequence[int] | None = None) -> Study:
@@ -208,14 +216,14 @@ class Study:
                         raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)} has no rows of {d} {key[0]}/{key[1]} "
                                          "that the other seeds have")
                     n = int(seen[d][key][s].sum())
-                    if SUBSET_MARK not in key[1] and n != len(groups[d]):
+                    if not covers_a_subset(key[1]) and n != len(groups[d]):
                         raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)}: {d} {key[0]}/{key[1]} has {n} of "
                                          f"the {len(groups[d])} groups of {GROUPS_FILE.format(role=d)}")
                     if not np.array_equal(seen[d][key][s], seen[d][key][seeds[0]]):
                         raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)}: {d} {key[0]}/{key[1]} holds other "
                                          f"groups than {HITS_FILE.format(seed=seeds[0])}")
                 hits[d][key] = np.stack([by[s] for s in seeds])
-        return cls(ks, seeds, groups, hits)
+        return cls(ks, seeds, groups, hits, _load_values(folder, seeds, groups, index))
 
     def has(self, dataset: str, trained: str, method: str) -> bool:
         return (trained, method) in self.hits.get(dataset, {})
@@ -231,6 +239,34 @@ class Study:
     def buildings(self, dataset: str) -> np.ndarray:
         """(Q,) the building (scene id) of every group: the clusters of the bootstrap."""
         return np.array([g.scene for g in self.groups[dataset]], dtype=object)
+
+
+def _load_values(folder: Path, seeds: Sequence[int], groups: Mapping[str, Sequence[GroupInfo]],
+                 index: Mapping[str, Mapping[str, int]]) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+    """The optional ``values_s<seed>.jsonl.gz`` files, checked like the hits."""
+    out: dict[str, dict[tuple[str, str], np.ndarray]] = {}
+    for si, s in enumerate(seeds):
+        p = folder / VALUES_FILE.format(seed=s)
+        if not p.is_file():
+            continue
+        for i, r in enumerate(read_jsonl_gz(p), 1):
+            where = f"{p} line {i}"
+            for k in ("dataset", "seed", "trained", "group", "name", "value"):
+                if k not in r:
+                    raise UsageError(f"{where}: no field {k!r}")
+            if r["seed"] != s:
+                raise UsageError(f"{where}: seed {r['seed']!r} in the file of seed {s} (a renamed file?)")
+            d = r["dataset"]
+            gi = index.get(d, {}).get(r["group"]) if isinstance(r["group"], str) else None
+            if gi is None:
+                raise UsageError(f"{where}: group {r['group']!r} is not in {GROUPS_FILE.format(role=d)}")
+            v = r["value"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise UsageError(f"{where}: value must be a number, got {v!r}")
+            arr = out.setdefault(d, {}).setdefault((str(r["trained"]), str(r["name"])),
+                                                   np.full((len(seeds), len(groups[d])), np.nan))
+            arr[si, gi] = float(v)
+    return out
 
 
 __all__ = ["GroupInfo", "Study", "groups_of_split", "hit_rows", "read_jsonl_gz", "sha256_file", "write_jsonl_gz"]

@@ -325,6 +325,24 @@ def render_report(results: Mapping[str, Any]) -> str:
                          for i, v in enumerate(first["values"])]) + [""]
         L += _img(results, "team_size", "recall against team size")
 
+    why = results.get("why") or {}
+    if why:
+        L += ["## Why fusion helps or not", "",
+              "Collaborator alone: the first collaborator's descriptor used for retrieval, judged at the ego's "
+              "pose; c1: the similarity Y0 . Y1 of the two descriptors, the weight SRF gives the collaborator.", ""]
+        for role, w in why.items():
+            for by in ("overlap", "distance"):
+                g = w.get(by)
+                if not g:
+                    continue
+                rows = [[str(v), str(g["n"][i]), fmt(g["recall"]["single"][f"@{k}"][i]),
+                         fmt(g["recall"]["collaborator alone"][f"@{k}"][i]),
+                         fmt(g["gain"]["collaborator alone"][f"@{k}"][i], signed=True, p=True),
+                         fmt((g.get("similarity_c1") or [None] * len(g["n"]))[i])] for i, v in enumerate(g["values"])]
+                L += [f"**`{role}`, by {by}:**", ""]
+                L += _table([by, "groups", f"single R@{k}", f"collaborator alone R@{k}", "difference", "mean c1"],
+                            rows) + ["", scope(results, role) + ".", ""]
+
     qc = results.get("quality_curve") or {}
     if qc:
         L += ["## Collaboration against descriptor quality", "",

@@ -69,7 +69,10 @@ from .layout import (
     RUNS_DIR,
     STAGES_DIR,
     STUDY_JSON,
+    VALUES,
+    VALUES_FILE,
     VERSION,
+    WHY_ROLES,
 )
 from .preset import (
     COMPRESSED,
@@ -285,7 +288,12 @@ class Bench:
             extra += _subset_hits(desc, split, methods, e, model, role, seed, spec.label)
         if role == "gibson_like" and self.preset.bench.share and spec.label in COMPRESSED and spec.fusion in methods:
             extra += self._compressed_hits(model, cfg, desc, split, spec, seed)
+        values: list[dict[str, Any]] = []
+        if spec.label == "none" and role in WHY_ROLES and desc.valid.shape[1] > 1:
+            extra_, values = _why_rows(desc, split, e, role, seed, spec.label)
+            extra += extra_
         write_jsonl_gz(out / EXTRA_HITS, extra)
+        write_jsonl_gz(out / VALUES, values)
         if role == "gibson_like":
             shown = max(self.preset.bench.shown, 1)
             ranked = {m: rank_method(desc, m, shown, model.num_clusters, e.reorder_depth, gate=model.gate_params())
@@ -387,6 +395,7 @@ class Bench:
             write_jsonl_gz(pq / GROUPS_FILE.format(role=role), groups_of_split(open_split(self.data_dir(role), "test")))
         for seed in self.preset.bench.seeds:
             rows: list[dict[str, Any]] = []
+            values: list[dict[str, Any]] = []
             for spec, s in self.runs:
                 if s != seed:
                     continue
@@ -399,8 +408,12 @@ class Bench:
                         rows += read_jsonl_gz(d / EXTRA_HITS)
                     if spec.label == "none" and (d / CURVE_HITS).is_file():
                         rows += read_jsonl_gz(d / CURVE_HITS)
+                    if (d / VALUES).is_file():
+                        values += read_jsonl_gz(d / VALUES)
             rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
             write_jsonl_gz(pq / HITS_FILE.format(seed=seed), rows)
+            values.sort(key=lambda r: (r["dataset"], r["trained"], r["name"], r["group"]))
+            write_jsonl_gz(pq / VALUES_FILE.format(seed=seed), values)
 
     def _ks(self) -> tuple[int, ...]:
         return tuple(training_config(self.preset, RunSpec("none", "none"), self.preset.bench.seeds[0], "").eval.ks)
@@ -567,6 +580,27 @@ def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict
                              split.query_scene[full], split.db_scene)
             rows += hit_rows(role, seed, label, f"{m}@first{n}", ids, hits, e.ks)
     return rows
+
+
+def _why_rows(desc, split, e, role: str, seed: int, label: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Why fusion helps or not: hits of the first collaborator's descriptor alone, judged at the ego's pose
+    (method ``collab``), and ``c1`` = Y0 . Y1, the similarity that SRF's gate weighs it by."""
+    from ..evaluation.recall import hits_at_k
+    from ..evaluation.retrieval import retrieve
+    from .per_query import hit_rows
+
+    ids = [q.query_id for q in split.queries]
+    has = desc.valid[:, 1]
+    collab = np.where(has[:, None], desc.agents[:, 1], desc.agents[:, 0])
+    ranked = retrieve(desc.database, collab, max(e.ks))[1]
+    hits = hits_at_k(ranked, split.query_position, split.db_position, e.ks, e.threshold_m, split.query_scene,
+                     split.db_scene)
+    keep = np.flatnonzero(has)
+    rows = hit_rows(role, seed, label, "collab", [ids[i] for i in keep], hits[keep], e.ks)
+    c1 = (desc.agents[:, 0] * desc.agents[:, 1]).sum(axis=1)
+    values = [{"dataset": role, "seed": int(seed), "trained": label, "group": ids[i], "name": "c1",
+               "value": round(float(c1[i]), 6)} for i in keep]
+    return rows, values
 
 
 def optimizer_steps(run: Path) -> int:
