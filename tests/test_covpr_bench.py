@@ -203,6 +203,13 @@ def test_presets_load_and_bad_keys_are_named(tmp_path):
         p = load_bench_preset(name)
         assert p.bench.seeds and p.datasets.gibson_like.spec == "gibson_like"
     assert load_bench_preset("paper").bench.seeds == (0, 1, 2, 3, 4)
+    only = load_bench_preset("smoke", ["bench.roles=gibson_like", "datasets.gibson_like.path=/my/scan_dataset"])
+    assert only.roles() == ("gibson_like",) and not only.bench.far_training      # a study of one's own data
+    assert {e.dataset for e in only.endpoints} == {"gibson_like"}
+    with pytest.raises(ConfigError, match="bench.roles"):
+        load_bench_preset("smoke", ["bench.roles=gibson_like,bogus"])
+    with pytest.raises(ConfigError, match="bench.share"):
+        load_bench_preset("smoke", ["bench.share=pca12x"])                       # checked before anything runs
     with pytest.raises(ConfigError, match="bench.bogus"):
         load_bench_preset("smoke", ["bench.bogus=1"])
     with pytest.raises(ConfigError, match="train.epochs"):

@@ -22,6 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="bench folder; rerunning on it skips the finished stages")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a preset field, e.g. bench.seeds=[0,1] or datasets.sweep.set.queries.test=60")
+    p.add_argument("--only", default=None, metavar="ROLE[,ROLE]",
+                   help="run only these dataset roles (gibson_like always), e.g. --only gibson_like for a study of "
+                        "your own dataset given by --set datasets.gibson_like.path=DIR (docs/scans_walkthrough.md)")
     p.add_argument("--force", action="store_true", help="delete what --out holds and start over")
     p.add_argument("--workers", type=int, default=None, help="dataset generation processes (default: the preset's)")
     p.add_argument("--data", default=None, help="folder of the generated datasets (default OUT/data); runs of "
@@ -70,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         if not args.out:
             raise UsageError("bench: --out is required")
-        report, ran = run_bench(args.preset, args.out, args.set, force=args.force, workers=args.workers,
+        sets = list(args.set) + ([f"bench.roles={args.only}"] if args.only else [])
+        report, ran = run_bench(args.preset, args.out, sets, force=args.force, workers=args.workers,
                                 specs_dir=args.specs, progress=not args.no_progress, data_root=args.data,
                                 executor=args.executor, address=args.address)
     res = json.loads((report.parent / RESULTS_JSON).read_text())

@@ -14,7 +14,7 @@ import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -150,6 +150,10 @@ class BenchSettings:
     """Control: also train ``none-ft``, the single-agent model trained on with the fusion schedule."""
     far_training: bool = False
     """Control: also train ``srf-far``, SRF on the ``gibson_far`` dataset (collaborators far apart)."""
+    roles: tuple[str, ...] = ()
+    """Run only these dataset roles (``gibson_like`` always; ``covpr bench --only``), the others off and the
+    controls that need them too: a study of one's own dataset is ``--only gibson_like`` with
+    ``datasets.gibson_like.path`` (or ``.spec``) set. Empty = every role the preset enables."""
     quality_curve: bool = False
     """Evaluate query-time fusion on every epoch checkpoint of each seed's single-agent model, on
     ``gibson_like`` and the sweep: the gain of collaboration as a function of descriptor quality."""
@@ -292,6 +296,7 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
         preset = from_mapping(BenchPreset, data)
     except RecordsConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
+    preset = only_roles(preset, path)
     if not preset.datasets.gibson_like.enabled:
         raise ConfigError(f"{path}: datasets.gibson_like: give a spec or a path")
     if preset.bench.far_training and not preset.datasets.gibson_far.enabled:
@@ -301,6 +306,21 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
         training_config(preset, spec, preset.bench.seeds[0], "x.pt" if spec.init else "")
     _check_endpoints(preset, path)
     return preset
+
+
+def only_roles(preset: BenchPreset, path: Path) -> BenchPreset:
+    """The preset with only ``bench.roles`` on (module docstring of :class:`BenchSettings`)."""
+    keep = preset.bench.roles
+    if not keep:
+        return preset
+    bad = [r for r in keep if r not in ROLES]
+    if bad:
+        raise ConfigError(f"{path}: bench.roles: expected some of {', '.join(ROLES)}, got {bad[0]!r}")
+    keep = tuple(dict.fromkeys(("gibson_like", *keep)))
+    datasets = replace(preset.datasets, **{r: DatasetEntry() for r in ROLES if r not in keep})
+    bench = replace(preset.bench, roles=keep, far_training=preset.bench.far_training and "gibson_far" in keep)
+    return replace(preset, bench=bench, datasets=datasets,
+                   endpoints=tuple(e for e in preset.endpoints if e.dataset in keep))
 
 
 def _check_endpoints(preset: BenchPreset, path: Path) -> None:

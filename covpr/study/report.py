@@ -105,7 +105,8 @@ def scope(results: Mapping[str, Any], role: str) -> str:
         return ""
     how = "buildings resampled" if d.get("scheme") == "buildings" else \
         "groups resampled as independent (too few buildings to resample them)"
-    return f"`{role}`: {d['n']} groups from {d.get('buildings', '?')} buildings, {d.get('seeds', '?')} seeds, {how}"
+    label = f"`{role}`" if d.get("name", role) == role else f"`{d['name']}` (role `{role}`)"
+    return f"{label}: {d['n']} groups from {d.get('buildings', '?')} buildings, {d.get('seeds', '?')} seeds, {how}"
 
 
 def claims_table(results: Mapping[str, Any]) -> str:
