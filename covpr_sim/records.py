@@ -476,9 +476,11 @@ def read_split(root: str | os.PathLike, split: str, manifest: Manifest | None = 
     """Database frames and query groups of one split.
 
     With ``verify`` (every reader but ``validate``, which reports the same problems in its own words), the
-    two record files must match the manifest (``manifest`` or the one in ``root``) first: listed, the same
-    sha256, and as many records as its counts say; a mismatch is a RecordError naming the file. Cheap: the
-    record files are small and images are not read here.
+    two record files must match the manifest (``manifest`` or the one in ``root``) first: listed, regular
+    files inside the folder, the same sha256, and as many records as its counts say; then the records must
+    pass :func:`split_problems` (the images they name are regular files inside the folder, the geometry is
+    consistent). The first problem is a RecordError naming the file or record. Cheap: the record files and
+    free-space grids are small and images are only looked at (``lstat``), not read.
     """
     root = Path(root)
     rels = (DATABASE_JSONL.format(split=split), QUERIES_JSONL.format(split=split))
@@ -487,10 +489,13 @@ def read_split(root: str | os.PathLike, split: str, manifest: Manifest | None = 
     if not verify:
         manifest = None
     if manifest is not None:
+        linked = LinkCheck(root)
         for rel in rels:
             want = manifest.files.get(rel)
             if want is None:
                 raise RecordError(f"{root / rel}: not listed in the manifest")
+            if linked(rel):
+                raise RecordError(f"{root / rel}: {SYMLINK_PROBLEM}")
             try:
                 got = sha256_file(root / rel)
             except OSError as e:
@@ -508,4 +513,192 @@ def read_split(root: str | os.PathLike, split: str, manifest: Manifest | None = 
         for rel, key, n in ((rels[0], "database", len(db)), (rels[1], "queries", len(qs))):
             if counts.get(key) != n:
                 raise RecordError(f"{root / rel}: {n} records, the manifest counts {counts.get(key)!r}")
+        problem = next(split_problems(root, manifest, split, db, qs), None)
+        if problem is not None:
+            raise RecordError(f"{root}: {problem}; run covpr-sim validate")
     return db, qs
+
+
+# --- the cheap consistency checks every reader runs (and validate reports) --------------------------------
+
+CAMERA_Z_TOLERANCE_M = 0.05
+"""How far a camera may sit from ``camera.height_m`` above the floor under it (metres): the generator puts it
+there to 0.1 mm; the slack accepts scan floors a few centimetres uneven in datasets written before cameras
+followed the local floor, and no camera under a raised level or a step (10 cm and more)."""
+
+SYMLINK_PROBLEM = "a symbolic link (dataset files must be regular files inside the dataset folder)"
+
+
+class LinkCheck:
+    """``linked(rel)``: is ``root/rel`` or a folder on the way to it (below ``root``) a symbolic link? Folders
+    are looked at once (a reader checks every image of a split: one ``lstat`` per image, plus one per folder)."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+        self._dirs: dict[str, bool] = {}
+
+    def __call__(self, rel: str) -> bool:
+        parts = rel.split("/")
+        for i in range(1, len(parts)):
+            d = "/".join(parts[:i])
+            if d not in self._dirs:
+                self._dirs[d] = (self.root / d).is_symlink() or self._dirs.get("/".join(parts[:i - 1]), False)
+            if self._dirs[d]:
+                return True
+        return (self.root / rel).is_symlink()
+
+
+def _spec_value(spec: Mapping[str, Any], section: str, key: str) -> Any:
+    sec = spec.get(section) if isinstance(spec, Mapping) else None
+    return sec.get(key) if isinstance(sec, Mapping) else None
+
+
+def split_problems(root: str | os.PathLike, manifest: Manifest, split: str, db: list[Frame],
+                   groups: list[QueryGroup], *, check_image=None, verify_files: bool = True) -> Iterator[str]:
+    """Problems of one split's records, lazily (a reader stops at the first, ``validate`` lists them).
+
+    Geometric consistency: every record's scene is in the split, frame ids are unique, every camera stands
+    in its scene's free space (``free_space.npz``) ``camera.height_m`` above the floor under it (its
+    ``floor_z_m``, or z = 0 where it has none) within :data:`CAMERA_Z_TOLERANCE_M`; query groups have a team
+    size the spec allows, agents numbered 0..N with the ego first, no agent seeing its own body, distances
+    that match the poses and a database image within the positive radius of the ego. Spec values a manifest
+    does not carry (``camera.height_m``, ``robots.team_size``, ``queries.positive_radius_m``) skip their check.
+
+    Files: ``check_image(rel, depth)`` returns a problem or None for every image a record names (default:
+    listed in the manifest, a regular file inside the folder, no symbolic link on the way). With
+    ``verify_files`` each scene's ``free_space.npz`` must also be listed, not linked, and have the manifest's
+    sha256 (``validate`` checks every file itself, so it passes False). An edit that keeps the geometry
+    consistent (a yaw, a pose moved inside free space) is not seen here: ``validate --rerender N`` compares
+    re-rendered images with the stored ones.
+    """
+    root = Path(root)
+    linked = LinkCheck(root)
+
+    def default_image(rel: str, depth: bool) -> str | None:
+        if rel not in manifest.files:
+            return f"{rel}: referenced by a record but not listed in the manifest"
+        if linked(rel):
+            return f"{rel}: {SYMLINK_PROBLEM}"
+        if not (root / rel).is_file():
+            return f"{rel}: missing"
+        return None
+
+    check_image = check_image or default_image
+    height = _spec_value(manifest.spec, "camera", "height_m")
+    radius = _spec_value(manifest.spec, "queries", "positive_radius_m")
+    teams = _spec_value(manifest.spec, "robots", "team_size")
+    teams = set(teams) if isinstance(teams, list | tuple) else None
+    free_cache: dict[str, tuple[Any, ...] | None] = {}
+    pending: list[str] = []
+
+    def free_space(scene_id: str):
+        if scene_id in free_cache:
+            return free_cache[scene_id]
+        rel = FREE_SPACE_NPZ.format(scene_id=scene_id)
+        free_cache[scene_id] = None
+        if verify_files:
+            if rel not in manifest.files:
+                pending.append(f"{rel}: not listed in the manifest")
+                return None
+            if linked(rel):
+                pending.append(f"{rel}: {SYMLINK_PROBLEM}")
+                return None
+            try:
+                if sha256_file(root / rel) != manifest.files[rel]:
+                    pending.append(f"{rel}: sha256 differs from the manifest (corrupted or modified)")
+                    return None
+            except OSError as e:
+                pending.append(f"{rel}: unreadable ({e.strerror or e})")
+                return None
+        import numpy as np
+
+        try:
+            with np.load(root / rel) as z:
+                free = np.asarray(z["free"], bool)
+                floor = np.asarray(z["floor_z_m"], np.float32) if "floor_z_m" in z.files else None
+                origin = np.asarray(z["origin_xy_m"], float).reshape(2)
+                res = float(z["resolution_m"])
+            if free.ndim != 2 or not (math.isfinite(res) and res > 0) or (floor is not None and floor.shape != free.shape):
+                raise ValueError("free, origin_xy_m, resolution_m or floor_z_m malformed")
+        except Exception as e:  # noqa: BLE001 - any unreadable or malformed grid is one problem, named
+            if not verify_files and not (root / rel).is_file():
+                return None  # validate has reported the missing file already
+            pending.append(f"{rel}: unreadable free space ({type(e).__name__}: {e})")
+            return None
+        free_cache[scene_id] = (free, origin, res, floor)
+        return free_cache[scene_id]
+
+    def cell(grid, x: float, y: float) -> tuple[int, int] | None:
+        free, origin, res, _ = grid
+        c, r = math.floor((x - origin[0]) / res), math.floor((y - origin[1]) / res)
+        return (r, c) if 0 <= r < free.shape[0] and 0 <= c < free.shape[1] else None
+
+    def pose_problem(scene_id: str, pose: Pose) -> str | None:
+        grid = free_space(scene_id)
+        if grid is None:
+            return None
+        rc = cell(grid, pose.x_m, pose.y_m)
+        if rc is None or not grid[0][rc]:
+            return "outside free space"
+        if height is None:
+            return None
+        floor = 0.0 if grid[3] is None else float(grid[3][rc])
+        if not math.isfinite(floor) or abs(pose.z_m - (floor + height)) <= CAMERA_Z_TOLERANCE_M:
+            return None
+        where = ("below the floor under it: under or inside geometry" if pose.z_m <= floor else
+                 "under or inside geometry" if pose.z_m < floor + height - CAMERA_Z_TOLERANCE_M else "too high")
+        return (f"camera at z = {pose.z_m:g} m, but camera.height_m = {height:g} m above the floor under it "
+                f"(z = {floor:.3f} m, free_space.npz) is z = {floor + height:.3f} m ({where})")
+
+    scenes = set(manifest.splits.get(split, ()))
+    ids: set[str] = set()
+    db_xy: dict[str, list[tuple[float, float]]] = {}
+    for f in db:
+        msgs = []
+        where = f"{split}/database {f.frame_id}"
+        if f.scene_id not in scenes:
+            msgs.append(f"{where}: scene {f.scene_id!r} is not in split {split!r}")
+        elif (why := pose_problem(f.scene_id, f.pose)) is not None:
+            msgs.append(f"{where}: {'pose ' if why == 'outside free space' else ''}{why}")
+        if f.frame_id in ids:
+            msgs.append(f"{where}: duplicate frame id")
+        ids.add(f.frame_id)
+        msgs += [m for m in (check_image(f.rgb, False), f.depth and check_image(f.depth, True)) if m]
+        db_xy.setdefault(f.scene_id, []).append((f.pose.x_m, f.pose.y_m))
+        yield from pending
+        pending.clear()
+        yield from msgs
+    import numpy as np
+
+    xy_of = {s: np.asarray(v, dtype=float).reshape(-1, 2) for s, v in db_xy.items()}
+    for g in groups:
+        msgs = []
+        where = f"{split}/queries {g.query_id}"
+        if g.scene_id not in scenes:
+            msgs.append(f"{where}: scene {g.scene_id!r} is not in split {split!r}")
+        if teams is not None and len(g.agents) not in teams:
+            msgs.append(f"{where}: {len(g.agents)} agents, spec allows {sorted(teams)}")
+        if [a.agent for a in g.agents] != list(range(len(g.agents))):
+            msgs.append(f"{where}: agents must be numbered 0..N with the ego first")
+        if any(g.sees[i][i] for i in range(len(g.agents))):
+            msgs.append(f"{where}: an agent cannot see its own body (sees diagonal)")
+        e = g.ego.pose
+        for n, a in enumerate(g.collaborators):
+            d = math.hypot(a.pose.x_m - e.x_m, a.pose.y_m - e.y_m)
+            if abs(d - g.distance_m[n]) > 1e-3:
+                msgs.append(f"{where}: distance_m[{n}] = {g.distance_m[n]} but the poses are {d:.4f} m apart")
+        if g.scene_id in scenes:
+            for a in g.agents:
+                why = pose_problem(g.scene_id, a.pose)
+                if why == "outside free space":
+                    msgs.append(f"{where}: agent {a.agent} outside free space")
+                elif why is not None:
+                    msgs.append(f"{where}: agent {a.agent} {why}")
+            xy = xy_of.get(g.scene_id, np.zeros((0, 2)))
+            if radius is not None and (len(xy) == 0 or np.hypot(*(xy - [e.x_m, e.y_m]).T).min() > radius + 1e-6):
+                msgs.append(f"{where}: no database image within {radius} m of the ego")
+        for a in g.agents:
+            msgs += [m for m in (check_image(a.rgb, False), a.depth and check_image(a.depth, True)) if m]
+        yield from pending
+        pending.clear()
+        yield from msgs

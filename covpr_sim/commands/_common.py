@@ -39,7 +39,7 @@ def writer_lock(path: str | os.PathLike, flag: str = "--out", wait: bool = False
     try:
         lock.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise UsageError(f"{flag}: cannot create {str(lock.parent)!r} ({e.strerror or type(e).__name__})") from None
+        raise UsageError(f"{flag}: cannot write into {str(path)!r} ({e.strerror or type(e).__name__})") from None
     while True:
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
