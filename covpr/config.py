@@ -24,7 +24,12 @@ from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
-EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
+GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent")
+"""Gated SRF (covpr.models.fusion, covpr.evaluation.gates): query-time methods, calibrated on a val split."""
+EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED_METHODS)
+DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]
+"""What ``covpr eval`` and ``eval.methods`` run by default: the gated SRFs (the last three) also embed a
+calibration split, so they are asked for by name."""
 AGGREGATORS = ("netvlad", "gem")
 DEVICES = ("cpu", "cuda", "auto")
 PRECISIONS = ("fp32", "bf16")
@@ -161,16 +166,20 @@ class EvalConfig:
     threshold_m: float = 1.5
     """A retrieved database image is correct within this distance of the ego position, metres."""
     ks: tuple[int, ...] = (1, 5, 10)
-    methods: tuple[str, ...] = EVAL_METHODS
+    methods: tuple[str, ...] = DEFAULT_EVAL_METHODS
     batch_size: int = 32
     """Images per forward pass when embedding."""
     reorder_depth: int = 25
     """"reorder": each agent's top reorder_depth items are merged and ranked by summed similarity."""
+    range_noise_m: float = 0.3
+    """srf-range: standard deviation of the Gaussian error of a measured inter-robot range, metres."""
 
     def __post_init__(self) -> None:
         _positive("eval.threshold_m", self.threshold_m)
         _positive("eval.batch_size", self.batch_size, 4096)
         _positive("eval.reorder_depth", self.reorder_depth, 1_000_000)
+        if not (math.isfinite(self.range_noise_m) and 0 <= self.range_noise_m <= 100):
+            raise ConfigError(f"eval.range_noise_m: expected metres in 0..100, got {self.range_noise_m}")
         if not self.ks or any(k <= 0 or k > 10_000 for k in self.ks):
             raise ConfigError(f"eval.ks: expected integers in 1..10000, got {list(self.ks)}")
         for m in self.methods:

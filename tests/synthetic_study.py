@@ -1,6 +1,9 @@
 """A study's per-query files and study.json written directly (no datasets, no training), for the analysis,
 report and merge tests: ``gibson_like`` groups in 12 buildings, a ``sweep`` in 9 whose SRF gain is a known
-step (+0.25 within 1.5 m, 0 from 3 m on), and a positive ``control`` (ego degraded) where SRF gains +0.4."""
+step (+0.25 within 1.5 m, 0 from 3 m on), and a positive ``control`` (ego degraded) where SRF gains +0.4.
+With ``gates``, two gated methods of the single-agent model: ``srf-range``, which fuses exactly the near groups
+(SRF's gain there, single elsewhere), and ``srf-tau``, which fuses half of every bin and loses 20% of the far
+groups' hits; with their ``fused:<method>`` values."""
 
 from __future__ import annotations
 
@@ -27,7 +30,7 @@ def _groups(name: str, buildings: int, per: int, bins=None) -> list[GroupInfo]:
     return out
 
 
-def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0) -> Path:
+def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0, gates: bool = False) -> Path:
     """per_query/ and study.json of a finished run of ``seeds`` in ``out``; returns ``out``."""
     pq = out / "per_query"
     pq.mkdir(parents=True, exist_ok=True)
@@ -38,6 +41,7 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0) -> Path:
     for s in seeds:
         srng = np.random.default_rng(1000 * rng_seed + s)
         rows = []
+        values: list[dict] = []
         for d, gs in groups.items():
             q = len(gs)
             latent = np.random.default_rng(rng_seed).random(q)               # shared by the seeds
@@ -47,19 +51,31 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0) -> Path:
             srf = single | win
             avg = single | (srng.random(q) < 0.05)
             reorder = single & (srng.random(q) > 0.1)
-            for trained, method, h in (("none", "single", single), ("srf", "srf", srf), ("none", "srf", srf),
-                                       ("avg", "avg", avg), ("none", "reorder", reorder)):
+            series = [("none", "single", single), ("srf", "srf", srf), ("none", "srf", srf), ("avg", "avg", avg),
+                      ("none", "reorder", reorder)]
+            if gates:
+                far = np.array([(g.distance_bin_m or 0.8) >= 3 for g in gs])
+                series += [("none", "srf-range", single | (win & near)),
+                           ("none", "srf-tau", (single | win) & ~(far & (srng.random(q) < 0.2)))]
+                values += [{"dataset": d, "seed": s, "trained": "none", "group": g.group, "name": f"fused:{m}",
+                            "value": v} for i, g in enumerate(gs)
+                           for m, v in (("srf-range", float(near[i])), ("srf-tau", 0.5))]
+            for trained, method, h in series:
                 for g, hit in zip(gs, h, strict=True):
                     rows.append({"dataset": d, "seed": s, "trained": trained, "method": method, "group": g.group,
                                  **{f"hit@{k}": int(hit) for k in KS}})
         rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
         write_jsonl_gz(pq / f"hits_s{s}.jsonl.gz", rows)
+        if gates:
+            values.sort(key=lambda r: (r["dataset"], r["trained"], r["name"], r["group"]))
+            write_jsonl_gz(pq / f"values_s{s}.jsonl.gz", values)
     from covpr.study.per_query import sha256_file
 
     preset = to_mapping(BenchPreset(name="synthetic"))
     preset["bench"]["bootstrap"] = 2000
     meta = {"format": FORMAT, "version": VERSION, "preset": "synthetic", "study_sha256": "ab" * 32,
-            "preset_resolved": preset, "seeds": list(seeds), "methods": ["single", "avg", "reorder", "srf"],
+            "preset_resolved": preset, "seeds": list(seeds),
+            "methods": ["single", "avg", "reorder", "srf", *(("srf-tau", "srf-range") if gates else ())],
             "ks": list(KS), "threshold_m": 1.5, "machine": "test", "model": "ResNet18 to layer3 + NetVLAD K=32, "
             "32 px, weights none", "regime": {"weights": "none", "image_size": 32},
             "training_schedule": {"single_epochs": 1, "fine_tune_epochs": 1, "lr": 1e-4},

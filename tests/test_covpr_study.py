@@ -57,6 +57,32 @@ def test_known_step_is_found_and_verdicts_are_stable_across_bootstrap_seeds(stud
     assert fam["size"] == 6 * 3 and fam["adjustment"] == "holm"
 
 
+def test_gate_targets_on_a_known_study(tmp_path):
+    """srf-range fuses exactly the near groups: SRF's gain there, single's hits elsewhere, so every target
+    is met; srf-tau loses 20% of the far groups' hits: its far bins are decided losses."""
+    from covpr.study.report import render_report
+
+    run = write_study(tmp_path / "run", gates=True)
+    study = Study.load(run / "per_query", KS)
+    doc = build_results(study, ("single", "avg", "reorder", "srf", "srf-tau", "srf-range"), 1000)
+    good, bad = doc["gated"]["methods"]["srf-range"], doc["gated"]["methods"]["srf-tau"]
+    assert all(good["targets"].values()), good["targets"]
+    assert good["losses"]["distance_sweep"]["decided_losses"] == []
+    assert good["near_vs_srf"]["mean"] == 0 and good["far_gain"]["mean"] == 0
+    assert [c["mean"] for c in good["fused_by_distance"]["rate"]] == [1, 0, 0, 0, 0, 0]
+    assert good["fused_by_distance"]["values"] == [1, 2, 3, 5, 8, 12]
+    assert bad["targets"]["no_decided_loss"] is False and bad["targets"]["far_within_margin"] is False
+    assert set(bad["losses"]["distance_sweep"]["decided_losses"]) <= {3, 5, 8, 12}
+    assert len(bad["losses"]["distance_sweep"]["decided_losses"]) >= 2
+    assert bad["far_gain"]["ci95"][1] < 0
+    from covpr.study.merge import assemble_results
+
+    full = assemble_results([json.loads((run / "study.json").read_text())], run / "per_query")
+    assert full["gated"]["methods"]["srf-range"]["targets"] == good["targets"]
+    text = render_report(full)
+    assert "## Gated fusion" in text and "| `srf-range` | met | met | met | met | met |" in text
+
+
 def test_a_small_dataset_is_never_bold_when_test_and_interval_disagree(tmp_path):
     from covpr.study.report import fmt
 

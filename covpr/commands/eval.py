@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import EVAL_METHODS
+from ..config import DEFAULT_EVAL_METHODS, EVAL_METHODS
 from ._common import check_device, output_folder, parse_methods
 
 
@@ -12,7 +12,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="recall@K of every method on one split -> metrics.json")
     p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train")
     p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
-    p.add_argument("--methods", default=",".join(EVAL_METHODS), help=f"comma-separated: {', '.join(EVAL_METHODS)}")
+    p.add_argument("--methods", default=",".join(DEFAULT_EVAL_METHODS), help=f"comma-separated: {', '.join(EVAL_METHODS)}")
     p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md, per_query.jsonl")
     p.add_argument("--split", default="test", help="split to evaluate (default test)")
     p.add_argument("--threshold-m", type=float, default=None, help="correct within this distance of the ego (m); "
@@ -23,6 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="compress what collaborators send before fusion: none, fp16, int8, sign, pcaDIM[-CODE] "
                         "(e.g. pca256-int8), +ego to compress the ego too; PCA / scales are fit on the train "
                         "split's database of --data")
+    p.add_argument("--calibrate-on", default=None, metavar="DIR",
+                   help="the gated methods (srf-tau, srf-range, srf-consistent) choose their parameters on this "
+                        "dataset's val split, else its train split (default: --data's); never the evaluated split")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)
 
@@ -38,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     with output_folder(args.out, args.force) as out:
         res, path = evaluate_checkpoint(args.checkpoint, args.data, methods, out, split=args.split,
                                         threshold_m=args.threshold_m, batch_size=args.batch_size,
-                                        device=args.device, share=args.share)
+                                        device=args.device, share=args.share,
+                                        calibrate_on=args.calibrate_on)
     best = ", ".join(f"{m} {r[1]:.3f}" for m, r in res.recall.items())
     shared = f" (collaborators share {args.share})" if args.share is not None else ""
     print(f"recall@1 on {res.num_queries} {args.split} queries{shared}: {best}; wrote {path}")

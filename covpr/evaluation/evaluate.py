@@ -23,8 +23,9 @@ from covpr_sim.records import dumps, write_atomic
 
 from ..data.reader import DatasetSplit
 from ..data.torch_data import SplitImages
-from ..models.fusion import GateParams
+from ..models.fusion import GATED, GateParams
 from .descriptors import Descriptors, compute_descriptors
+from .gates import GateCalibration, check_calibration, fused_fraction, keep_mask
 from .recall import hits_at_k
 from .retrieval import rank_method
 
@@ -40,6 +41,7 @@ class QueryResult:
     hits         : one bool per K of ``EvalResult.ks``: a correct item within the top K.
     distance_m   : (N,) ego-to-collaborator distances, metres (from the dataset).
     top1_error_m : distance of the top-1 item to the ego position, metres (inf if another scene).
+    fused        : a gated method's share of the group's collaborators it fused (None for other methods).
     """
 
     query_id: str
@@ -51,13 +53,15 @@ class QueryResult:
     hits: tuple[bool, ...]
     top1_index: int
     top1_error_m: float
+    fused: float | None = None
 
     def to_dict(self, ks: Sequence[int]) -> dict[str, Any]:
+        extra = {} if self.fused is None else {"fused": self.fused}
         return {"query_id": self.query_id, "scene_id": self.scene_id, "method": self.method,
                 "num_agents": self.num_agents, "distance_m": list(self.distance_m),
                 "condition": dict(self.condition), "hits": {f"@{k}": h for k, h in zip(ks, self.hits, strict=True)},
                 "top1_index": self.top1_index,
-                "top1_error_m": None if not np.isfinite(self.top1_error_m) else self.top1_error_m}
+                "top1_error_m": None if not np.isfinite(self.top1_error_m) else self.top1_error_m, **extra}
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,10 @@ class EvalResult:
     num_queries: int
     recall: Mapping[str, Mapping[int, float]]
     per_query: tuple[QueryResult, ...] = field(repr=False)
+    calibration: GateCalibration | None = None
+    """The gates' parameters when a gated method was evaluated."""
+    keep: Mapping[str, np.ndarray] = field(default_factory=dict, repr=False)
+    """Gated method -> its (Q, N) bool gate (True = collaborator n fused)."""
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -78,15 +86,22 @@ class EvalResult:
 def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequence[str],
                          ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5,
                          num_clusters: int | None = None, reorder_depth: int = 25,
-                         gate: GateParams | None = None) -> EvalResult:
+                         gate: GateParams | None = None, calibration: GateCalibration | None = None) -> EvalResult:
     """Rank, score and record every query of ``split`` under every method (descriptors already computed).
-    num_clusters: NetVLAD's K (srf-cluster); gate: srf-learned's (``PlaceNet.gate_params()``)."""
+    num_clusters: NetVLAD's K (srf-cluster); gate: srf-learned's (``PlaceNet.gate_params()``); calibration:
+    the gated methods' parameters (:mod:`covpr.evaluation.gates`, required when one is evaluated)."""
+    check_calibration(calibration, methods)
     ks = tuple(int(k) for k in ks)
     kmax = max(ks)
     recall: dict[str, dict[int, float]] = {}
     records: list[QueryResult] = []
+    keeps: dict[str, np.ndarray] = {}
     for method in methods:
-        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth, gate)
+        keep = keep_mask(method, desc, split, calibration, threshold_m) if method in GATED else None
+        if keep is not None:
+            keeps[method] = keep
+        fused = None if keep is None else fused_fraction(keep, desc.valid[:, 1:])
+        ranked = rank_method(desc, method, kmax, num_clusters, reorder_depth, gate, keep)
         hits = hits_at_k(ranked, split.query_position, split.db_position, ks, threshold_m,
                          split.query_scene, split.db_scene)
         recall[method] = {k: float(hits[:, j].mean()) if len(hits) else 0.0 for j, k in enumerate(ks)}
@@ -95,19 +110,22 @@ def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequen
             t = int(top[i])
             same = t >= 0 and split.db_scene[t] == split.query_scene[i]
             err = float(np.linalg.norm(split.db_position[t] - split.query_position[i])) if same else float("inf")
+            f = None if fused is None or not np.isfinite(fused[i]) else round(float(fused[i]), 6)
             records.append(QueryResult(g.query_id, g.scene_id, method, len(g.agents), tuple(g.distance_m),
-                                       dict(g.condition), tuple(bool(h) for h in hits[i]), t, err))
-    return EvalResult(ks, float(threshold_m), len(split.queries), recall, tuple(records))
+                                       dict(g.condition), tuple(bool(h) for h in hits[i]), t, err, f))
+    return EvalResult(ks, float(threshold_m), len(split.queries), recall, tuple(records),
+                      calibration if keeps else None, keeps)
 
 
 def evaluate_model(model: torch.nn.Module, split: DatasetSplit, methods: Sequence[str], image_size: int,
                    ks: Sequence[int] = (1, 5, 10), threshold_m: float = 1.5, batch_size: int = 32,
-                   reorder_depth: int = 25, images: SplitImages | None = None) -> tuple[EvalResult, Descriptors]:
+                   reorder_depth: int = 25, images: SplitImages | None = None,
+                   calibration: GateCalibration | None = None) -> tuple[EvalResult, Descriptors]:
     """Embed ``split`` with ``model`` (collaborators only when a method needs them) and evaluate."""
     ego_only = all(m == "single" for m in methods)
     desc = compute_descriptors(model, split, image_size, batch_size, images, ego_only=ego_only)
     res = evaluate_descriptors(desc, split, methods, ks, threshold_m, model.num_clusters, reorder_depth,
-                               gate=model.gate_params())
+                               gate=model.gate_params(), calibration=calibration)
     return res, desc
 
 
@@ -207,12 +225,15 @@ def read_per_query(path: str | os.PathLike) -> list[dict[str, Any]]:
 def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
                         out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
                         batch_size: int | None = None, device: str = "cpu",
-                        share: str | None = None) -> tuple[EvalResult, Path]:
+                        share: str | None = None, calibrate_on: str | os.PathLike | None = None
+                        ) -> tuple[EvalResult, Path]:
     """Load a checkpoint (its stored config builds the model), evaluate ``methods`` on ``split`` and write
     the results. Any method works with any checkpoint (cross-evaluation); ``train_fusion`` is recorded.
 
     share: a :mod:`covpr.evaluation.compression` spec (e.g. "pca256-int8"): collaborators' descriptors are
-    encoded and decoded before fusion, with the codec fit on the train split's database of ``data_root``."""
+    encoded and decoded before fusion, with the codec fit on the train split's database of ``data_root``.
+    calibrate_on: the dataset whose val split (else train split) calibrates the gated methods (default
+    ``data_root``; :mod:`covpr.evaluation.gates`), never the evaluated split."""
     from ..data.reader import open_split
     from ..errors import UsageError
     from ..models.checkpoint import load_checkpoint, load_model_state
@@ -239,8 +260,24 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     codec = fit_share_codec(spec, model, data_root, cfg.data.image_size, bs) if spec is not None else None
     ego_only = all(m == "single" for m in methods) and not (codec is not None and codec.spec.ego)
     desc = compress_collaborators(compute_descriptors(model, data, cfg.data.image_size, bs, ego_only=ego_only), codec)
+    cal = None
+    if any(m in GATED for m in methods):
+        from covpr_sim.records import read_manifest
+
+        from .gates import calibrate_model, calibration_split
+
+        cal_root = calibrate_on or data_root
+        cal_manifest = read_manifest(cal_root)
+        cal_split = calibration_split(cal_manifest)
+        if not (cal_manifest.counts.get(cal_split) or {}).get("queries"):
+            raise UsageError(f"--calibrate-on: {cal_root} has no val or train query groups to calibrate the gates "
+                             "on; pass a dataset that has (e.g. the one the model was trained on)")
+        if (cal_split == split and Path(cal_root).resolve() == Path(data_root).resolve()) or cal_split == "test":
+            raise UsageError(f"--methods: the gates would be calibrated on the evaluated {split!r} split; "
+                             "evaluate another split or pass --calibrate-on DATASET")
+        cal = calibrate_model(model, cal_root, cal_split, cfg.data.image_size, bs, thr, e.range_noise_m)
     res = evaluate_descriptors(desc, data, methods, e.ks, thr, model.num_clusters, e.reorder_depth,
-                               gate=model.gate_params())
+                               gate=model.gate_params(), calibration=cal)
     extra = {"split": split, "train_fusion": cfg.train.fusion, "checkpoint": str(checkpoint),
              "checkpoint_epoch": ck.epoch, "dataset": data.manifest.name,
              "model": {"layer": cfg.model.layer, "aggregator": cfg.model.aggregator,
@@ -251,6 +288,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
                           "full_bytes": 4 * model.output_dim, "values": codec.values if codec else model.output_dim,
                           "code": spec.code, "ego": "compressed" if spec.ego else "full",
                           "fit_on": "train database of the same dataset" if spec.needs_fit else "nothing (no fit)"}
+    if cal is not None:
+        extra["gates"] = cal.to_dict()
     if "srf-learned" in methods:  # the gate it ran with: trained, or srf's initial one (cross-evaluation)
         g = model.gate_params()
         extra["srf_learned_gate"] = {"a": g.a, "b": g.b, "trained": model.fusion_gate is not None}

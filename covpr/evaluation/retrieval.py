@@ -12,7 +12,8 @@ descending, database index ascending), so rankings do not depend on the engine o
 
 Methods: ``single`` (ego descriptor only), ``avg``, ``srf``, ``srf-cluster``, ``srf-learned`` (fused query
 descriptor; srf-learned needs the model's gate, ``PlaceNet.gate_params()``; see
-:mod:`covpr.models.fusion`), and ``reorder``: every agent retrieves its own top ``depth`` items; the union is
+:mod:`covpr.models.fusion`), the gated SRFs ``srf-tau``, ``srf-range``, ``srf-consistent`` (they need their
+``keep`` mask, :func:`covpr.evaluation.gates.keep_mask`), and ``reorder``: every agent retrieves its own top ``depth`` items; the union is
 ranked by the sum of the agents' similarities (an agent adds its similarity to the items in its own list).
 With ``depth = Ndb`` this is the same ranking as ``avg``; the short lists are what makes it a re-ranking.
 """
@@ -29,10 +30,10 @@ import faiss
 import numpy as np
 import torch
 
-from ..models.fusion import GateParams, fuse
+from ..models.fusion import GATED, GateParams, fuse
 from .descriptors import Descriptors
 
-METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned")
+METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED)
 ENGINES = ("faiss", "torch")
 APPROX_ABOVE = 1_000_000
 """Database rows above which :func:`retrieve` uses the approximate IVF index (env ``COVPR_APPROX_ABOVE``)."""
@@ -188,13 +189,14 @@ def retrieve(db: np.ndarray, queries: np.ndarray, k: int, engine: str = "auto",
 
 
 def fused_queries(desc: Descriptors, method: str, num_clusters: int | None = None,
-                  gate: GateParams | None = None) -> np.ndarray:
-    """(Q, D) query descriptors for ``single``, ``avg``, ``srf``, ``srf-cluster`` or ``srf-learned``."""
+                  gate: GateParams | None = None, keep: np.ndarray | None = None) -> np.ndarray:
+    """(Q, D) query descriptors of a fusion method (or ``single``); ``keep`` (Q, N) bool: a gated method's gate."""
     if method == "single":
         return desc.agents[:, 0]
     agents = torch.from_numpy(desc.agents)
     valid = torch.from_numpy(desc.valid)
-    return fuse(agents[:, 0], agents[:, 1:], method, num_clusters, valid[:, 1:], gate).numpy()
+    return fuse(agents[:, 0], agents[:, 1:], method, num_clusters, valid[:, 1:], gate,
+                None if keep is None else torch.from_numpy(np.asarray(keep, bool))).numpy()
 
 
 def reorder(desc: Descriptors, k: int, depth: int) -> np.ndarray:
@@ -215,10 +217,12 @@ def reorder(desc: Descriptors, k: int, depth: int) -> np.ndarray:
 
 
 def rank_method(desc: Descriptors, method: str, k: int, num_clusters: int | None = None,
-                reorder_depth: int = 25, gate: GateParams | None = None) -> np.ndarray:
-    """(Q, k) ranked database indices for one evaluation method (``gate``: srf-learned's)."""
+                reorder_depth: int = 25, gate: GateParams | None = None, keep: np.ndarray | None = None
+                ) -> np.ndarray:
+    """(Q, k) ranked database indices for one evaluation method (``gate``: srf-learned's; ``keep``: a gated
+    method's (Q, N) gate)."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if method == "reorder":
         return reorder(desc, k, reorder_depth)
-    return retrieve(desc.database, fused_queries(desc, method, num_clusters, gate), k)[1]
+    return retrieve(desc.database, fused_queries(desc, method, num_clusters, gate, keep), k)[1]

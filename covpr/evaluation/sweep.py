@@ -258,7 +258,7 @@ def sweep_markdown(s: SweepResult, title: str = "") -> str:
 def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike, methods: Sequence[str],
                      out_dir: str | os.PathLike, split: str = "test", threshold_m: float | None = None,
                      batch_size: int | None = None, baseline: str = "single",
-                     device: str = "cpu") -> tuple[SweepResult, Path]:
+                     device: str = "cpu", calibrate_on: str | os.PathLike | None = None) -> tuple[SweepResult, Path]:
     """Evaluate ``methods`` of one checkpoint on ``split`` and group by distance bin. Writes
     ``metrics.json`` / ``per_query.jsonl`` (the eval format), ``sweep.md``, ``gain_heatmap.png``,
     ``recall_vs_distance.png`` and, last and atomically, ``sweep.json``. Returns (result, sweep.json)."""
@@ -272,7 +272,7 @@ def sweep_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathLike
         methods = (baseline, *methods)
     out = Path(out_dir)
     res, _ = evaluate_checkpoint(checkpoint, data_root, methods, out, split=split, threshold_m=threshold_m,
-                                 batch_size=batch_size, device=device)
+                                 batch_size=batch_size, device=device, calibrate_on=calibrate_on)
     dist = distance_sweep(res)
     if not dist.values:
         raise UsageError(f"--data: {data_root} split {split!r} has no query group with collaborators; "

@@ -18,9 +18,18 @@ With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators
   averaged: srf's ``1/N`` means a copy of the ego in the team reweights the other collaborators, while here
   a collaborator identical to the ego adds ``Yn - c_n Y0 = 0`` and changes nothing, for any N and any gate.
 
+- gated SRF, ``srf-tau``, ``srf-range``, ``srf-consistent`` (:mod:`covpr.evaluation.gates` decides the gate):
+  srf-learned's form with srf's gate switched by a per-collaborator 0/1 ``keep_n``::
+
+      Y = s(Y0 + sum_n h_n (Yn - c_n Y0)),   g_n = keep_n max(c_n, 0),   h_n = g_n / (1 + g_n max(c_n, 0))
+
+  For one collaborator, an open gate gives exactly srf and a closed one exactly Y0; a closed gate for every
+  collaborator gives the single-agent descriptor, whatever they sent. ``keep_n`` depends on collaborator n
+  alone (its similarity, its range, its own retrieval), so the fusion stays permutation invariant.
+
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
 collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;
-for ``srf-learned`` also: adding a collaborator identical to the ego changes nothing.
+for ``srf-learned`` and the gated fusions also: adding a collaborator identical to the ego changes nothing.
 """
 
 from __future__ import annotations
@@ -32,7 +41,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
+from ..config import GATED_METHODS
+
+GATED = GATED_METHODS
+"""Gated SRF: the gate (``keep``) is computed outside the fusion, see :mod:`covpr.evaluation.gates`."""
+METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned", *GATED)
 _EPS = 1e-12
 
 
@@ -86,6 +99,7 @@ def fuse(
     num_clusters: int | None = None,
     valid: torch.Tensor | None = None,
     gate: LearnedGate | GateParams | None = None,
+    keep: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Fuse ``ego`` (B, D) with ``collaborators`` (B, N, D), both L2-normalised, into (B, D) unit vectors.
 
@@ -93,6 +107,8 @@ def fuse(
             A row with no valid collaborator returns its ego descriptor.
     gate  : srf-learned's gate (a :class:`LearnedGate` while training, :class:`GateParams` to evaluate);
             required for ``srf-learned``, ignored otherwise.
+    keep  : (B, N) bool, the gated fusions' gate (True = fuse collaborator n); required for them, ignored
+            otherwise.
     """
     if method not in METHODS:
         raise ValueError(f"fusion method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -101,6 +117,9 @@ def fuse(
                          f"and {tuple(collaborators.shape)}")
     if method == "srf-learned" and gate is None:
         raise ValueError("srf-learned: needs the learned gate (a model trained with train.fusion = srf-learned)")
+    if method in GATED and (keep is None or keep.shape != collaborators.shape[:2]):
+        raise ValueError(f"{method}: needs its gate, keep (B, N) bool (covpr.evaluation.gates), got "
+                         f"{None if keep is None else tuple(keep.shape)}")
     b, n, d = collaborators.shape
     if method == "none" or n == 0:
         return ego
@@ -116,10 +135,13 @@ def fuse(
         g = torch.clamp((collaborators * ego.unsqueeze(1)).sum(2), min=0.0) * w  # (B, N)
         agg = (g.unsqueeze(2) * collaborators).sum(1) / count.clamp(min=1.0)  # (B, D)
         out = F.normalize(ego + agg, p=2, dim=1, eps=_EPS)
-    elif method == "srf-learned":
-        a, off = _gate_tensors(gate, ego)
+    elif method == "srf-learned" or method in GATED:
         c = (collaborators * ego.unsqueeze(1)).sum(2)  # (B, N) cosine to the ego
-        g = F.relu(a * c - off) * w  # (B, N)
+        if method == "srf-learned":
+            a, off = _gate_tensors(gate, ego)
+            g = F.relu(a * c - off) * w  # (B, N)
+        else:
+            g = F.relu(c) * w * keep.to(ego.dtype)
         h = g / (1.0 + g * F.relu(c))  # (B, N): the srf move of one collaborator, in the tangent direction
         tangent = collaborators - c.unsqueeze(2) * ego.unsqueeze(1)  # (B, N, D), orthogonal to the ego
         out = F.normalize(ego + (h.unsqueeze(2) * tangent).sum(1), p=2, dim=1, eps=_EPS)

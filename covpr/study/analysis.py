@@ -264,6 +264,12 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                  base, ks=(k1,), adjustment=adjustment)
     if "team" in doc["datasets"]:
         doc["team_size"] = _team(study, rss["team"], methods, base, adjustment)
+    from .gates import gated_results
+
+    gated = gated_results(study, rss, methods, adjustment, {t: doc.get(t) for t in ("distance_sweep", "heading",
+                                                                                     "team_size")})
+    if gated:
+        doc["gated"] = gated
     why = {d: _why(study, rss[d], d, adjustment) for d in ("gibson_like", "sweep") if d in doc["datasets"]}
     why = {d: w for d, w in why.items() if w}
     if why:

@@ -2,7 +2,7 @@
 
     OUT/bench.json                  the resolved preset (a rerun with another preset is refused)
     OUT/stages/<stage>.json         the stamp of a finished stage (its wall time and info)
-    OUT/runs/<run>/                 a training run (config.toml, log.jsonl, checkpoints/, metrics.json)
+    OUT/runs/<run>/                 a training run (config.toml, log.jsonl, checkpoints/, metrics.json; gates.json)
     OUT/evals/<run>/<role>/         an evaluation (metrics.json, per_query.jsonl, extra_hits.jsonl.gz, ranked.npz)
     OUT/per_query/                  groups_<role>.jsonl.gz, hits_s<seed>.jsonl.gz: the source of every number
     OUT/study.json                  what the analysis needs besides the per-query files (hashes, counts, runs)
@@ -17,6 +17,8 @@ BENCH_JSON = "bench.json"
 STUDY_JSON = "study.json"
 RESULTS_JSON = "results.json"
 GRIDS_JSON = "grids.json"
+GATES_JSON = "gates.json"
+"""In ``OUT/runs/<run>/``: the gated methods' parameters of that model (:class:`covpr.evaluation.gates.GateCalibration`)."""
 REPORT_MD = "report.md"
 STAGES_DIR = "stages"
 PLOTS_DIR = "plots"

@@ -97,9 +97,26 @@ def assemble_results(metas: Sequence[Mapping[str, Any]], per_query_dir: Path) ->
     doc["wall_time_s"] = float(sum(m["wall_time_s"] for m in metas))
     if doc.get("compression"):
         _message_budget(doc, m0)
+    if doc.get("gated"):
+        doc["gated"]["calibration"] = {k: v for m in metas for k, v in (m.get("gates") or {}).items()}
+        _gate_messages(doc, m0)
     doc["plots"] = {}
     doc["failures"] = []
     return doc
+
+
+def _gate_messages(doc: dict[str, Any], meta: Mapping[str, Any]) -> None:
+    """Bytes a collaborator sends per query under the gates decided before sending (fp32 descriptors)."""
+    from .gates import DECIDE_BEFORE_SENDING
+
+    full = 4 * int(meta.get("descriptor_dim") or 0)
+    out = {}
+    for m, r in doc["gated"]["methods"].items():
+        rate = ((r.get("fused_by_distance") or {}).get("overall") or {}).get("mean")
+        if m in DECIDE_BEFORE_SENDING and rate is not None and full:
+            out[m] = {"sent_share": rate, "mean_bytes": rate * full, "full_bytes": full}
+    if out:
+        doc["gate_messages"] = out
 
 
 def _message_budget(doc: dict[str, Any], meta: Mapping[str, Any]) -> None:

@@ -37,6 +37,9 @@ EVAL_ROLES = {"none": TEST_ROLES, "srf": TEST_ROLES, "avg": ("gibson_like",),
 models everywhere; the equal-training control wherever a fusion gain is reported, so gains can be quoted
 against it; the far-training control where it answers its question); other fusion models: gibson_like,
 sweep and heading; GeM models: gibson_like. Disabled roles are skipped."""
+GATE_MODEL = "none"
+"""The model the gated SRFs (``srf-tau``, ``srf-range``, ``srf-consistent``) are evaluated on: they are
+query-time methods, and on the single-agent model a closed gate gives exactly its single-agent result."""
 COMPRESSED = ("avg", "srf", "srf-learned")
 """Models whose own fusion method gets the recall-versus-bytes curve (``bench.share``)."""
 
@@ -262,6 +265,12 @@ class RunSpec:
         return tuple(r for r in EVAL_ROLES.get(self.label, default) if getattr(preset.datasets, r).enabled)
 
 
+def gate_calibration_role(preset: BenchPreset) -> str:
+    """The dataset whose val split calibrates the gates: ``gibson_far`` (collaborators 0.5 to 8 m away, in
+    held-out buildings) when the study has it, else ``gibson_like``; never a test split."""
+    return "gibson_far" if preset.datasets.gibson_far.enabled else "gibson_like"
+
+
 def run_specs(preset: BenchPreset) -> list[RunSpec]:
     """The models of every seed, in training order (each after the one it starts from)."""
     b = preset.bench
@@ -294,8 +303,8 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
         data.setdefault("name", path.stem.removeprefix("bench_"))
         data = apply_overrides(data, overrides)
         preset = from_mapping(BenchPreset, data)
-    except RecordsConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
+    except RecordsConfigError as e:  # the file's own errors name it already, and --set errors name --set
+        raise ConfigError(str(e) if str(e).startswith((f"{path}:", "--set")) else f"{path}: {e}") from None
     preset = only_roles(preset, path)
     if not preset.datasets.gibson_like.enabled:
         raise ConfigError(f"{path}: datasets.gibson_like: give a spec or a path")
@@ -391,6 +400,6 @@ def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
     return hashlib.sha256(dumps(d).encode()).hexdigest()
 
 
-__all__ = ["BENCH_PRESETS", "DEFAULT_ENDPOINTS", "EVAL_ROLES", "HEADLINE_MODEL", "ROLES", "TEST_ROLES", "BenchPreset",
+__all__ = ["BENCH_PRESETS", "DEFAULT_ENDPOINTS", "EVAL_ROLES", "GATE_MODEL", "HEADLINE_MODEL", "ROLES", "TEST_ROLES", "BenchPreset",
            "BenchSettings", "DatasetEntry", "Endpoint", "RunSpec", "config_sha256", "flatten_overrides",
-           "load_bench_preset", "run_specs", "spec_file", "training_config"]
+           "gate_calibration_role", "load_bench_preset", "run_specs", "spec_file", "training_config"]

@@ -106,7 +106,8 @@ def scope(results: Mapping[str, Any], role: str) -> str:
     how = "buildings resampled" if d.get("scheme") == "buildings" else \
         "groups resampled as independent (too few buildings to resample them)"
     label = f"`{role}`" if d.get("name", role) == role else f"`{d['name']}` (role `{role}`)"
-    return f"{label}: {d['n']} groups from {d.get('buildings', '?')} buildings, {d.get('seeds', '?')} seeds, {how}"
+    seeds = d.get("seeds", "?")
+    return f"{label}: {d['n']} groups from {d.get('buildings', '?')} buildings, {seeds} seed{'' if seeds == 1 else 's'}, {how}"
 
 
 def claims_table(results: Mapping[str, Any]) -> str:
@@ -326,6 +327,8 @@ def render_report(results: Mapping[str, Any]) -> str:
                          for i, v in enumerate(first["values"])]) + [""]
         L += _img(results, "team_size", "recall against team size")
 
+    L += _gated_section(results, k)
+
     why = results.get("why") or {}
     if why:
         L += ["## Why fusion helps or not", "",
@@ -444,6 +447,57 @@ def render_report(results: Mapping[str, Any]) -> str:
     return "\n".join(L) + "\n"
 
 
+GATE_TARGETS = (("no_decided_loss", "no decided loss (sweep, heading)"),
+                ("far_within_margin", "far gain within the margin"),
+                ("near_not_below_srf", "nearest bin not below SRF"),
+                ("shared_not_below_srf", "shared view not below SRF"),
+                ("gibson_not_below_srf", "gibson_like not below SRF"))
+
+
+def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
+    """The gated fusions against their targets (covpr.study.gates)."""
+    g = results.get("gated")
+    if not g or not g.get("methods"):
+        return []
+    far, margin = g["far_m"], g["margin"]
+    L = ["## Gated fusion: keeping SRF's gain, losing nothing elsewhere", "",
+         f"Query-time gates on the single-agent model (a closed gate is its single-agent result): `srf-tau` fuses "
+         f"a collaborator whose similarity exceeds a threshold, `srf-range` one whose measured range (true "
+         f"distance plus Gaussian noise) is short enough, `srf-consistent` one whose own retrieval agrees with the "
+         f"ego's; each gate's parameter was chosen on a val split, never on test data. Targets at R@{k}: no bin "
+         f"of the sweep or of the heading set where the loss against single is decided (after the correction "
+         f"over the bins), a mean gain over the sweep from {far:g} m on within +-{margin * 100:g} point, at least "
+         "SRF's gain where the view is shared (the difference's interval includes 0 or favours the gate), and "
+         "not worse than SRF on `gibson_like`.", ""]
+    rows = []
+    for m, r in g["methods"].items():
+        losses = "; ".join(f"{name.replace('_', ' ')}: {', '.join(map(str, v['decided_losses'])) or 'none'}"
+                           f" of {v['bins']}" for name, v in r.get("losses", {}).items())
+        rows.append([f"`{m}`", losses or "n/a", fmt(r.get("far_gain"), signed=True, p=True),
+                     fmt(r.get("near_vs_srf"), signed=True, p=True), fmt(r.get("shared_vs_srf"), signed=True, p=True),
+                     fmt(r.get("gibson_vs_srf"), signed=True, p=True),
+                     fmt((r.get("fused_by_distance") or {}).get("overall"))])
+    L += _table(["gate", "bins with a decided loss", f"gain from {far:g} m on", "minus SRF, nearest bin",
+                 f"minus SRF, overlap > {g['shared_overlap']:g}", "minus SRF, gibson_like", "fuses (sweep)"], rows)
+    L += ["", scope(results, "sweep") + "; " + scope(results, "gibson_like") + ".", ""]
+    L += _table(["gate"] + [t for _, t in GATE_TARGETS],
+                [[f"`{m}`"] + [{True: "met", False: "missed", None: "n/a"}[r["targets"].get(key)]
+                               for key, _ in GATE_TARGETS] for m, r in g["methods"].items()]) + [""]
+    by = next((r["fused_by_distance"] for r in g["methods"].values() if r.get("fused_by_distance")), None)
+    if by:
+        L += ["How often each gate fuses, per sweep distance bin (share of groups, 95% intervals):", ""]
+        L += _table(["gate"] + [f"{v} m" for v in by["values"]],
+                    [[f"`{m}`"] + [fmt(x) for x in r["fused_by_distance"]["rate"]]
+                     for m, r in g["methods"].items() if r.get("fused_by_distance")]) + [""]
+        L += _img(results, "gate_fusion_rate", "how often each gate fuses, against distance")
+    sent = results.get("gate_messages")
+    if sent:
+        L += [f"Messages: `{m}` decides before the collaborator sends; it sends on {_pct(v['sent_share'])} of the "
+              f"sweep's groups, {v['mean_bytes']:.0f} of {v['full_bytes']} bytes per collaborator and query on "
+              "average." for m, v in sent.items()] + [""]
+    return L
+
+
 def _slope(e: Mapping[str, Any] | None) -> str:
     if not e or e.get("mean") is None:
         return "n/a"
@@ -513,6 +567,14 @@ def make_plots(out: Path, doc: dict[str, Any]) -> None:
     if both:
         plots.conditions_bars(both, ks, pdir / "conditions.png")
         P["conditions"] = f"{PLOTS_DIR}/conditions.png"
+    gated = {m: r["fused_by_distance"] for m, r in ((doc.get("gated") or {}).get("methods") or {}).items()
+             if r.get("fused_by_distance")}
+    if gated:
+        first = next(iter(gated.values()))
+        plots.recall_vs_distance({m: tuple(a[:, None] for a in trio(v["rate"])) for m, v in gated.items()},
+                                 first["values"], ks[:1], pdir / "gate_fusion_rate.png", ylabel="share fused",
+                                 title="how often each gate fuses, sweep (95% intervals)")
+        P["gate_fusion_rate"] = f"{PLOTS_DIR}/gate_fusion_rate.png"
     for role, qc in (doc.get("quality_curve") or {}).items():
         x = [r["mean"] for r in qc["single_recall"]]
         series = {m: tuple(a[:, None] for a in trio(v)) for m, v in qc["gain"].items()}

@@ -49,7 +49,8 @@ from covpr_sim.config_loader import ConfigError as RecordsConfigError
 from covpr_sim.config_loader import to_mapping
 from covpr_sim.records import write_atomic
 
-from ..errors import UsageError
+from ..config import GATED_METHODS as GATED
+from ..errors import ConfigError, UsageError
 from ..machine import machine_info as _machine_info
 from .layout import (
     BENCH_JSON,
@@ -59,6 +60,7 @@ from .layout import (
     EVALS_DIR,
     EXTRA_HITS,
     FORMAT,
+    GATES_JSON,
     GRIDS_JSON,
     GROUPS_FILE,
     HITS_FILE,
@@ -76,11 +78,13 @@ from .layout import (
 )
 from .preset import (
     COMPRESSED,
+    GATE_MODEL,
     BenchPreset,
     RunSpec,
     config_sha256,
     default_specs_dir,
     flatten_overrides,
+    gate_calibration_role,
     load_bench_preset,
     run_specs,
     spec_file,
@@ -172,8 +176,10 @@ class Bench:
                      needs=tuple(filter(None, (made.get(spec.role), spec.init and f"train-{spec.init}_s{s}"))),
                      where="train") for spec, s in self.runs]
         st += data(test_roles)
+        cal = (gate_calibration_role(p),) if any(m in GATED for m in p.methods) else ()
         st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r),
-                     needs=(f"train-{spec.name(s)}", *dict.fromkeys(made[x] for x in (r, "gibson_like") if x in made)),
+                     needs=(f"train-{spec.name(s)}", *dict.fromkeys(
+                         made[x] for x in (r, "gibson_like", *(cal if spec.label == GATE_MODEL else ())) if x in made)),
                      where="eval") for spec, s in self.runs for r in spec.eval_roles(p)]
         if p.bench.quality_curve:
             st += [Stage(f"curve-none_s{s}-{r}", lambda s=s, r=r: self._curve(s, r),
@@ -188,9 +194,40 @@ class Bench:
         from covpr_sim.commands._common import writer_lock
 
         with writer_lock(self.out):
-            return self._run(force)
+            fresh = force or not self.out.exists() or (self.out.is_dir() and not any(self.out.iterdir()))
+            made = not self.out.exists()
+            try:
+                return self._run(force)
+            except UsageError:  # bad input before any stage finished: leave nothing a corrected rerun must --force
+                if fresh and not any(self.ran.values()) and self.out.is_dir():
+                    if made:
+                        shutil.rmtree(self.out, ignore_errors=True)
+                    else:
+                        for p in self.out.iterdir():
+                            shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink()
+                raise
+
+    def check_datasets(self) -> None:
+        """Every enabled dataset's spec (with its overrides) loads, and every ``path`` holds a dataset, before
+        anything is written: a typo in a later role must not fail after the first dataset and trainings."""
+        from covpr_sim.records import RecordError, read_manifest
+        from covpr_sim.spec import load_spec
+        from scenes.errors import SpecError
+
+        for role in self.preset.roles():
+            entry = getattr(self.preset.datasets, role)
+            try:
+                if entry.path:
+                    read_manifest(entry.path)
+                else:
+                    path = spec_file(entry, self.specs_dir)
+                    load_spec(path, flatten_overrides(entry.set))
+            except (RecordsConfigError, RecordError, SpecError) as e:
+                what = "path" if entry.path else "spec"
+                raise UsageError(f"datasets.{role}.{what}: {str(e).splitlines()[0] if str(e) else repr(e)}") from None
 
     def _run(self, force: bool) -> Path:
+        self.check_datasets()
         self.prepare(force)
         stages = self.stages()
         self.log(f"bench {self.preset.name}: {len(stages)} stages in {self.out}"
@@ -264,6 +301,8 @@ class Bench:
 
     def _methods_for(self, spec: RunSpec) -> tuple[str, ...]:
         methods = self.preset.methods
+        if spec.label != GATE_MODEL:
+            methods = tuple(m for m in methods if m not in GATED)
         if spec.label.startswith("gem-"):
             methods = tuple(m for m in methods if m != "srf-cluster")  # no cluster blocks in a GeM descriptor
         return methods
@@ -279,25 +318,29 @@ class Bench:
         split = open_split(self.data_dir(role), "test")
         e = cfg.eval
         methods = self._methods_for(spec)
+        cal = self._gate_calibration(name, model, cfg) if any(m in GATED for m in methods) else None
         res, desc = evaluate_model(model, split, methods, cfg.data.image_size, e.ks, e.threshold_m, e.batch_size,
-                                   e.reorder_depth)
+                                   e.reorder_depth, calibration=cal)
+        keeps = res.keep
         out = self.eval_dir(name, role)
         out.mkdir(parents=True, exist_ok=True)
         extra: list[dict[str, Any]] = []
         if role == "team" and desc.valid.shape[1] > 1:
-            extra += _subset_hits(desc, split, methods, e, model, role, seed, spec.label)
+            extra += _subset_hits(desc, split, methods, e, model, role, seed, spec.label, keeps)
         if role == "gibson_like" and self.preset.bench.share and spec.label in COMPRESSED and spec.fusion in methods:
             extra += self._compressed_hits(model, cfg, desc, split, spec, seed)
         values: list[dict[str, Any]] = []
         if spec.label == "none" and role in WHY_ROLES and desc.valid.shape[1] > 1:
             extra_, values = _why_rows(desc, split, e, role, seed, spec.label)
             extra += extra_
+        values += [{"dataset": role, "seed": int(seed), "trained": spec.label, "group": r.query_id,
+                    "name": f"fused:{r.method}", "value": r.fused} for r in res.per_query if r.fused is not None]
         write_jsonl_gz(out / EXTRA_HITS, extra)
         write_jsonl_gz(out / VALUES, values)
         if role == "gibson_like":
             shown = max(self.preset.bench.shown, 1)
-            ranked = {m: rank_method(desc, m, shown, model.num_clusters, e.reorder_depth, gate=model.gate_params())
-                      for m in methods}
+            ranked = {m: rank_method(desc, m, shown, model.num_clusters, e.reorder_depth, gate=model.gate_params(),
+                                     keep=keeps.get(m)) for m in methods}
             tmp = out / (RANKED_NPZ + ".tmp.npz")
             np.savez(tmp, **{m.replace("-", "_"): r for m, r in ranked.items()})
             os.replace(tmp, out / RANKED_NPZ)
@@ -305,6 +348,26 @@ class Bench:
                                  "dataset": split.manifest.name},
                       title=f"{role}: test split, model {name}")
         return {"num_queries": res.num_queries, "recall@1": {m: r[e.ks[0]] for m, r in res.recall.items()}}
+
+    def _gate_calibration(self, run: str, model, cfg):
+        """The gates' parameters of one model, chosen on the calibration role's val split once and kept in
+        ``OUT/runs/<run>/gates.json`` (every evaluation of the model uses the same)."""
+        from covpr_sim.records import read_manifest
+
+        from ..evaluation.gates import GateCalibration, calibrate_model, calibration_split
+
+        path = self.run_dir(run) / GATES_JSON
+        if path.is_file():
+            return GateCalibration.from_dict(json.loads(path.read_text()))
+        root = self.data_dir(gate_calibration_role(self.preset))
+        split = calibration_split(read_manifest(root))
+        if split != "val":
+            raise ConfigError(f"datasets.{gate_calibration_role(self.preset)}: the gated methods are calibrated on "
+                              "its val split, and it has no val query groups")
+        e = cfg.eval
+        cal = calibrate_model(model, root, split, cfg.data.image_size, e.batch_size, e.threshold_m, e.range_noise_m)
+        write_atomic(path, json.dumps(cal.to_dict(), indent=2) + "\n")
+        return cal
 
     def _curve(self, seed: int, role: str) -> dict[str, Any]:
         """Query-time methods on every epoch checkpoint of the seed's single-agent run (``none@e<epoch>``)."""
@@ -464,6 +527,8 @@ class Bench:
                                       "fine_tune_epochs": training_config(
                                           p, RunSpec("x", "none", "none", fine_tune=True), p.bench.seeds[0],
                                           "x.pt").train.epochs, "lr": cfg0.train.lr},
+                "gates": {spec.name(s): json.loads((self.run_dir(spec.name(s)) / GATES_JSON).read_text())
+                          for spec, s in self.runs if (self.run_dir(spec.name(s)) / GATES_JSON).is_file()},
                 "datasets": datasets, "training": training, "stages": stages,
                 "wall_time_s": float(sum(v["wall_s"] for v in stages.values()))}
 
@@ -556,9 +621,10 @@ def _model_from_checkpoint(ck):
     return model
 
 
-def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict[str, Any]]:
+def _subset_hits(desc, split, methods, e, model, role, seed, label, keeps=None) -> list[dict[str, Any]]:
     """Per-query hits of the largest groups with only their first n collaborators used (n = 0..N_max):
-    method names ``<method>@first<n>``; only the full groups get rows."""
+    method names ``<method>@first<n>``; only the full groups get rows. ``keeps``: the gated methods' (Q, N)
+    gates on the whole split (a collaborator's gate does not depend on the others)."""
     from ..evaluation.recall import hits_at_k
     from ..evaluation.retrieval import rank_method
     from .per_query import hit_rows
@@ -575,7 +641,9 @@ def _subset_hits(desc, split, methods, e, model, role, seed, label) -> list[dict
         for m in methods:
             if m == "single":
                 continue
-            ranked = rank_method(d, m, max(e.ks), model.num_clusters, e.reorder_depth, gate=model.gate_params())
+            keep = None if m not in (keeps or {}) else keeps[m][full] & valid[:, 1:]
+            ranked = rank_method(d, m, max(e.ks), model.num_clusters, e.reorder_depth, gate=model.gate_params(),
+                                 keep=keep)
             hits = hits_at_k(ranked, split.query_position[full], split.db_position, e.ks, e.threshold_m,
                              split.query_scene[full], split.db_scene)
             rows += hit_rows(role, seed, label, f"{m}@first{n}", ids, hits, e.ks)

@@ -1,0 +1,207 @@
+"""The gates of gated SRF (``srf-tau``, ``srf-range``, ``srf-consistent``; the fusion itself is
+:func:`covpr.models.fusion.fuse`): which collaborators an ego fuses, and how each gate's one parameter is
+chosen on data that is never the test split.
+
+Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collaborator distance, metres):
+
+- ``srf-tau``: fuse when ``c_n > tau``. Needs collaborator n's descriptor (no bytes saved).
+- ``srf-range``: fuse when the *measured* range ``|r_n + e_n| <= r_max``, ``e_n ~ N(0, sigma^2)`` with
+  ``sigma = eval.range_noise_m`` (UWB ranging or shared odometry; 0.3 m by default), drawn reproducibly
+  from the dataset's seed, the query id and n (:func:`measured_range`). Decided before anything is sent: a
+  closed gate saves the whole descriptor.
+- ``srf-consistent``: fuse when the two robots' own retrievals agree: one of the collaborator's top-k
+  database images lies within ``eval.threshold_m`` of one of the ego's top-k (database poses are known to
+  every robot). Each robot retrieves with its own descriptor; the collaborator sends its k database
+  indices (4k bytes) first and its descriptor only when asked.
+
+Calibration (:func:`calibrate`): on a calibration split (the study: ``gibson_far``'s val split, whose
+collaborators stand 0.5 to 8 m away in held-out buildings; ``covpr eval``: the evaluated dataset's val
+split, else its train split), each gate's parameter is the value of a fixed grid that maximises R@1 of the
+fused descriptor; ties go to the value that fuses least. The grid for ``tau`` is the 0, 5, ..., 100th
+percentiles of the calibration similarities (and -1: always fuse); ``r_max`` 0 to 8 m in 0.5 m steps;
+``k`` 1, 3, 5 or 10. The chosen values and the whole objective are recorded (:class:`GateCalibration`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..models.fusion import GATED
+from .descriptors import Descriptors
+from .recall import hits_at_k
+
+TAU_PERCENTILES = tuple(range(0, 101, 5))
+RANGE_GRID_M = tuple(x / 2 for x in range(17))
+K_GRID = (1, 3, 5, 10)
+DEFAULT_RANGE_NOISE_M = 0.3
+
+
+@dataclass(frozen=True)
+class GateCalibration:
+    """The gates' parameters and where they were chosen.
+
+    tau          : srf-tau's cosine threshold.
+    range_max_m  : srf-range's largest measured range fused, metres.
+    consistent_k : srf-consistent's list length.
+    range_noise_m: sigma of the range noise, metres (calibration and evaluation use the same).
+    source       : what they were calibrated on (dataset, split, groups).
+    objective    : method -> {"grid": [...], "recall@1": [...], "fused": [...]} on the calibration split.
+    """
+
+    tau: float
+    range_max_m: float
+    consistent_k: int
+    range_noise_m: float = DEFAULT_RANGE_NOISE_M
+    source: str = ""
+    objective: Mapping[str, Mapping[str, list]] = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> GateCalibration:
+        return cls(float(d["tau"]), float(d["range_max_m"]), int(d["consistent_k"]), float(d["range_noise_m"]),
+                   str(d.get("source", "")), dict(d.get("objective", {})))
+
+
+def similarities(desc: Descriptors) -> np.ndarray:
+    """(Q, N) cosine c_n = Y0 . Yn of each collaborator (0 where there is none)."""
+    c = np.einsum("qd,qnd->qn", desc.agents[:, 0].astype(np.float64), desc.agents[:, 1:].astype(np.float64))
+    return np.where(desc.valid[:, 1:], c, 0.0)
+
+
+def measured_range(split, noise_m: float) -> np.ndarray:
+    """(Q, N) ranges a robot would measure to each collaborator, metres: ``|r_n + e_n|``, ``e_n ~ N(0,
+    noise_m^2)`` drawn from (the dataset's seed, query id, n), so every evaluation of a dataset sees the
+    same noise; inf where there is no collaborator."""
+    q = len(split.queries)
+    n = max(split.max_agents - 1, 0)
+    out = np.full((q, n), np.inf)
+    seed = int(split.manifest.spec.get("seed", 0)) if isinstance(split.manifest.spec, Mapping) else 0
+    for i, g in enumerate(split.queries):
+        for j, r in enumerate(g.distance_m):
+            h = hashlib.sha256(f"range:{seed}:{g.query_id}:{j}".encode()).digest()
+            e = np.random.default_rng(int.from_bytes(h[:8], "little")).standard_normal() * noise_m
+            out[i, j] = abs(float(r) + e)
+    return out
+
+
+def agreement(desc: Descriptors, split, k: int, radius_m: float) -> np.ndarray:
+    """(Q, N) bool: does one of collaborator n's own top-k database images lie within ``radius_m`` of one of
+    the ego's own top-k (same scene)?"""
+    from .retrieval import retrieve
+
+    q, a, d = desc.agents.shape
+    idx = retrieve(desc.database, desc.agents.reshape(q * a, d), k)[1].reshape(q, a, k)
+    pos, scene = split.db_position, split.db_scene
+    out = np.zeros((q, a - 1), bool)
+    for i in range(q):
+        e = idx[i, 0][idx[i, 0] >= 0]
+        for j in range(1, a):
+            if not desc.valid[i, j]:
+                continue
+            c = idx[i, j][idx[i, j] >= 0]
+            if len(e) and len(c):
+                near = np.linalg.norm(pos[e][:, None] - pos[c][None], axis=2) <= radius_m
+                out[i, j - 1] = bool((near & (scene[e][:, None] == scene[c][None])).any())
+    return out
+
+
+def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radius_m: float) -> np.ndarray:
+    """(Q, N) bool gate of ``method`` (one of :data:`~covpr.models.fusion.GATED`) under ``cal``."""
+    valid = desc.valid[:, 1:]
+    if method == "srf-tau":
+        keep = similarities(desc) > cal.tau
+    elif method == "srf-range":
+        keep = measured_range(split, cal.range_noise_m)[:, : valid.shape[1]] <= cal.range_max_m
+    elif method == "srf-consistent":
+        keep = agreement(desc, split, cal.consistent_k, radius_m)
+    else:
+        raise ValueError(f"gate: expected one of {', '.join(GATED)}, got {method!r}")
+    return keep & valid
+
+
+def fused_fraction(keep: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(Q,) share of each group's collaborators the gate fused (nan for a group without collaborators)."""
+    n = valid.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, (keep & valid).sum(1) / np.maximum(n, 1), np.nan)
+
+
+def _r1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float) -> float:
+    import torch
+
+    from ..models.fusion import fuse
+    from .retrieval import retrieve
+
+    agents = torch.from_numpy(desc.agents)
+    fused = fuse(agents[:, 0], agents[:, 1:], "srf-tau", valid=torch.from_numpy(desc.valid[:, 1:]),
+                 keep=torch.from_numpy(keep)).numpy()
+    ranked = retrieve(desc.database, fused, 1)[1]
+    hits = hits_at_k(ranked, split.query_position, split.db_position, (1,), threshold_m, split.query_scene,
+                     split.db_scene)
+    return float(hits[:, 0].mean()) if len(hits) else 0.0
+
+
+def _choose(grid: Sequence[Any], masks: Sequence[np.ndarray], desc, split, threshold_m: float
+            ) -> tuple[Any, dict[str, list]]:
+    valid = desc.valid[:, 1:]
+    r1 = [_r1(desc, split, m, threshold_m) for m in masks]
+    fused = [float(np.nanmean(fused_fraction(m, valid))) if valid.any() else 0.0 for m in masks]
+    best = max(range(len(grid)), key=lambda i: (round(r1[i], 12), -fused[i]))
+    return grid[best], {"grid": [float(g) for g in grid], "recall@1": [round(v, 6) for v in r1],
+                        "fused": [round(v, 6) for v in fused]}
+
+
+def calibrate(desc: Descriptors, split, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NOISE_M,
+              source: str = "") -> GateCalibration:
+    """Choose every gate's parameter on ``split`` (never a test split) by R@1 of the fused descriptor."""
+    if getattr(split, "split", "") == "test":
+        raise ValueError("gate calibration: the test split must not choose the gates' parameters")
+    valid = desc.valid[:, 1:]
+    c = similarities(desc)
+    known = c[valid]
+    taus = sorted({-1.0, *(float(np.percentile(known, p)) for p in TAU_PERCENTILES)} if known.size else {-1.0})
+    taus = taus[::-1]  # from fusing least to fusing most: ties go to the first
+    tau, obj_tau = _choose(taus, [c > t for t in taus], desc, split, threshold_m)
+    ranges = measured_range(split, range_noise_m)[:, : valid.shape[1]]
+    rmax, obj_range = _choose(list(RANGE_GRID_M), [ranges <= r for r in RANGE_GRID_M], desc, split, threshold_m)
+    k, obj_k = _choose(list(K_GRID), [agreement(desc, split, k, threshold_m) for k in K_GRID], desc, split,
+                       threshold_m)
+    return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m),
+                           source or f"{split.manifest.name}:{split.split}, {len(split.queries)} groups",
+                           {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k})
+
+
+def calibrate_model(model, data_root, split: str, image_size: int, batch_size: int, threshold_m: float,
+                    range_noise_m: float = DEFAULT_RANGE_NOISE_M) -> GateCalibration:
+    """Embed ``split`` of ``data_root`` with ``model`` and :func:`calibrate` on it."""
+    from ..data.reader import open_split
+    from .descriptors import compute_descriptors
+
+    data = open_split(data_root, split)
+    desc = compute_descriptors(model, data, image_size, batch_size)
+    return calibrate(desc, data, threshold_m, range_noise_m)
+
+
+def calibration_split(manifest) -> str:
+    """The split of a dataset that calibrates the gates: val when it has query groups, else train."""
+    return "val" if (manifest.counts.get("val") or {}).get("queries") else "train"
+
+
+def check_calibration(cal: GateCalibration | None, methods: Sequence[str]) -> None:
+    if cal is None and any(m in GATED for m in methods):
+        raise ValueError(f"{', '.join(m for m in methods if m in GATED)}: need a gate calibration "
+                         "(covpr.evaluation.gates.calibrate)")
+
+
+def describe(cal: GateCalibration) -> str:
+    """One line for logs and reports."""
+    return (f"tau = {cal.tau:.4f}, r_max = {cal.range_max_m:g} m (range noise sigma {cal.range_noise_m:g} m), "
+            f"k = {cal.consistent_k}; calibrated on {cal.source}")
+

@@ -1,0 +1,124 @@
+"""The gated fusions' targets, from the per-query files: does a gate keep SRF's gain where the view is
+shared and lose nothing where it is not? (``results.json`` key ``gated``, built by :func:`covpr.study.analysis.build_results`; the gates are
+:mod:`covpr.evaluation.gates`, evaluated on the single-agent model, :data:`~covpr.study.preset.GATE_MODEL`).
+
+For each gated method ``g``, at the first K (R@1 by default), with the study's intervals and tests:
+
+- ``losses``: per dataset (sweep distance bins, heading bins, team sizes), the bins where ``g`` minus single is
+  *decided* negative after the multiplicity correction over the bins (target: none);
+- ``far_gain``: ``g`` minus single over the sweep groups from :data:`FAR_M` on (target: within
+  :data:`MARGIN` of 0; ``far_equivalent`` when the whole interval is);
+- ``near_vs_srf`` / ``shared_vs_srf``: ``g`` minus the headline SRF over the sweep's nearest bin and over its
+  groups with view overlap above :data:`SHARED_OVERLAP` (target: the interval includes 0 or favours ``g``);
+- ``gibson_vs_srf``: ``g`` minus SRF on ``gibson_like`` (target: not decided worse);
+- ``fused``: how often ``g`` fuses, per sweep distance bin and per overlap bin (from the ``fused:<g>``
+  per-query values), with intervals; ``sent`` for ``srf-range`` (decided before a descriptor is sent).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..config import GATED_METHODS
+from ..evaluation.stats import Resample, gain_estimate, recall_estimate
+from .analysis import _clean, _est, _overlap_bin
+from .per_query import Study
+from .preset import GATE_MODEL, HEADLINE_MODEL
+
+FAR_M = 3.0
+"""Sweep bins from this distance on (metres) are where the collaborator rarely shares the ego's view."""
+MARGIN = 0.01
+"""The "never hurts" margin on the far sweep bins: one recall point."""
+SHARED_OVERLAP = 0.3
+"""Groups whose collaborator sees more than this share of the ego's view count as sharing it."""
+DECIDE_BEFORE_SENDING = ("srf-range",)
+"""Gates decided before the collaborator sends its descriptor (a closed gate saves the message)."""
+
+
+def _masks(values: np.ndarray) -> tuple[list[Any], list[np.ndarray]]:
+    vals = sorted({v for v in values if v is not None}, key=lambda v: (str(type(v)), v))
+    return vals, [np.array([v is not None and v == x for v in values]) for x in vals]
+
+
+def _fused(study: Study, d: str, g: str, rs: Resample, col: np.ndarray) -> dict[str, Any] | None:
+    v = (study.values.get(d) or {}).get((GATE_MODEL, f"fused:{g}"))
+    if v is None:
+        return None
+    ok = np.isfinite(v).all(axis=0)
+    vals, masks = _masks(col)
+    return {"values": [_clean(x) for x in vals],
+            "rate": [_est(recall_estimate(np.nan_to_num(v), rs, m & ok)) for m in masks],
+            "overall": _est(recall_estimate(np.nan_to_num(v), rs, ok))}
+
+
+def _losses(table: Mapping[str, Any], label: str) -> dict[str, Any]:
+    cells = next(iter(table["gain"][label].values()))
+    return {"bins": len(cells), "decided_losses": [table["values"][i] for i, c in enumerate(cells)
+                                                   if c.get("decided") == -1],
+            "decided_gains": [table["values"][i] for i, c in enumerate(cells) if c.get("decided") == 1]}
+
+
+def gated_results(study: Study, rss: Mapping[str, Resample], methods: Sequence[str], adjustment: str,
+                  tables: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The ``gated`` section; ``tables``: the study's binned tables (``distance_sweep``, ``heading``,
+    ``team_size``) whose gain cells (with their family's adjusted p-values) give the decided losses."""
+    gates = [m for m in methods if m in GATED_METHODS]
+    if not gates:
+        return None
+    k = study.ks[0]
+
+    def srf(d: str) -> str:  # the headline SRF: the SRF-trained model, else query-time SRF on the single one
+        t = HEADLINE_MODEL.get("srf", "none")
+        return t if study.has(d, t, "srf") else "none"
+    out: dict[str, Any] = {"k": k, "model": GATE_MODEL, "far_m": FAR_M, "margin": MARGIN,
+                           "shared_overlap": SHARED_OVERLAP, "methods": {}}
+    for g in gates:
+        r: dict[str, Any] = {"losses": {}}
+        for name, table in tables.items():
+            if table and g in table.get("gain", {}):
+                r["losses"][name] = _losses(table, g)
+        if "sweep" in rss and study.has("sweep", GATE_MODEL, g):
+            rs, single = rss["sweep"], study.get("sweep", "none", "single", k)
+            h = study.get("sweep", GATE_MODEL, g, k)
+            dist = np.array([np.nan if b is None else float(b) for b in study.column("sweep", "distance_bin_m")])
+            far = dist >= FAR_M
+            e = gain_estimate(h, single, rs, far)
+            r["far_gain"] = _est(e)
+            r["far_within_margin"] = bool(abs(e.value) <= MARGIN)
+            r["far_equivalent"] = bool(-MARGIN <= e.ci95[0] and e.ci95[1] <= MARGIN)
+            overlap = np.array([_overlap_bin(v) for v in study.column("sweep", "overlap")], dtype=object)
+            shared = np.array([v is not None and v > SHARED_OVERLAP for v in study.column("sweep", "overlap")])
+            if study.has("sweep", srf("sweep"), "srf") and np.isfinite(dist).any():
+                hs = study.get("sweep", srf("sweep"), "srf", k)
+                near = dist == np.nanmin(dist)
+                r["near_bin_m"] = float(np.nanmin(dist))
+                r["near_vs_srf"] = _est(gain_estimate(h, hs, rs, near))
+                r["shared_vs_srf"] = _est(gain_estimate(h, hs, rs, shared)) if shared.any() else None
+            r["fused_by_distance"] = _fused(study, "sweep", g, rs, study.column("sweep", "distance_bin_m"))
+            r["fused_by_overlap"] = _fused(study, "sweep", g, rs, overlap)
+        if "gibson_like" in rss and study.has("gibson_like", GATE_MODEL, g) and study.has("gibson_like", srf(
+                "gibson_like"), "srf"):
+            rs = rss["gibson_like"]
+            r["gibson_vs_srf"] = _est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
+                                                    study.get("gibson_like", srf("gibson_like"), "srf", k), rs))
+            r["gibson_gain"] = _est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
+                                                  study.get("gibson_like", "none", "single", k), rs))
+        r["targets"] = _targets(r)
+        out["methods"][g] = r
+    return out
+
+
+def _targets(r: Mapping[str, Any]) -> dict[str, bool | None]:
+    """Each target of the gated fusion met (True), missed (False) or not measured (None)."""
+    def not_worse(e):
+        return None if not e or e.get("ci95") is None or e["ci95"][1] is None else bool(e["ci95"][1] >= 0)
+
+    losses = [v for name, v in r.get("losses", {}).items() if name in ("distance_sweep", "heading")]
+    return {"no_decided_loss": None if not losses else not any(v["decided_losses"] for v in losses),
+            "far_within_margin": r.get("far_within_margin"),
+            "near_not_below_srf": not_worse(r.get("near_vs_srf")),
+            "shared_not_below_srf": not_worse(r.get("shared_vs_srf")),
+            "gibson_not_below_srf": not_worse(r.get("gibson_vs_srf"))}
