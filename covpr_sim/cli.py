@@ -11,6 +11,7 @@ import re
 import sys
 
 from scenes.errors import SpecError
+from scenes.walkable import ImplausibleFloor
 
 from .config_loader import ConfigError
 from .errors import UsageError, os_error_line
@@ -61,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(glue_number_lists(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.run(args) or 0)
+    except ImplausibleFloor as e:  # its hint names the up-axis setting: here the flag, unless a spec's key
+        e = e.restyled("cli") if e.style == "python" else e
+        print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 2
     except (UsageError, RecordError, ConfigError, SpecError) as e:
         print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 2

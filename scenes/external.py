@@ -197,7 +197,8 @@ def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
                 scene.add_geometry(g, node_name=f"{tag}/{node}", geom_name=f"{tag}/{name}",
                                    transform=np.asarray(transform, dtype=np.float64))
     if not scene.geometry:
-        raise SpecError(f"mesh: {', '.join(map(repr, files))} contain no triangles")
+        raise SpecError(f"mesh: {', '.join(map(repr, files))} {'has' if len(files) == 1 else 'have'} no triangles "
+                        "(only points, lines or empty meshes; a scan needs its surfaces as triangles)")
     return scene, files
 
 
@@ -256,10 +257,9 @@ def choose_up_axis(tris_source: np.ndarray, up_axis: str, files: tuple[str, ...]
     if not results:
         if up_axis != "auto":
             other = [a for a in UP_AXES if a != up_axis][0]
-            raise ImplausibleFloor(f"{errors[up_axis]} (read with up axis {up_axis}; hint: try --up-axis {other} "
-                                   f"or auto, scenes.up_axis in a spec)")
+            raise ImplausibleFloor(f"{errors[up_axis]} (read with up axis {up_axis})", axes=(other, "auto"))
         raise ImplausibleFloor("; ".join(f"as {a.upper()}-up: {errors[a]}" for a in axes)
-                               + " (hint: is this an interior scan? --up-axis y|z forces an axis)")
+                               + " (hint: both up axes were tried; is this an interior scan?)")
     best = prior if prior in results else next(iter(results))
     for axis, w in results.items():
         if w.storeys[w.storey].free_m2 > (1 + AUTO_MARGIN) * results[best].storeys[results[best].storey].free_m2:

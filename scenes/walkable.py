@@ -74,8 +74,36 @@ either side by float rounding (a GLB's float32 vertices and an OBJ's decimal tex
 318 vs 411 m^2 of floor)."""
 
 
+SUMMARY_DROPPED = 4
+"""The one-line summary (``covpr-sim scene``) lists at most this many dropped items; beyond that it gives
+their count and area and the largest few (scene.json's ``dropped`` keeps every one)."""
+
+
+UP_AXIS_HINTS = {"python": 'up_axis="{axis}"', "cli": "--up-axis {axis}", "spec": 'scenes.up_axis = "{axis}"'}
+"""How a hint names the up-axis setting where the error reaches the user: the keyword of ``load_external``
+and ``Simulator`` (Python), the flag of ``covpr-sim scene`` / ``render`` (cli), the spec key (spec)."""
+
+
 class ImplausibleFloor(SpecError):
-    """The mesh cannot be an interior a robot stands in (as read with the given up axis)."""
+    """The mesh cannot be an interior a robot stands in (as read with the given up axis).
+
+    ``axes``: up axes worth trying instead; the message then ends with a hint naming them in ``style`` (a key
+    of :data:`UP_AXIS_HINTS`): the Python keyword as raised, and the command line re-raises it
+    :meth:`restyled` for its flag or the spec key."""
+
+    def __init__(self, reason: str, axes: tuple[str, ...] = (), style: str = "python"):
+        self.reason, self.axes, self.style = reason, tuple(axes), style
+        hint = ""
+        if self.axes:
+            hint = " (hint: try " + " or ".join(UP_AXIS_HINTS[style].format(axis=a) for a in self.axes) + ")"
+        super().__init__(reason + hint)
+
+    def restyled(self, style: str) -> ImplausibleFloor:
+        """The same error with its hint naming the setting as ``style`` says."""
+        return ImplausibleFloor(self.reason, self.axes, style)
+
+    def __reduce__(self):  # worker processes send it back pickled
+        return ImplausibleFloor, (self.reason, self.axes, self.style)
 
 
 @dataclass(frozen=True)
@@ -138,9 +166,18 @@ class Walkable:
         lv = ", ".join(f"{lv.z_m - self.floor_z_m:+.2f} m: {lv.area_m2:.1f} m^2" for lv in self.levels)
         text = f"storey {self.storey} of {len(self.storeys)} ({s.free_m2:.1f} m^2 free; levels {lv})"
         if self.dropped:
-            text += "; dropped " + ", ".join(
-                f"{d.what}{f' x{d.count}' if d.count > 1 else ''} at {d.z_m - self.floor_z_m:+.2f} m "
-                f"({d.area_m2:.1f} m^2)" for d in self.dropped)
+            def item(d: Dropped) -> str:
+                return (f"{d.what}{f' x{d.count}' if d.count > 1 else ''} at {d.z_m - self.floor_z_m:+.2f} m "
+                        f"({d.area_m2:.1f} m^2)")
+
+            if len(self.dropped) <= SUMMARY_DROPPED:
+                text += "; dropped " + ", ".join(item(d) for d in self.dropped)
+            else:  # a large scan drops dozens of regions: their count and area, then the largest few
+                n = sum(d.count for d in self.dropped)
+                total = sum(d.area_m2 for d in self.dropped)
+                largest = sorted(self.dropped, key=lambda d: -d.area_m2)[:SUMMARY_DROPPED - 1]
+                text += (f"; dropped {n} regions ({total:.1f} m^2; scene.json lists each), the largest: "
+                         + ", ".join(item(d) for d in largest))
         return text
 
 

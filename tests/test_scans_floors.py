@@ -92,6 +92,6 @@ def test_up_axis_auto_finds_a_y_up_room_and_says_what_it_tried(tmp_path):
     assert auto.up_axis == "y" and [a for a, _ in auto.tried] == ["z", "y"]  # OBJ: z is tried first
     forced = load_external(tmp_path / "living", up_axis="y")
     assert np.array_equal(auto.free.free, forced.free.free)
-    with pytest.raises(ImplausibleFloor, match="hint: try --up-axis"):  # a ball is no interior either way
+    with pytest.raises(ImplausibleFloor, match='hint: try up_axis="y"'):  # a ball is no interior either way
         ball().export(tmp_path / "ball.glb")
         load_external(tmp_path / "ball.glb", up_axis="z")

@@ -73,7 +73,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         if not args.out:
             raise UsageError("bench: --out is required")
+        from ..study.preset import load_bench_preset
+        from ._common import load_naming_set
+
         sets = list(args.set) + ([f"bench.roles={args.only}"] if args.only else [])
+        try:  # a bad --set (or --only) is named as such, before any work
+            load_naming_set(load_bench_preset, args.preset, sets)
+        except UsageError as e:
+            if args.only and str(e).startswith("--set bench.roles"):
+                raise UsageError("--only" + str(e)[len("--set bench.roles"):]) from None
+            raise
         report, ran = run_bench(args.preset, args.out, sets, force=args.force, workers=args.workers,
                                 specs_dir=args.specs, progress=not args.no_progress, data_root=args.data,
                                 executor=args.executor, address=args.address)

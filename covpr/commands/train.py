@@ -37,12 +37,12 @@ def run(args: argparse.Namespace) -> int:
     from ..models.placenet import resolve_device
     from ..training.distributed import init_from_env
     from ..training.trainer import CKPT_DIR, train
-    from ._common import writer_lock
+    from ._common import load_naming_set, writer_lock
 
     if args.resume and args.force:
         raise UsageError("--resume and --force exclude each other")
     progress = False if args.no_progress else None
-    cfg = load_config(args.config, args.set)
+    cfg = load_naming_set(load_config, args.config, args.set)
     dist = init_from_env(resolve_device(cfg.train.device))  # one process unless started by torchrun
     try:
         if args.resume:

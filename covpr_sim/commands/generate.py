@@ -1,5 +1,5 @@
 """``covpr-sim generate SPEC.toml --out DIR [--workers N] [--executor local|ray [--address A]] [--resume]
-[--set k=v]``."""
+[--set k=v] [--no-progress]``."""
 
 from __future__ import annotations
 
@@ -19,11 +19,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a spec field, e.g. --set queries.test=50 (repeatable)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-progress", "--quiet", dest="quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from scenes.walkable import ImplausibleFloor
+
     from ..errors import UsageError
     from ..generate import generate
     from ..placement.queries import PlacementError
@@ -36,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
                      executor=args.executor, address=args.address)
     except PlacementError as e:
         raise UsageError(str(e)) from None
+    except ImplausibleFloor as e:  # a scan of the spec: the hint names scenes.up_axis
+        raise e.restyled("spec") from None
     summary = ", ".join(f"{s}: {c['database']} database, {c['queries']} query groups" for s, c in m.counts.items())
     print(f"wrote {args.out} ({summary}; {len(m.files)} files)")
     return 0

@@ -128,7 +128,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--views: expected 0..64, got {args.views}")
     ext = None
     if args.family is not None:
-        spec = load_preset(args.family, _overrides(args.set))
+        from scenes.errors import SpecError
+
+        try:
+            spec = load_preset(args.family, _overrides(args.set))
+        except SpecError as e:  # name the flag the bad value came from
+            msg = str(e)
+            raise UsageError(f"--{msg}" if msg.startswith("family:") else
+                             f"--set{':' if msg.startswith('unknown key') else ''} {msg}") from None
         layout = generate_layout(spec, np.random.default_rng(args.seed))
         scene = build_mesh(layout)
         grid = free_space(layout, args.robot_radius, args.resolution)
@@ -172,8 +179,9 @@ def run(args: argparse.Namespace) -> int:
             if sum(empty) > len(res) / 2:
                 from scenes.walkable import ImplausibleFloor
 
+                other = "z" if ext.up_axis == "y" else "y"
                 raise ImplausibleFloor(f"mesh: {sum(empty)} of {len(res)} views see almost nothing (wrong up axis "
-                                       f"{ext.up_axis!r}? hint: --up-axis y or z)")
+                                       f"{ext.up_axis!r}?)", axes=(other,), style="cli")
         if res:
             sheet = contact_sheet([v.rgb for v in res], [lab for _, lab in poses])
             n_views = len(res)
@@ -191,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
         what = f"scan of {len(ext.sources)} file{'s' if len(ext.sources) > 1 else ''}, up axis {ext.up_axis}"
         if args.up_axis == "auto":
             what += " (auto: " + "; ".join(f"{a}: {o}" for a, o in ext.tried) + ")"
-    print(f"wrote {out} ({what}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)")
-    if ext is not None:
-        print(f"floor: {ext.walkable.summary()}; {len(ext.lights)} default lights; {n_objects} separable objects")
+    line = f"wrote {out} ({what}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)"
+    if ext is not None:  # one line, as for procedural scenes: what was found and what was left out
+        line += f"; floor: {ext.walkable.summary()}; {len(ext.lights)} default lights; {n_objects} separable objects"
+    print(line)
     return 0

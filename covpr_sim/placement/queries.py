@@ -54,9 +54,11 @@ def check_distance_feasible(spec: DatasetSpec, scene_id: str, extent_m: float, g
         (lo, hi), _ = qs.distance_range(g)
         if lo > extent_m:
             key = "queries.distance_bins_m" if qs.distance_bins_m else "queries.distance_m"
+            bigger = ("a larger scan" if spec.scenes.family == "mesh"
+                      else "a larger scene family, e.g. office,")  # a scan has no family to switch to
             raise PlacementError(
                 f"{key}: scene {scene_id} cannot host robots {lo:g} to {hi:g} m apart: its free space spans "
-                f"only {extent_m:.1f} m (choose a larger scene family, e.g. office, or a smaller distance)")
+                f"only {extent_m:.1f} m (choose {bigger} or a smaller distance)")
 
 
 @dataclass(frozen=True)
