@@ -143,7 +143,8 @@ def recall_vs_distance(series: Series, values: Sequence, ks: Sequence[int], path
     """series: method -> (recall (G, len_K), lo, hi) over groups ``values`` (e.g. distance bins, metres);
     bands are the 95% intervals."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(ks), figsize=(3.6 * len(ks), 3.2), squeeze=False)
+    # constrained layout keeps each panel's y label and ticks clear of the panel to its left
+    fig, axes = plt.subplots(1, len(ks), figsize=(3.6 * len(ks), 3.2), squeeze=False, layout="constrained")
     for j, (ax, k) in enumerate(zip(axes[0], ks, strict=True)):
         _lines(ax, series, values, j, ylim=(-0.02, 1.02) if ylabel == "recall" else None)
         ax.set_xlabel(xlabel)
@@ -161,7 +162,7 @@ def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: st
     collaborators used."""
     plt = _plt()
     panels = 2 if nested else 1
-    fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.4), squeeze=False, layout="constrained")
     _lines(axes[0, 0], series, values, 0)
     axes[0, 0].set_xlabel("collaborators in the group (team size - 1)")
     axes[0, 0].set_ylabel(f"recall@{ks[0]}")
@@ -181,7 +182,8 @@ def conditions_bars(conditions: Mapping[str, Series], ks: Sequence[int], path: s
     """conditions: name -> method -> (recall (2, len_K) for [without, with], lo, hi); R@1 bars."""
     plt = _plt()
     names = list(conditions)
-    fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.8 * max(1, len(names)), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.8 * max(1, len(names)), 3.2), squeeze=False,
+                             layout="constrained")
     for ax, c in zip(axes[0], names, strict=False):
         series = conditions[c]
         methods = list(series)

@@ -1,6 +1,7 @@
-"""``covpr-sim preview``: a montage of query groups, one row each: every agent's view, then the scene's
-top-down map with the ego (red), its collaborators (blue, with their index), view directions, and the
-database images within the positive radius (green)."""
+"""``covpr-sim preview``: a montage of query groups, one row each: the group's id, distances and conditions;
+every agent's view, and under them the database images nearest to the ego's view (green: within the
+positive radius); then the scene's top-down map with the ego (red), its collaborators (blue), view
+directions, and the database images within the positive radius (green dots)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,37 @@ def _topdown(root: Path, scene_id: str):
     return scenes.render_topdown(layout, grid, px_per_m=20)
 
 
+DATABASE_TILES = 3
+"""Database images shown per group: those within the positive radius of the ego whose view direction is
+nearest to the ego's (then the nearest in position)."""
+TEXT_PX = 170
+"""Width of the text column at the left of each row."""
+
+
+def nearest_database(frames, ego, radius_m: float, n: int = DATABASE_TILES) -> list:
+    """Up to ``n`` database frames of the ego's scene within ``radius_m`` of it: the smallest yaw difference
+    first, then the smallest distance."""
+    out = []
+    for f in frames:
+        if f.scene_id != ego.scene_id:
+            continue
+        d = math.hypot(f.pose.x_m - ego.pose.x_m, f.pose.y_m - ego.pose.y_m)
+        if d <= radius_m:
+            dyaw = abs((f.pose.yaw_rad - ego.pose.yaw_rad + math.pi) % (2 * math.pi) - math.pi)
+            out.append((round(dyaw, 6), d, f.frame_id, f))
+    return [f for *_, f in sorted(out, key=lambda t: t[:3])[:n]]
+
+
+def _tile(root: Path, rel: str, tile_px: int, color, label: str) -> np.ndarray:
+    img = cv2.imread(str(resolve_in(root, rel)), cv2.IMREAD_COLOR)
+    if img is None:
+        raise RecordError(f"{rel}: missing or does not decode; run covpr-sim validate")
+    tile = cv2.resize(img[..., ::-1], (tile_px, tile_px), interpolation=cv2.INTER_NEAREST)
+    cv2.rectangle(tile, (0, 0), (tile_px - 1, tile_px - 1), color, 3)
+    cv2.putText(tile, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return tile
+
+
 def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test", groups: int = 6,
             tile_px: int = 160) -> int:
     """Write the montage PNG; returns the number of groups shown."""
@@ -53,23 +85,24 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
         db_xy.setdefault(f.scene_id, []).append((f.pose.x_m, f.pose.y_m))
     step = max(1, len(qs) // groups)
     chosen = qs[::step][:groups]
-    width_tiles = max(len(g.agents) for g in chosen) + 2
-    rows, cache = [], {}
+    cols = max(max(len(g.agents) for g in chosen), DATABASE_TILES)
+    h = 2 * tile_px
+    cache = {}
     for g in chosen:
-        tiles = []
-        for a in g.agents:
-            img = cv2.imread(str(resolve_in(root, a.rgb)), cv2.IMREAD_COLOR)
-            if img is None:
-                raise RecordError(f"{a.rgb}: missing or does not decode; run covpr-sim validate")
-            img = img[..., ::-1]
-            tile = cv2.resize(img, (tile_px, tile_px), interpolation=cv2.INTER_NEAREST)
-            color = EGO if a.agent == 0 else COLLAB
-            cv2.rectangle(tile, (0, 0), (tile_px - 1, tile_px - 1), color, 3)
-            cv2.putText(tile, "ego" if a.agent == 0 else f"a{a.agent}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                        (255, 255, 255), 1, cv2.LINE_AA)
-            tiles.append(tile)
         if g.scene_id not in cache:
             cache[g.scene_id] = _topdown(root, g.scene_id)
+    # the map column is as wide as the widest map needs at this height (at most 3 tiles), so a narrow
+    # map leaves no empty half
+    map_w = min(3 * tile_px, max(int(math.ceil(h * td.image.shape[1] / td.image.shape[0])) for td in cache.values()))
+    rows = []
+    for g in chosen:
+        views = np.full((h, cols * tile_px, 3), 255, np.uint8)
+        for k, a in enumerate(g.agents):
+            views[:tile_px, k * tile_px:(k + 1) * tile_px] = _tile(
+                root, a.rgb, tile_px, EGO if a.agent == 0 else COLLAB, "ego" if a.agent == 0 else f"a{a.agent}")
+        for k, f in enumerate(nearest_database(db, g.ego, radius)):
+            d = math.hypot(f.pose.x_m - g.ego.pose.x_m, f.pose.y_m - g.ego.pose.y_m)
+            views[tile_px:, k * tile_px:(k + 1) * tile_px] = _tile(root, f.rgb, tile_px, POSITIVE, f"db {d:.1f} m")
         td = cache[g.scene_id]
         m = np.ascontiguousarray(td.image.copy())
         pts = np.asarray(db_xy.get(g.scene_id, []), dtype=float).reshape(-1, 2)
@@ -84,21 +117,18 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
             color = EGO if a.agent == 0 else COLLAB
             cv2.circle(m, (int(c[0]), int(c[1])), 5, color, -1)
             cv2.line(m, (int(c[0]), int(c[1])), (int(tip[0]), int(tip[1])), color, 2)
-        h, w = 2 * tile_px, 3 * tile_px
-        scale = min(h / m.shape[0], w / m.shape[1])  # fit the whole map, keep its aspect ratio
+        scale = min(h / m.shape[0], map_w / m.shape[1])  # fit the whole map, keep its aspect ratio
         m = cv2.resize(m, (max(1, int(m.shape[1] * scale)), max(1, int(m.shape[0] * scale))),
                        interpolation=cv2.INTER_AREA)
-        m = np.pad(m, ((0, h - m.shape[0]), (0, w - m.shape[1]), (0, 0)), constant_values=255)
-        views = np.full((h, (width_tiles - 2) * tile_px, 3), 255, np.uint8)
-        for k, t in enumerate(tiles):
-            views[:tile_px, k * tile_px:(k + 1) * tile_px] = t
+        m = np.pad(m, ((0, h - m.shape[0]), (0, map_w - m.shape[1]), (0, 0)), constant_values=255)
+        text = np.full((h, TEXT_PX, 3), 255, np.uint8)
         lines = [g.query_id, "d = " + ", ".join(f"{d:.1f}" for d in g.distance_m) + " m"]
         lines += [f"{k} = {v}" for k, v in g.condition.items() if k in ("distance_bin_m", "occluders", "moved",
                                                                          "light_scale")]
-        for i, text in enumerate(lines):
-            cv2.putText(views, text, (6, tile_px + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
-                        cv2.LINE_AA)
-        rows.append(np.concatenate([views, m], axis=1))
+        lines += ["", "top: the agents", f"below: database < {radius:g} m"]
+        for i, line in enumerate(lines):
+            cv2.putText(text, line, (6, 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        rows.append(np.concatenate([text, views, m], axis=1))
     montage = np.concatenate(rows, axis=0)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     write_atomic(out, encode_rgb_png(np.ascontiguousarray(montage)))  # raises on a read-only folder or a full disk

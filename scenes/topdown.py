@@ -18,14 +18,20 @@ from .semantics import BLOCKING, WALL_MOUNTED
 MARGIN_PX = 24
 
 
+LEGEND_FONT = (cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+"""Font face, scale and thickness of the legend lines (the floor levels' shading)."""
+
+
 @dataclass(frozen=True)
 class TopDown:
     """image: (H, W, 3) uint8 RGB. origin_xy_m: world xy of the image's top-left corner... expressed as
-    (xmin, ymax). px_per_m: scale."""
+    (xmin, ymax). px_per_m: scale. legend: (text, u, v) of each legend line, drawn in :data:`LEGEND_FONT`
+    with its baseline's left end at pixel (u, v); the image is grown so that every line fits in it."""
 
     image: np.ndarray
     origin_xy_m: tuple[float, float]
     px_per_m: float
+    legend: tuple[tuple[str, int, int], ...] = ()
 
     def world_to_px(self, xy: np.ndarray) -> np.ndarray:
         """xy: (P, 2) metres -> (P, 2) float (u, v) pixels: u right (+x), v down (-y)."""
@@ -125,8 +131,14 @@ def render_topdown(layout: SceneLayout | None, grid: OccupancyGrid, px_per_m: fl
         cv2.line(img, (uk, v0 - 8), (uk, v0), (20, 20, 20), 1)
     cv2.putText(img, f"{bar_m} m", (u0 + int(bar_m * px_per_m) + 6, v0), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1,
                 cv2.LINE_AA)
-    for text in levels:
-        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
-        cv2.putText(img, text, (max(W - MARGIN_PX - tw, u0 + int(bar_m * px_per_m) + 40), v0),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (20, 20, 20), 1, cv2.LINE_AA)
-    return td
+    legend = []
+    for text in levels:  # beside the scale bar when it fits, else on a line of its own below it
+        (tw, th), base = cv2.getTextSize(text, *LEGEND_FONT)
+        u = max(W - MARGIN_PX - tw, u0 + int(bar_m * px_per_m) + 40)
+        if u + tw > W - 4:  # a narrow map: grow the image down (and right if need be); the origin stays
+            u, v0 = u0, v0 + th + base + 8
+            extra_h, extra_w = max(0, v0 + base + 4 - img.shape[0]), max(0, u + tw + 4 - img.shape[1])
+            img = np.pad(img, ((0, extra_h), (0, extra_w), (0, 0)), constant_values=245)
+        cv2.putText(img, text, (u, v0), LEGEND_FONT[0], LEGEND_FONT[1], (20, 20, 20), LEGEND_FONT[2], cv2.LINE_AA)
+        legend.append((text, int(u), int(v0)))
+    return TopDown(img, td.origin_xy_m, td.px_per_m, tuple(legend))

@@ -6,7 +6,8 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("preview", help="montage of query groups: each agent's view and a top-down map")
+    p = sub.add_parser("preview", help="montage of query groups: each agent's view, the database images nearest "
+                                      "to the ego's, and a top-down map")
     p.add_argument("dir", help="dataset folder")
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--split", default="test")
