@@ -7,6 +7,10 @@ JSON-lines records, and the manifest last, so ``covpr-sim validate OUT`` accepts
 
     python examples/custom_queries.py --out out/custom            # apartment seed 0, 128 px, 20 groups
     python examples/custom_queries.py --tiny --out /tmp/custom    # seconds: 48 px, 3 groups
+    python examples/custom_queries.py --scene my_scan.glb --out out/custom_scan   # a scan (file or folder)
+
+Bad input (an unknown scene, a scan that is no interior, a non-empty --out) is one line ``error: ...`` on
+stderr and exit code 2, as with the project's commands.
 """
 
 from __future__ import annotations
@@ -63,7 +67,8 @@ def place_group(sim, rng: np.random.Generator, db_xy: np.ndarray, tries: int = 2
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scene", default="apartment:0", help="FAMILY:SEED (a procedural scene)")
+    ap.add_argument("--scene", default="apartment:0",
+                    help="FAMILY:SEED (a procedural scene) or a scan: a mesh file or a folder of parts")
     ap.add_argument("--size", type=int, default=128, help="image side, pixels")
     ap.add_argument("--groups", type=int, default=20, help="query groups")
     ap.add_argument("--database", type=int, default=60, help="database frames along the tour")
@@ -73,9 +78,33 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.tiny:
         args.size, args.groups, args.database = 48, 3, 12
+    try:
+        return build(args)
+    except project_errors() as e:  # bad input: one line, exit 2, as the project's commands do
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return 2
 
-    from covpr_sim import Simulator, SimulatorError, __version__
-    from covpr_sim.errors import UsageError
+
+def project_errors() -> tuple[type[BaseException], ...]:
+    """The project's bad-input errors (what ``covpr-sim`` maps to exit 2) and refused file operations."""
+    from covpr_sim.config_loader import ConfigError
+    from covpr_sim.errors import UsageError  # SimulatorError is one
+    from covpr_sim.records import RecordError
+    from scenes.errors import SpecError
+
+    return UsageError, ConfigError, RecordError, SpecError, OSError
+
+
+def one_line(e: BaseException) -> str:
+    if isinstance(e, OSError):
+        from covpr_sim.errors import os_error_line
+
+        return os_error_line(e)
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def build(args: argparse.Namespace) -> int:
+    from covpr_sim import Simulator, __version__
     from covpr_sim.imageio import encode_depth_png, encode_rgb_png
     from covpr_sim.placement.visibility import overlap_fraction
     from covpr_sim.records import (
@@ -91,13 +120,18 @@ def main(argv: list[str] | None = None) -> int:
     from covpr_sim.spec import CameraSpec, DatabaseSpec, DatasetSpec, QueriesSpec, RobotsSpec, ScenesSpec
     from covpr_sim.validate import validate
     from covpr_sim.writer import finish, prepare_output, write_bytes
+    from scenes import FAMILIES
 
     family = args.scene.partition(":")[0]
     # The manifest records a spec: here it describes the format (camera, team, radii) that readers and
-    # `validate` check; the data themselves come from this script, named in `name`.
+    # `validate` check; the data themselves come from this script, named in `name`. A scan is named by its
+    # file or folder name only, so no machine path enters the manifest.
+    scan = family not in FAMILIES
+    scenes_spec = (ScenesSpec(family="mesh", train=0, test=1, meshes=(Path(args.scene).name,)) if scan
+                   else ScenesSpec(family=family, train=0, test=1))
     spec = DatasetSpec(
         name="custom_queries", seed=args.seed, depth=True,
-        scenes=ScenesSpec(family=family, train=0, test=1),
+        scenes=scenes_spec,
         camera=CameraSpec(width=args.size, height=args.size, hfov_deg=90.0, height_m=1.0),
         robots=RobotsSpec(team_size=(TEAM,), radius_m=0.25),
         database=DatabaseSpec(mode="trajectory", spacing_m=0.5),
@@ -106,16 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     out = Path(args.out)
     rng = np.random.default_rng(args.seed)
-    try:
-        prepare_output(out, spec.sha256(), resume=False)
-        sim = Simulator(args.scene, camera=CameraIntrinsics(args.size, args.size, 90.0), robots=TEAM,
-                        seed=args.seed, camera_height_m=spec.camera.height_m, robot_radius_m=spec.robots.radius_m)
-    except (SimulatorError, UsageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):  # before minutes of loading a scan
+        prepare_output(out, spec.sha256(), resume=False)  # refuses it, naming --out
+    sim = Simulator(args.scene, camera=CameraIntrinsics(args.size, args.size, 90.0), robots=TEAM,
+                    seed=args.seed, camera_height_m=spec.camera.height_m, robot_radius_m=spec.robots.radius_m)
     files: dict[str, str] = {}
     sid = sim.scene.scene_id
     with sim:
+        prepare_output(out, spec.sha256(), resume=False)  # the scene loaded: only now create the folder
         write_scene_files(sim.scene, out, files)
         frames = []
         for k, obs in enumerate(tour(sim, rng, args.database, spec.database.spacing_m)):

@@ -5,7 +5,9 @@
     python examples/team_drive.py --tiny --out /tmp/team_drive    # seconds: 48 px, a few steps
 
 Writes ``robot<i>.gif`` (or ``.mp4``) per robot and ``trace.png`` (the map at the end). Uses only the
-public API: ``Simulator``, ``path``, ``follow``, ``observe`` and the scene's free space.
+public API: ``Simulator``, ``path``, ``follow``, ``observe`` and the scene's free space. Bad input (an unknown
+scene, a scan that is no interior) and a file that cannot be written are one line ``error: ...`` on stderr
+and exit code 2, as with the project's commands.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from covpr_sim.errors import UsageError
 
 ROBOT_COLOURS = ((230, 60, 40), (40, 120, 230), (30, 170, 60), (200, 150, 20), (150, 60, 200))  # RGB
 
@@ -63,16 +67,16 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
     bgr = [np.ascontiguousarray(f[..., ::-1]) for f in frames]
     if path.suffix == ".gif":
         if not hasattr(cv2, "imwriteanimation"):
-            sys.exit("error: --format gif needs OpenCV >= 4.11 (cv2.imwriteanimation); use --format mp4")
+            raise UsageError("--format gif needs OpenCV >= 4.11 (cv2.imwriteanimation); use --format mp4")
         anim = cv2.Animation()
         anim.frames, anim.durations = bgr, [int(1000 / fps)] * len(bgr)
         if not cv2.imwriteanimation(str(path), anim):
-            sys.exit(f"error: could not write {path}")
+            raise UsageError(f"--out: could not write {path}")
         return
     h, w = bgr[0].shape[:2]
     out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     if not out.isOpened():
-        sys.exit(f"error: OpenCV cannot write MP4 here ({path}); use --format gif")
+        raise UsageError(f"--format mp4: OpenCV cannot write MP4 here ({path}); use --format gif")
     for f in bgr:
         out.write(f)
     out.release()
@@ -92,19 +96,40 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.tiny:
         args.size, args.steps = 48, min(args.steps, 6)
+    try:
+        return drive(args)
+    except project_errors() as e:  # bad input: one line, exit 2, as the project's commands do
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return 2
 
-    from covpr_sim import Simulator, SimulatorError
+
+def project_errors() -> tuple[type[BaseException], ...]:
+    """The project's bad-input errors (what ``covpr-sim`` maps to exit 2) and refused file operations."""
+    from covpr_sim.config_loader import ConfigError
+    from covpr_sim.errors import UsageError  # SimulatorError is one
+    from covpr_sim.records import RecordError
+    from scenes.errors import SpecError
+
+    return UsageError, ConfigError, RecordError, SpecError, OSError
+
+
+def one_line(e: BaseException) -> str:
+    if isinstance(e, OSError):
+        from covpr_sim.errors import os_error_line
+
+        return os_error_line(e)
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def drive(args: argparse.Namespace) -> int:
+    from covpr_sim import Simulator
     from covpr_sim.records import CameraIntrinsics
     from scenes import render_topdown
 
     out = Path(args.out)
     rng = np.random.default_rng(args.seed)
-    try:
-        sim = Simulator(args.scene, camera=CameraIntrinsics(args.size, args.size, 90.0), robots=args.robots,
-                        seed=args.seed)
-    except SimulatorError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    sim = Simulator(args.scene, camera=CameraIntrinsics(args.size, args.size, 90.0), robots=args.robots,
+                    seed=args.seed)
     out.mkdir(parents=True, exist_ok=True)
     with sim:
         td = render_topdown(sim.scene.layout, sim.free_space)
@@ -139,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
                 break
         for i, fr in enumerate(frames):
             write_video(out / f"robot{i}.{args.format}", fr, fps=5)
-        cv2.imwrite(str(out / "trace.png"), draw_map(td.image, td, traces, sim.poses, -1, td.image.shape[0])[..., ::-1])
+        trace = draw_map(td.image, td, traces, sim.poses, -1, td.image.shape[0])
+        if not cv2.imwrite(str(out / "trace.png"), np.ascontiguousarray(trace[..., ::-1])):
+            raise UsageError(f"--out: could not write {out / 'trace.png'}")
         metres = [float(np.hypot(*np.diff(np.array(t), axis=0).T).sum()) for t in traces]
     print(f"wrote {out}: {len(frames)} robots x {len(frames[0])} frames ({args.format}), driven "
           + ", ".join(f"{m:.1f}" for m in metres) + " m")

@@ -53,6 +53,36 @@ def test_custom_queries_are_a_valid_dataset(tmp_path, cli):
         assert all(1.0 <= d <= 3.0 for d in g.distance_m)
 
 
+@pytest.mark.parametrize("example", ["custom_queries.py", "team_drive.py"])
+def test_examples_give_one_line_and_exit_2_for_a_scan_that_is_no_interior(tmp_path, example):
+    from scan_meshes import ball
+
+    ball().export(tmp_path / "ball.glb")  # a SpecError (ImplausibleFloor), not a SimulatorError
+    out = tmp_path / "out"
+    r = run_example(example, "--tiny", "--scene", str(tmp_path / "ball.glb"), "--out", str(out))
+    err = r.stderr.strip()
+    assert r.returncode == 2 and err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
+    assert "is this an interior scan?" in err and not out.exists()  # nothing created for a failed start
+    (out / "x").parent.mkdir()
+    (out / "x").write_text("")
+    r = run_example("custom_queries.py", "--tiny", "--scene", str(tmp_path / "ball.glb"), "--out", str(out))
+    assert r.returncode == 2 and r.stderr.startswith("error: --out:") and "Traceback" not in r.stderr
+
+
+def test_custom_queries_take_a_scan(tmp_path, cli):
+    from scan_meshes import two_level_hall
+
+    from covpr_sim.records import read_manifest
+
+    two_level_hall().export(tmp_path / "hall.obj")
+    out = tmp_path / "custom"
+    r = run_example("custom_queries.py", "--tiny", "--scene", str(tmp_path / "hall.obj"), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert cli("covpr-sim", "validate", str(out)).returncode == 0  # cameras on the floor under them included
+    scenes = read_manifest(out).spec["scenes"]
+    assert scenes["family"] == "mesh" and scenes["meshes"] == ["hall.obj"]  # no machine path in the manifest
+
+
 def test_simulator_benchmark_writes_its_json(tmp_path):
     out = tmp_path / "fps.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "simulator_fps.py"), "--scene", "apartment:0",
