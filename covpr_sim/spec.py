@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from .config_loader import ConfigError, apply_overrides, from_mapping, load_toml, to_mapping
@@ -342,10 +342,14 @@ class DatasetSpec:
 
 def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> DatasetSpec:
     """Read ``path`` strictly, apply ``--set`` overrides, check every value (mesh files must exist,
-    relative to the spec file's folder). Mesh paths stay as written, so no machine path enters a dataset."""
+    relative to the spec file's folder). Relative mesh paths stay as written; an absolute one is rewritten
+    relative to the spec's folder (:func:`relative_meshes`), so the manifest records no machine path above
+    the folders they share and a spec with relative paths keeps its sha256 and bytes."""
     data = apply_overrides(load_toml(path, "dataset spec"), overrides)
     spec = from_mapping(DatasetSpec, data)
     base = os.path.dirname(os.path.abspath(path))
+    if any(os.path.isabs(p) for m in spec.scenes.meshes for p in ((m,) if isinstance(m, str) else m)):
+        spec = replace(spec, scenes=replace(spec.scenes, meshes=relative_meshes(spec.scenes.meshes, base)))
     for m in spec.scenes.meshes:
         for p in resolve_mesh(base, m):
             _check(os.path.exists(p), "scenes.meshes", "paths of existing mesh files or folders", m)
@@ -401,6 +405,21 @@ def check_scans_disjoint(scenes_spec: ScenesSpec, base_dir: str | os.PathLike) -
                                   f"content (sha256 {digest[:12]}...): {split} results would leak from {other} "
                                   f"(hint: use another scan for {split})")
             hashes.setdefault(digest, (split, shown))
+
+
+def relative_meshes(meshes: Sequence[str | Sequence[str]], base_dir: str | os.PathLike) -> tuple:
+    """``scenes.meshes`` with every absolute path rewritten relative to ``base_dir`` (the spec's folder,
+    ``..`` parts where the scan lies outside it, "/" as separator); relative paths unchanged. A path with no
+    relative form (another drive on Windows) stays absolute."""
+    def rel(p: str) -> str:
+        if not os.path.isabs(p):
+            return p
+        try:
+            return os.path.relpath(p, base_dir).replace(os.sep, "/")
+        except ValueError:
+            return p
+
+    return tuple(rel(m) if isinstance(m, str) else tuple(rel(p) for p in m) for m in meshes)
 
 
 def resolve_mesh(base_dir: str | os.PathLike, mesh: str | Sequence[str]) -> tuple[str, ...]:
