@@ -40,14 +40,14 @@ def _preset(tmp: Path, controls: bool = True) -> Path:
                                 max_distance_m=2.0, **syn)
         write_synthetic_dataset(tmp / "syn_heading", scenes={"test": 1}, queries_per_scene=10, max_collaborators=1,
                                 max_distance_m=1.0, seed=3, **syn)
-        write_synthetic_dataset(tmp / "syn_far", scenes={"train": 3}, queries_per_scene=6, max_collaborators=1,
-                                max_distance_m=3.0, seed=5, **syn)
+        write_synthetic_dataset(tmp / "syn_far", scenes={"train": 3, "val": 1}, queries_per_scene=6,
+                                max_collaborators=1, max_distance_m=3.0, seed=5, **syn)
     text = f"""
 [bench]
 train_config = "smoke"
 seeds = [0]
 fusions = {'["srf", "srf-learned"]' if controls else '["srf"]'}
-methods = ["single", "avg", "reorder", "srf", "srf-cluster"{', "srf-learned"' if controls else ''}]
+methods = ["single", "avg", "reorder", "srf", "srf-cluster"{', "srf-learned", "srf-tau", "srf-range", "srf-consistent"' if controls else ''}]
 equal_training = {str(controls).lower()}
 far_training = {str(controls).lower()}
 gem_fusions = {'["none", "srf"]' if controls else '[]'}
@@ -128,6 +128,13 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
             assert 0.0 <= r["gain@1"]["p_value"] <= 1.0 and len(r["gain@1"]["ci95"]) == 2
     assert res["methods"]["srf"]["trained_with"] == "srf" and res["methods"]["avg"]["trained_with"] == "none"
     assert {"none", "srf", "srf-learned", "none-ft", "srf-far", "gem-none", "gem-srf"} <= set(res["cross_evaluation"])
+    ft, srf = res["training"]["none-ft_s0"], res["training"]["srf_s0"]
+    assert ft["matches"] == "srf" and ft["epochs"] == srf["epochs"]      # equal training: the epochs SRF ran
+    gated = res["gated"]
+    assert set(gated["methods"]) == {"srf-tau", "srf-range", "srf-consistent"}
+    assert set(gated["calibration"]) == {"none_s0"} and "syn" in gated["calibration"]["none_s0"]["source"]
+    assert all(r["fused_by_distance"]["values"] for r in gated["methods"].values())
+    assert "srf-tau" not in res["cross_evaluation"]["srf"]               # gates: on the single-agent model only
     assert set(res["gem"]["methods"]) >= {"gem single", "gem srf"}
     comp = res["compression"]
     assert set(comp["codes"]) == {"fp16", "pca16-int8", "pca16-sign"} and "srf" in comp["recall"]
@@ -199,7 +206,7 @@ def test_rerun_skips_every_stage(killed_and_resumed, capsys):
 
 
 def test_presets_load_and_bad_keys_are_named(tmp_path):
-    for name in ("smoke", "cpu", "paper"):
+    for name in ("smoke", "cpu", "indoor", "paper"):
         p = load_bench_preset(name)
         assert p.bench.seeds and p.datasets.gibson_like.spec == "gibson_like"
     assert load_bench_preset("paper").bench.seeds == (0, 1, 2, 3, 4)

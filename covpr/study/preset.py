@@ -26,7 +26,7 @@ from ..config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_conf
 from ..errors import ConfigError, UsageError
 from ..evaluation.stats import ADJUSTMENTS
 
-BENCH_PRESETS = ("smoke", "cpu", "paper")
+BENCH_PRESETS = ("smoke", "cpu", "indoor", "paper")
 ROLES = ("gibson_like", "sweep", "team", "heading", "control", "gibson_far")
 TEST_ROLES = ("gibson_like", "sweep", "team", "heading", "control")
 """Roles with a test split that the models are evaluated on (``gibson_far`` only trains)."""
@@ -248,7 +248,9 @@ class BenchPreset:
 class RunSpec:
     """One model of a seed: ``label`` (its name in the study), train ``fusion``, the ``init`` label it starts
     from ("" = scratch), the training dataset ``role``, extra ``--set`` overrides, and whether the
-    ``[fusion_training]`` overrides apply."""
+    ``[fusion_training]`` overrides apply. ``match``: the label of the run whose epochs this one trains,
+    exactly (the equal-training control trains as long as the fusion model it controls, which may have
+    stopped early on its plateau)."""
 
     label: str
     fusion: str
@@ -256,6 +258,7 @@ class RunSpec:
     role: str = "gibson_like"
     sets: tuple[str, ...] = ()
     fine_tune: bool = False
+    match: str = ""
 
     def name(self, seed: int) -> str:
         return f"{self.label}_s{seed}"
@@ -277,7 +280,8 @@ def run_specs(preset: BenchPreset) -> list[RunSpec]:
     out = [RunSpec("none", "none")]
     out += [RunSpec(f, f, "none", fine_tune=True) for f in b.fusions]
     if b.equal_training:
-        out.append(RunSpec("none-ft", "none", "none", fine_tune=True))
+        controlled = "srf" if "srf" in b.fusions else (b.fusions[0] if b.fusions else "")
+        out.append(RunSpec("none-ft", "none", "none", fine_tune=True, match=controlled))
     if b.far_training:
         out.append(RunSpec("srf-far", "srf", "none", role="gibson_far", fine_tune=True))
     if b.gem_fusions:
@@ -361,11 +365,16 @@ def flatten_overrides(d: Mapping[str, Any], prefix: str = "") -> list[str]:
     return out
 
 
-def training_config(preset: BenchPreset, spec: RunSpec, seed: int, init_from: str) -> RunConfig:
+def training_config(preset: BenchPreset, spec: RunSpec, seed: int, init_from: str,
+                    match_epochs: int | None = None) -> RunConfig:
+    """The resolved training config of one model; ``match_epochs``: the epochs of the run it matches
+    (``spec.match``), trained exactly (no early stop)."""
     sets = flatten_overrides(preset.training)
     if spec.fine_tune:
         sets += flatten_overrides(preset.fusion_training)
     sets += list(spec.sets)
+    if match_epochs is not None:
+        sets += [f"train.epochs={match_epochs}", "train.patience=0"]
     sets += [f"train.fusion={spec.fusion}", f"train.seed={seed}", f"train.init_from={json.dumps(init_from)}"]
     try:
         return load_config(preset.bench.train_config, sets)

@@ -173,7 +173,8 @@ class Bench:
 
         st = data(train_roles)
         st += [Stage(f"train-{spec.name(s)}", lambda spec=spec, s=s: self._train(spec, s),
-                     needs=tuple(filter(None, (made.get(spec.role), spec.init and f"train-{spec.init}_s{s}"))),
+                     needs=tuple(filter(None, (made.get(spec.role), spec.init and f"train-{spec.init}_s{s}",
+                                               spec.match and f"train-{spec.match}_s{s}"))),
                      where="train") for spec, s in self.runs]
         st += data(test_roles)
         cal = (gate_calibration_role(p),) if any(m in GATED for m in p.methods) else ()
@@ -268,10 +269,13 @@ class Bench:
 
     # --- training -----------------------------------------------------------------------------------
     def _train(self, spec: RunSpec, seed: int) -> dict[str, Any]:
-        from ..training.trainer import CKPT_DIR, train
+        from ..training.trainer import CKPT_DIR, SUMMARY_JSON, train
 
         init = str(self.run_dir(f"{spec.init}_s{seed}") / CKPT_DIR / "best.pt") if spec.init else ""
-        cfg = training_config(self.preset, spec, seed, init)
+        match = None
+        if spec.match:  # the equal-training control: exactly the epochs the controlled fusion model ran
+            match = int(json.loads((self.run_dir(f"{spec.match}_s{seed}") / SUMMARY_JSON).read_text())["epochs_run"])
+        cfg = training_config(self.preset, spec, seed, init, match)
         run = self.run_dir(spec.name(seed))
         resume = (run / CKPT_DIR / "last.pt").is_file()
         if not resume and run.exists():
@@ -282,6 +286,7 @@ class Bench:
         s = train(cfg, self.data_dir(spec.role), run, resume=resume, progress=self.progress)
         init_run = f"{spec.init}_s{seed}" if spec.init else ""
         return {"label": spec.label, "fusion": spec.fusion, "seed": seed, "data": spec.role, "init": spec.init,
+                "matches": spec.match or None,
                 "epochs": s.epochs, "best_epoch": s.best_epoch, "best_val_recall@1": s.best_recall_at_1,
                 "optimizer_steps": optimizer_steps(run), "stop_reason": s.stop_reason,
                 "image_size": cfg.data.image_size, "weights": cfg.model.weights, "precision": cfg.train.precision,
