@@ -289,6 +289,11 @@ def load_config(source: str | Path, overrides: Sequence[str] = ()) -> RunConfig:
     if not path.is_file() and str(source) in PRESETS:
         path = preset_path(str(source))
     if not path.is_file():
+        from covpr_sim.errors import why_missing
+
+        why = why_missing(path)
+        if why is not None and not why.startswith("no such"):  # a symbolic-link loop, no permission
+            raise ConfigError(f"{source}: {why}")
         raise ConfigError(f"{source}: no such config file (or preset: {', '.join(PRESETS)})")
     try:
         data = config_loader.load_toml(path, "training config")

@@ -28,10 +28,57 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as _toml  # type: ignore[no-redef]
 
 MAX_CONFIG_BYTES = 1 << 20  # a config, spec or preset is a few KB; a bigger file is not one
+MAX_NESTING = 32
+"""Deepest nesting of tables and arrays in a config, spec, preset or ``--set`` value (ours nest 4 deep); a
+deeper one is refused with this limit named, never parsed into a RecursionError."""
+MAX_SET_VALUE_CHARS = 10_000
+"""Longest ``--set key=value`` (characters): a method list or a path is well under this."""
 
 
 class ConfigError(ValueError):
     """A bad config or spec value; the message names the key (``a.b``) and what is allowed."""
+
+
+def nesting_depth(value: Any, limit: int = MAX_NESTING) -> int:
+    """How deeply tables and arrays nest in plain data (a scalar: 0, ``[[1]]``: 2), counted without
+    recursion; the count stops once past ``limit``."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, Mapping):
+            children = v.values()
+        elif isinstance(v, (list, tuple)):
+            children = v
+        else:
+            continue
+        deepest = max(deepest, d + 1)
+        if deepest > limit:
+            return deepest
+        stack.extend((c, d + 1) for c in children)
+    return deepest
+
+
+def check_nesting(value: Any, where: str) -> None:
+    """ConfigError naming ``where`` when tables and arrays nest deeper than :data:`MAX_NESTING`."""
+    if nesting_depth(value) > MAX_NESTING:
+        raise ConfigError(_too_deep(where))
+
+
+def _too_deep(where: str) -> str:
+    return f"{where}: tables and arrays nest deeper than {MAX_NESTING} levels (at most {MAX_NESTING} allowed)"
+
+
+def parse_toml(text: str, where: str) -> dict[str, Any]:
+    """TOML text -> data, its nesting checked (:func:`check_nesting`); malformed or too deeply nested text is
+    a ConfigError naming ``where``."""
+    try:
+        data = _toml.loads(text)
+    except _toml.TOMLDecodeError as e:
+        raise ConfigError(f"{where}: not valid TOML ({e})") from None
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise ConfigError(_too_deep(where)) from None
+    check_nesting(data, where)
+    return data
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:
@@ -130,10 +177,16 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
             raise ConfigError(f"--set: expected key=value, got {item!r}")
         key, raw = item.split("=", 1)
         key = key.strip()
+        if len(item) > MAX_SET_VALUE_CHARS:
+            raise ConfigError(f"--set {key[:60]}: {len(item)} characters; a --set key=value is at most "
+                              f"{MAX_SET_VALUE_CHARS} characters")
         try:
             value = _toml.loads(f"v = {raw}")["v"]
         except _toml.TOMLDecodeError:
             value = raw
+        except RecursionError:
+            raise ConfigError(_too_deep(f"--set {key}")) from None
+        check_nesting(value, f"--set {key}")
         node = out
         parts = key.split(".")
         for p in parts[:-1]:
@@ -152,8 +205,10 @@ def read_text_file(path: str | os.PathLike, what: str = "config") -> str:
     try:
         if p.is_dir():
             raise ConfigError(f"{path}: is a folder, expected a {what} file (TOML)")
-        if not p.exists():
-            raise ConfigError(f"{path}: no such file")
+        if not p.exists():  # a symbolic-link loop is no "no such file": say why it cannot be opened
+            from .errors import why_missing
+
+            raise ConfigError(f"{path}: {why_missing(p) or 'no such file'}")
         if not p.is_file():
             raise ConfigError(f"{path}: not a regular file, expected a {what} file (TOML)")
         if p.stat().st_size > MAX_CONFIG_BYTES:
@@ -169,11 +224,7 @@ def read_text_file(path: str | os.PathLike, what: str = "config") -> str:
 
 def load_toml(path: str | os.PathLike, what: str = "config") -> dict[str, Any]:
     """Read a TOML file through :func:`read_text_file`; malformed TOML is a ConfigError naming the file."""
-    text = read_text_file(path, what)
-    try:
-        return _toml.loads(text)
-    except _toml.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    return parse_toml(read_text_file(path, what), str(path))
 
 
 def dumps_toml(data: Mapping[str, Any]) -> str:

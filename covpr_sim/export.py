@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 
 from .errors import UsageError
-from .imageio import encode_jpeg, write_file
+from .imageio import encode_jpeg, imread, write_file
 from .records import Frame, read_manifest, read_split, resolve_in
 
 SCENE_OFFSET_M = 10_000.0
@@ -53,7 +53,7 @@ def export(root: str | os.PathLike, out: str | os.PathLike, fmt: str = "vg", for
             folder = out / "images" / split / kind
             folder.mkdir(parents=True, exist_ok=True)
             for f in frames:
-                img = cv2.imread(str(resolve_in(root, f.rgb)), cv2.IMREAD_COLOR)
+                img = imread(resolve_in(root, f.rgb), cv2.IMREAD_COLOR)
                 if img is None:
                     raise UsageError(f"{f.rgb}: does not decode; run covpr-sim validate")
                 write_file(folder / vg_name(f, scene_index[f.scene_id]), encode_jpeg(img, 95))  # raises on failure

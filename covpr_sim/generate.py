@@ -307,7 +307,12 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, resume: bool, mesh_bas
     data = spec.to_data()
     from tqdm import tqdm
 
-    pool = open_pool(executor, workers, out, address)
+    try:
+        pool = open_pool(executor, workers, out, address)
+    except BaseException:  # no Ray cluster at --address, workers that cannot start: nothing was built yet
+        if fresh:
+            _remove_new_output(out, existed)
+        raise
     scenes = scene_units(spec)
     results: dict[str, dict] = {}
     db_of: dict[str, list[dict]] = {}

@@ -7,7 +7,10 @@ disk) raises an OSError naming the file, never a silent ``False`` as ``cv2.imwri
 
 from __future__ import annotations
 
+import contextlib
 import os
+import threading
+from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -58,8 +61,10 @@ def encode_jpeg(bgr: np.ndarray, quality: int = 95) -> bytes:
 
 def write_file(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` (parent folders created); an error raises OSError naming the path."""
+    from .errors import naming
+
     os.makedirs(os.path.dirname(os.fspath(path)) or ".", exist_ok=True)
-    with open(path, "wb") as f:
+    with naming(path), open(path, "wb") as f:
         f.write(data)
 
 
@@ -72,9 +77,46 @@ def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray) -> None:
     write_file(path, encode_depth_png(depth_m))
 
 
+_quiet_lock = threading.Lock()
+_quiet_users = [0, 0]  # callers inside quiet_opencv(), the log level to restore
+
+
+@contextlib.contextmanager
+def quiet_opencv() -> Iterator[None]:
+    """OpenCV's own log lines off inside the block (``[ WARN:0@..] ... imread_(...): can't open/read file``,
+    ``[ERROR:0@..] ... readHeader``): readers give their own one-line error instead."""
+    from cv2.utils import logging as cvlog
+
+    with _quiet_lock:
+        if _quiet_users[0] == 0:
+            _quiet_users[1] = cvlog.getLogLevel()
+            cvlog.setLogLevel(cvlog.LOG_LEVEL_SILENT)
+        _quiet_users[0] += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet_users[0] -= 1
+            if _quiet_users[0] == 0:
+                cvlog.setLogLevel(_quiet_users[1])
+
+
+def imread(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray | None:
+    """``cv2.imread`` without OpenCV's log lines on stderr: the decoded image, or None when the file is
+    missing, unreadable or does not decode (the caller names the file in its own error)."""
+    try:
+        data = np.fromfile(os.fspath(path), np.uint8)
+    except OSError:
+        return None
+    if data.size == 0:
+        return None
+    with quiet_opencv():
+        return cv2.imdecode(data, flags)
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """(H, W, 3) uint8 RGB; raises ValueError if the file does not decode."""
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError(f"{path}: not a readable image")
     return np.ascontiguousarray(img[..., ::-1])
@@ -82,7 +124,7 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
 
 def read_depth(path: str | os.PathLike) -> np.ndarray:
     """(H, W) float32 metres, 0 = no hit."""
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None or img.dtype != np.uint16 or img.ndim != 2:
         raise ValueError(f"{path}: not a 16-bit single-channel depth PNG")
     return img.astype(np.float32) / 1000.0

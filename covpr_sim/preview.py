@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from .errors import UsageError
-from .imageio import encode_rgb_png
+from .imageio import encode_rgb_png, imread
 from .records import (
     FREE_SPACE_NPZ,
     SCENE_JSON,
@@ -60,7 +60,7 @@ def nearest_database(frames, ego, radius_m: float, n: int = DATABASE_TILES) -> l
 
 
 def _tile(root: Path, rel: str, tile_px: int, color, label: str) -> np.ndarray:
-    img = cv2.imread(str(resolve_in(root, rel)), cv2.IMREAD_COLOR)
+    img = imread(resolve_in(root, rel), cv2.IMREAD_COLOR)  # no OpenCV WARN line before the error
     if img is None:
         raise RecordError(f"{rel}: missing or does not decode; run covpr-sim validate")
     tile = cv2.resize(img[..., ::-1], (tile_px, tile_px), interpolation=cv2.INTER_NEAREST)

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from .errors import naming
+
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
 
@@ -396,7 +398,7 @@ def dumps(obj: Any) -> str:
 
 
 def write_jsonl(path: str | os.PathLike, records: Iterable[Frame | QueryGroup]) -> None:
-    with open(path, "w", encoding="utf-8", newline="\n") as f:
+    with naming(path), open(path, "w", encoding="utf-8", newline="\n") as f:
         for r in records:
             f.write(dumps(r.to_dict()) + "\n")
 
@@ -411,6 +413,8 @@ def iter_jsonl(path: str | os.PathLike, cls: type[Frame] | type[QueryGroup]) -> 
                 yield cls.from_dict(json.loads(line))
             except (json.JSONDecodeError, RecordError, TypeError) as e:
                 raise RecordError(f"{path}:{lineno}: {e}") from None
+            except RecursionError:
+                raise RecordError(f"{path}:{lineno}: nested too deeply") from None
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -423,11 +427,11 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
     """Write to a temporary sibling, fsync, then rename: readers never see a half-written file, and a failed
-    write removes its temporary file."""
+    write removes its temporary file (its OSError names ``path``, a full disk's too)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with open(tmp, "wb") as f:
+        with naming(path), open(tmp, "wb") as f:
             f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
@@ -459,12 +463,24 @@ def read_manifest_with_sha256(root: str | os.PathLike) -> tuple[Manifest, str]:
     """The checked manifest and the sha256 of its bytes (what identifies a dataset, e.g. for a training run)."""
     path = Path(root) / MANIFEST_FILE
     if not path.is_file():
+        from .errors import why_missing
+
+        why = why_missing(path)
+        if why is not None and not why.startswith("no such"):  # ELOOP, EACCES: not a missing dataset
+            raise RecordError(f"{path}: {why}")
         raise RecordError(f"{root}: no {MANIFEST_FILE}; the dataset is missing or incomplete")
     try:
         raw = path.read_bytes()
         data = json.loads(raw.decode("utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RecordError(f"{path}: unreadable manifest ({e})") from None
+    except RecursionError:  # arrays or objects nested thousands deep: no manifest this writer wrote
+        data = None
+    from .config_loader import MAX_NESTING, nesting_depth
+
+    if data is None or nesting_depth(data, MAX_NESTING + 1) > MAX_NESTING + 1:  # the spec inside nests as a spec may
+        raise RecordError(f"{path}: unreadable manifest (arrays and objects nest deeper than {MAX_NESTING + 1} "
+                          "levels)")
     try:
         return Manifest.from_dict(data), hashlib.sha256(raw).hexdigest()
     except (RecordError, TypeError) as e:

@@ -20,7 +20,29 @@ import multiprocessing as mp
 from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol
+
+from .errors import UsageError
+
+
+class WorkerDied(UsageError):
+    """A worker process (``--workers N``) or the Ray cluster (``--executor ray``) died under a unit: not bad
+    input, but reported the same way (one line naming the unit, exit 2). The units finished before it are
+    kept, so ``--resume`` continues from them."""
+
+
+def _lost(e: BaseException, u: Task, w: int, n: int) -> WorkerDied | None:
+    """The one-line error for a unit whose worker died, or None for the unit's own exception."""
+    if isinstance(e, BrokenProcessPool):
+        return WorkerDied(f"--workers: worker process {w + 1} of {n} died while running unit {u.unit_id} (killed, "
+                          "or out of memory?); rerun with --resume to continue from the units already done")
+    mod = type(e).__module__ or ""
+    if mod == "ray" or mod.startswith("ray."):  # LocalRayletDiedError, WorkerCrashedError, RaySystemError...
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        return WorkerDied(f"--executor ray: the cluster lost unit {u.unit_id} ({type(e).__name__}"
+                          f"{': ' + first if first else ''}); rerun with --resume once the cluster is up")
+    return None
 
 
 class Task(Protocol):
@@ -120,8 +142,14 @@ def run_affine(
         while running:
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in finished:
-                _, u = running.pop(f)
-                r = f.result()
+                w, u = running.pop(f)
+                try:
+                    r = f.result()
+                except BaseException as e:
+                    lost = _lost(e, u, w, n)
+                    if lost is None:
+                        raise
+                    raise lost from None
                 done(u, r)
                 add(follow_ups(u, r))
             feed()

@@ -88,7 +88,9 @@ def validate(root: str | os.PathLike, check_images: bool = True) -> list[str]:
             return None
         import cv2
 
-        img = cv2.imread(str(root / rel), cv2.IMREAD_UNCHANGED)
+        from .imageio import imread
+
+        img = imread(root / rel, cv2.IMREAD_UNCHANGED)
         if img is None:
             return f"{rel}: does not decode as an image"
         want = (intr.height, intr.width) if depth else (intr.height, intr.width, 3)

@@ -29,7 +29,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from .errors import UsageError
+from .errors import UsageError, naming
 from .records import (
     DATABASE_JSONL,
     MANIFEST_FILE,
@@ -148,7 +148,7 @@ def write_bytes(out: Path, rel: str, data: bytes, hashes: dict[str, str]) -> Non
     """Write one dataset file and record its sha256 (computed from memory, not re-read)."""
     p = out / rel
     p.parent.mkdir(parents=True, exist_ok=True)
-    with open(p, "wb") as f:
+    with naming(p), open(p, "wb") as f:
         f.write(data)
     hashes[rel] = hashlib.sha256(data).hexdigest()
 

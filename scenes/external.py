@@ -17,6 +17,7 @@ point lights under the ceiling by the rule of procedural rooms.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -31,7 +32,7 @@ from .frames import UP_AXES, up_to_world
 from .free_space import OccupancyGrid
 from .layout import Light
 from .lights import kelvin_to_rgb
-from .walkable import MAX_STEP_M, ImplausibleFloor, Walkable, analyse_walkable
+from .walkable import MAX_STEP_M, ImplausibleFloor, Walkable, analyse_walkable, check_coordinates
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 UNDECODABLE = {"KHR_texture_basisu": "KTX2/Basis Universal textures",
@@ -131,7 +132,12 @@ def mesh_files(sources: str | os.PathLike | list | tuple) -> tuple[str, ...]:
                 raise SpecError(f"mesh: {p!r} has an unsupported suffix; allowed: {', '.join(MESH_SUFFIXES)}")
             out.append(p)
         else:
-            raise SpecError(f"mesh: no such file or folder {p!r}")
+            try:
+                os.stat(p)
+                why = "no such file or folder"
+            except OSError as e:  # ELOOP (a symbolic-link loop), EACCES: say so, not "no such file"
+                why = "no such file or folder" if e.errno == errno.ENOENT else (e.strerror or "cannot open").lower()
+            raise SpecError(f"mesh: {why} {p!r}")
     for p in out:
         if os.path.getsize(p) == 0:
             raise SpecError(f"mesh: {p!r} is empty (0 bytes; hint: an export or copy that did not finish?)")
@@ -187,6 +193,7 @@ def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
     Node names are ``<part>/<node>`` with the part's file name, so parts never clash."""
     files = mesh_files(sources)
     scene = trimesh.Scene()
+    corners = []
     for k, path in enumerate(files):
         part = _read_one(path)
         tag = os.path.basename(path) if len(files) == 1 else f"{k:03d}_{os.path.basename(path)}"
@@ -194,11 +201,21 @@ def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
             transform, name = part.graph[node]
             g = part.geometry[name]
             if isinstance(g, trimesh.Trimesh) and len(g.faces):
-                scene.add_geometry(g, node_name=f"{tag}/{node}", geom_name=f"{tag}/{name}",
-                                   transform=np.asarray(transform, dtype=np.float64))
+                transform = np.asarray(transform, dtype=np.float64)
+                v = np.asarray(g.vertices, dtype=np.float64)
+                # finite vertices and a bounded extent before anything sizes a grid by them (walkable.py)
+                check_coordinates(v, repr(path))
+                if not np.isfinite(transform).all():
+                    raise SpecError(f"mesh: {path!r}: node {node!r} has a NaN or infinite transform")
+                box = np.array([[x, y, z] for x in g.bounds[:, 0] for y in g.bounds[:, 1] for z in g.bounds[:, 2]])
+                corners.append(box @ transform[:3, :3].T + transform[:3, 3])
+                check_coordinates(corners[-1], f"{path!r} (node {node!r}, placed by its transform)")
+                scene.add_geometry(g, node_name=f"{tag}/{node}", geom_name=f"{tag}/{name}", transform=transform)
     if not scene.geometry:
         raise SpecError(f"mesh: {', '.join(map(repr, files))} {'has' if len(files) == 1 else 'have'} no triangles "
                         "(only points, lines or empty meshes; a scan needs its surfaces as triangles)")
+    if len(files) > 1:
+        check_coordinates(np.concatenate(corners), f"{files[0]!r} (+{len(files) - 1} parts)")
     return scene, files
 
 

@@ -72,6 +72,14 @@ STEP_TOLERANCE_M = 1e-3
 """Heights within this of ``max_step_m`` still join (metres): a riser of exactly the limit must not fall on
 either side by float rounding (a GLB's float32 vertices and an OBJ's decimal text of one mesh did, and gave
 318 vs 411 m^2 of floor)."""
+MAX_EXTENT_M = 500.0
+"""Largest side of a scan's bounding box (metres, along each axis). Indoor scans span tens of metres (a
+Gibson or Matterport building under 100 m); a scan in millimetres or centimetres, or scaled by mistake (a 6 m
+room at 1e6 would need a 3.46 TiB floor raster), is refused with this limit named instead of exhausting
+memory or overflowing float32."""
+MAX_GRID_CELLS = 40_000_000
+"""Most cells of the floor grid (extent over ``resolution_m``, both axes): 200 m x 200 m at 3 cm; the
+analysis holds a few arrays of this size (about 320 MB each at float64)."""
 
 
 SUMMARY_DROPPED = 4
@@ -104,6 +112,25 @@ class ImplausibleFloor(SpecError):
 
     def __reduce__(self):  # worker processes send it back pickled
         return ImplausibleFloor, (self.reason, self.axes, self.style)
+
+
+def check_coordinates(points: np.ndarray, name: str = "mesh") -> None:
+    """SpecError naming ``name`` unless every coordinate of ``points`` (..., 3) is finite and the bounding box
+    spans at most ``MAX_EXTENT_M`` along each axis."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise SpecError(f"mesh: {name}: {int(bad.sum())} vertices have a NaN or infinite coordinate (the first: "
+                        f"vertex {k} = {tuple(float(v) for v in p[k])}); every coordinate must be a finite number of "
+                        "metres")
+    ext = p.max(axis=0) - p.min(axis=0)
+    if not (ext <= MAX_EXTENT_M).all():
+        raise SpecError(f"mesh: {name}: spans {' x '.join(f'{v:.4g}' for v in ext)} m; a scan may span at most "
+                        f"{MAX_EXTENT_M:g} m along each axis (hint: is it in millimetres or centimetres? scale it to "
+                        "metres)")
 
 
 @dataclass(frozen=True)
@@ -374,7 +401,9 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     res = float(resolution_m)
     # one mesh, one floor: coordinates at 0.1 mm, so float32 (GLB) and decimal text (OBJ) of the same
     # vertices land on the same side of every cell boundary and height limit
-    tris = np.round(np.asarray(tris, dtype=np.float64), COORD_DECIMALS)
+    tris = np.asarray(tris, dtype=np.float64)
+    check_coordinates(tris, name)
+    tris = np.round(tris, COORD_DECIMALS)
     nz, area = _normals(tris)
     up = nz > NORMAL_UP
     if not up.any():
@@ -383,6 +412,9 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     lo_xyz, hi_xyz = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
     origin = np.array([lo_xyz[0] - 2 * res, lo_xyz[1] - 2 * res])
     shape = (int(np.ceil((hi_xyz[1] - lo_xyz[1]) / res)) + 4, int(np.ceil((hi_xyz[0] - lo_xyz[0]) / res)) + 4)
+    if shape[0] * shape[1] > MAX_GRID_CELLS:
+        raise SpecError(f"mesh: {name}: a floor grid of {shape[1]} x {shape[0]} cells at resolution_m = {res:g} m "
+                        f"exceeds {MAX_GRID_CELLS:,} cells; use a coarser resolution or a smaller scan")
     g = _Grid(origin, res, shape)
     spacing = 0.5 * res
     z0 = float(lo_xyz[2]) - 1.0

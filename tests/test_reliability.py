@@ -386,9 +386,8 @@ def test_checkpoint_write_on_a_full_disk_leaves_no_temp_file(tmp_path, monkeypat
     from covpr.models.placenet import build_placenet
     from covpr.training import checkpoint as C
 
-    def full(obj, f, *a, **k):
-        with open(f, "wb") as fh:
-            fh.write(b"x" * 100)
+    def full(obj, f, *a, **k):  # save_checkpoint hands torch.save the open temporary file
+        f.write(b"x" * 100)
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(C.torch, "save", full)

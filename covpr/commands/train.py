@@ -27,7 +27,8 @@ def _check_resume(args: argparse.Namespace) -> None:
 
     last = Path(args.out) / CKPT_DIR / "last.pt"
     if not last.is_file():
-        raise UsageError(f"--resume: no {last} to continue from")
+        raise UsageError(f"--resume: no {last} to continue from (a run killed before its first epoch ended has "
+                         "none: rerun without --resume to start it over)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from ..config import load_config
     from ..models.placenet import resolve_device
     from ..training.distributed import init_from_env
-    from ..training.trainer import CKPT_DIR, train
+    from ..training.trainer import CKPT_DIR, killed_before_first_epoch, train
     from ._common import load_naming_set, writer_lock
 
     if args.resume and args.force:
@@ -51,8 +52,9 @@ def run(args: argparse.Namespace) -> int:
                 s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
         else:
             # rank 0 owns the output folder: a failure before the first epoch removes what it created
-            folder = output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file()) \
-                if dist.is_main else contextlib.nullcontext()
+            # a run killed before its first last.pt (in epoch 1's checkpoint writes) is taken over without --force
+            folder = output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file(),
+                                   restart=killed_before_first_epoch) if dist.is_main else contextlib.nullcontext()
             with folder:
                 s = train(cfg, args.data, args.out, progress=progress, dist=dist)
     except BaseException:

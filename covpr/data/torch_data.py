@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import torch
 
+from covpr_sim.imageio import imread
 from covpr_sim.records import RecordError
 
 from ..config import check_fits
@@ -22,7 +23,7 @@ from .reader import DatasetSplit
 
 def decode_rgb(path: Path, size: int) -> np.ndarray:
     """One RGB PNG -> (size, size, 3) uint8."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise RecordError(f"{path}: missing or not a readable image")
     if img.shape[0] != size or img.shape[1] != size:

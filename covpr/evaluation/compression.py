@@ -83,8 +83,9 @@ def parse_share(text: str, flag: str = "--share") -> ShareSpec:
     if m is None or code not in CODES:
         raise UsageError(f"{flag}: cannot read {text!r}; expected {GRAMMAR}")
     dim = m.group("dim")
-    if dim is not None and int(dim) <= 0:
-        raise UsageError(f"{flag}: {text!r}: the PCA dimension must be > 0")
+    if dim is not None and (len(dim.lstrip("0")) > 7 or int(dim) <= 0):  # int() of 4,300+ digits raises
+        raise UsageError(f"{flag}: {text[:40]!r}{'...' if len(text) > 40 else ''}: the PCA dimension must be an "
+                         "integer in 1..9999999")
     return ShareSpec(t, None if dim is None else int(dim), code, bool(m.group("ego")))
 
 

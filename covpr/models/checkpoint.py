@@ -3,7 +3,8 @@ training state. Evaluation and training both read checkpoints through this modul
 trainer's job (:mod:`covpr.training.checkpoint`).
 
 Loaded with ``torch.load(..., weights_only=True)`` only (no pickled code runs), then every field is checked
-before use, so a crafted or damaged file is a :class:`~covpr.errors.CheckpointError` naming the field. Layout::
+before use (weights must be finite), so a crafted, damaged or diverged file is a
+:class:`~covpr.errors.CheckpointError` naming the field. Layout::
 
     {"kind": "covpr-checkpoint", "version": 1, "config": {section: {key: value}}, "model": state_dict,
      "epoch": completed epochs, "best_recall": float, "best_epoch": int, "history": [...],
@@ -91,7 +92,10 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Read and check a checkpoint; any problem is a CheckpointError naming the file and the field."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+        from covpr_sim.errors import why_missing
+
+        why = why_missing(path)
+        raise CheckpointError(f"{path}: {'no such checkpoint file' if why is None or why.startswith('no such') else why}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated, foreign or malicious file: torch's many error types
@@ -110,6 +114,10 @@ def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
     if not isinstance(model, Mapping) or not model or not all(
             isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in model.items()):
         raise CheckpointError(f"{path}: model must be a non-empty table of named tensors")
+    bad = [k for k, v in model.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:  # a diverged run's weights: every descriptor would be NaN and every recall 0
+        raise CheckpointError(f"{path}: weights {bad[0]!r}{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''} "
+                              "hold NaN or infinite values (a diverged run?); use an earlier epoch's checkpoint")
     epoch = _int(path, data, "epoch", 0)
     best_epoch = _int(path, data, "best_epoch", -1)
     best = data.get("best_recall")

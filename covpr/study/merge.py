@@ -41,7 +41,7 @@ from .layout import (
     VERSION,
 )
 from .per_query import Study, sha256_file
-from .preset import DEFAULT_ENDPOINTS, Endpoint
+from .preset import DEFAULT_ENDPOINTS, BenchPreset, Endpoint
 
 
 def regime_of(metas: Sequence[Mapping[str, Any]]) -> Regime:
@@ -185,6 +185,48 @@ def _check_meta(meta: Mapping[str, Any], where: str) -> None:
     for role, d in meta["datasets"].items():
         if not isinstance(d, dict) or "spec_sha256" not in d or "test" not in d:
             raise UsageError(f"{where}: dataset {role!r} lacks spec_sha256 or test")
+        if not isinstance(d["spec_sha256"], str) or not isinstance(d["test"], bool) or (
+                d["test"] and not isinstance(d.get("groups_sha256"), str)):
+            raise UsageError(f"{where}: dataset {role!r}: spec_sha256 (and groups_sha256 of a test dataset) must be "
+                             "strings, test true or false")
+    # what the analysis and the report read, with the types they read it as: a crafted or damaged study.json
+    # is one line naming the field, never a KeyError or TypeError from deep inside the report
+    if not meta["ks"] or not all(_count(k, 1) for k in meta["ks"]):
+        raise UsageError(f"{where}: ks must be a non-empty list of integers >= 1, got {meta['ks'][:5]}")
+    if not meta["methods"] or not all(isinstance(m, str) for m in meta["methods"]):
+        raise UsageError(f"{where}: methods must be a non-empty list of method names")
+    if not isinstance(meta["preset_resolved"].get("bench"), dict):
+        raise UsageError(f"{where}: preset_resolved.bench: expected the resolved preset's bench table")
+    try:
+        from_mapping(BenchPreset, meta["preset_resolved"], "preset_resolved")
+    except (RecordsConfigError, UsageError) as e:
+        raise UsageError(f"{where}: {str(e).splitlines()[0]}") from None
+    for key in ("single_epochs", "fine_tune_epochs"):
+        if not _count(meta["training_schedule"].get(key), 0):
+            raise UsageError(f"{where}: training_schedule.{key} must be an integer >= 0")
+    if meta.get("regime") is not None and not isinstance(meta["regime"], dict):
+        raise UsageError(f"{where}: regime must be a table")
+    if meta.get("descriptor_dim") is not None and not _count(meta["descriptor_dim"], 0):
+        raise UsageError(f"{where}: descriptor_dim must be an integer >= 0")
+    for name, st in meta["stages"].items():
+        if not isinstance(st, dict) or not isinstance(st.get("wall_s"), (int, float)) or isinstance(st["wall_s"], bool):
+            raise UsageError(f"{where}: stage {name!r} must be a table with its wall_s (seconds)")
+
+
+def _count(v: Any, low: int) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= low
+
+
+def _report_of(where: str, out: Path, metas: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """:func:`finish_report` on study.json documents read from files: a structure the checks above let through
+    but the analysis cannot use is still one line naming them."""
+    try:
+        return finish_report(out, metas)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        if isinstance(e, UsageError):
+            raise
+        raise UsageError(f"{where}: the runs' {STUDY_JSON} do not hold what the report needs ({type(e).__name__}: "
+                         f"{str(e)[:120]})") from None
 
 
 def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
@@ -202,7 +244,7 @@ def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
     docs = [_read_json(p, "bench rebuild: ") for p in metas]
     for p, m in zip(metas, docs, strict=True):
         _check_meta(m, f"bench rebuild: {p}")
-    doc = finish_report(folder, docs)
+    doc = _report_of(f"bench rebuild: {folder}", folder, docs)
     if readme is not None:
         try:
             text = replace_readme_block(readme.read_text(encoding="utf-8"), folder.as_posix(), readme_summary(doc))
@@ -274,6 +316,19 @@ def _write_merge(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: 
         if not force:
             raise UsageError(f"--out: {out} is not empty; pass --force to overwrite")
         shutil.rmtree(out) if out.is_dir() else out.unlink()
+    existed = out.is_dir()  # empty here
+    try:
+        return _merge_into(runs, metas, out)
+    except BaseException:  # a merge refused while writing leaves nothing: the rerun needs no --force
+        if existed:
+            for p in list(out.iterdir()):
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink()
+        else:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _merge_into(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: Path) -> Path:
     pq = out / PER_QUERY_DIR
     pq.mkdir(parents=True, exist_ok=True)
     for f in sorted((runs[0] / PER_QUERY_DIR).glob(GROUPS_FILE.format(role="*"))):
@@ -287,7 +342,7 @@ def _write_merge(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: 
     for i, m in enumerate(metas):
         write_atomic(out / RUNS_DIR / f"study_{i}.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
     _copy_grids(runs, out)
-    finish_report(out, metas)
+    _report_of("bench merge", out, metas)
     return out / REPORT_MD
 
 

@@ -61,6 +61,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from covpr_sim.errors import naming
 from covpr_sim.records import write_atomic
 
 from ..config import RunConfig, dump_toml
@@ -107,6 +108,52 @@ class TrainSummary:
     images_per_s: float
     stop_reason: str = "max_epochs"
     """Why training stopped: "plateau" (train.patience) or "max_epochs"."""
+
+
+def killed_before_first_epoch(run_dir: Path) -> bool:
+    """``run_dir`` holds only what a run writes before its first ``last.pt``: ``config.toml`` and ``log.jsonl``,
+    perhaps ``checkpoints/`` with ``epoch_001.pt``, ``best.pt`` and temporary files, and the validation
+    results. That is a run killed during its first epoch (its checkpoint writes included): nothing to resume,
+    so a new run (``covpr train`` without ``--force``) takes the folder over."""
+    from ..evaluation.evaluate import METRICS_JSON, METRICS_MD, PER_QUERY_JSONL
+
+    names = {p.name for p in run_dir.iterdir()}
+    if not {"config.toml", LOG_JSONL} <= names or not names <= {"config.toml", LOG_JSONL, SUMMARY_JSON, CKPT_DIR,
+                                                               METRICS_JSON, METRICS_MD, PER_QUERY_JSONL}:
+        return False
+    ck = run_dir / CKPT_DIR
+    if ck.is_symlink() or (ck.exists() and not ck.is_dir()):
+        return False
+    first = {EPOCH_CKPT.format(epoch=1), "best.pt"}
+    return not ck.exists() or all(p.is_file() and not p.is_symlink() and (p.name in first or p.name.endswith(".pt.tmp"))
+                                  for p in ck.iterdir())
+
+
+def read_log(path: Path) -> list[tuple[dict[str, Any], str]]:
+    """(record, line) of every line of a run's ``log.jsonl``. A torn last line (what a kill or a full disk
+    leaves in the middle of a write) is dropped; any other line that is not a JSON object is a
+    CheckpointError naming the file and line."""
+    if not path.is_file():
+        return []
+    lines = path.read_text(encoding="utf-8", errors="replace").split("\n")
+    out = []
+    for i, ln in enumerate(lines):
+        if not ln.strip():
+            continue
+        try:
+            rec = json.loads(ln)
+        except (ValueError, RecursionError):
+            rec = None
+        if not isinstance(rec, dict):
+            if all(not x.strip() for x in lines[i + 1:]):
+                break  # the torn last line
+            raise CheckpointError(f"{path}: line {i + 1} is not a JSON object; the log is damaged (start a new run "
+                                  "or remove the line)")
+        epoch = rec.get("epoch", 0)
+        if isinstance(epoch, bool) or not isinstance(epoch, int):
+            raise CheckpointError(f"{path}: line {i + 1}: epoch must be an integer, got {epoch!r}")
+        out.append((rec, ln))
+    return out
 
 
 def eval_method_for(fusion: str) -> str:
@@ -218,7 +265,7 @@ class Trainer:
             if dist.is_main:
                 self.ckpt_dir.mkdir(parents=True, exist_ok=True)
                 write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
-                (self.run_dir / LOG_JSONL).write_text("")
+                write_atomic(self.run_dir / LOG_JSONL, "")
             self._log({"event": "start", "threads": self.threads, "torch": torch.__version__,
                        "bf16_native": native_bf16(self.device)})
             if t.init_from:
@@ -273,14 +320,29 @@ class Trainer:
         self.hardest = st["hardest"].numpy().copy()
         if self.hardest.shape != (len(self.targets), self.cfg.train.num_negatives):
             raise CheckpointError(f"{path}: mining state does not match this dataset's training queries")
+        ndb = len(self.train_split.database)
+        if self.hardest.size and not ((self.hardest >= -1) & (self.hardest < ndb)).all():
+            raise CheckpointError(f"{path}: train_state.hardest holds database indices outside -1..{ndb - 1} (this "
+                                  f"dataset has {ndb} database frames); resume with the run's dataset or start a "
+                                  "new run")
         self.epoch, self.best_recall, self.best_epoch, self.history = ck.epoch, ck.best_recall, ck.best_epoch, ck.history
         log = self.run_dir / LOG_JSONL
+        previous = 1
         if self.dist.is_main:
-            keep = [ln for ln in log.read_text().splitlines() if ln and json.loads(ln).get("epoch", 0) <= self.epoch] \
-                if log.is_file() else []
-            log.write_text("".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
+            keep = []
+            for rec, ln in read_log(log):
+                if rec.get("epoch", 0) <= self.epoch:
+                    keep.append(ln)
+                    if rec.get("event") == "start":
+                        previous = 1
+                    elif rec.get("event") in ("distributed", "resume"):
+                        previous = int(rec.get("world_size", previous))
+            write_atomic(log, "".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
             write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
-        self._log({"event": "resume", "epoch": self.epoch})
+        rec: dict[str, Any] = {"event": "resume", "epoch": self.epoch, "world_size": self.dist.world_size}
+        if previous != self.dist.world_size:  # allowed (the global batch is kept), but not bit-identical
+            rec["previous_world_size"] = previous
+        self._log(rec)
 
     def _train_state(self) -> dict[str, Any]:
         return {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
@@ -291,7 +353,7 @@ class Trainer:
         """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training)."""
         if not self.dist.is_main:
             return
-        with open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
+        with naming(self.run_dir / LOG_JSONL), open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
             f.write(json.dumps({"epoch": self.epoch if epoch is None else epoch, **rec}) + "\n")
 
     # --- one epoch ------------------------------------------------------------------------------------

@@ -88,13 +88,16 @@ def die_with_parent() -> None:
 
 @contextlib.contextmanager
 def output_folder(path: str, force: bool, flag: str = "--out",
-                  resumable: Callable[[Path], bool] | None = None) -> Iterator[Path]:
+                  resumable: Callable[[Path], bool] | None = None,
+                  restart: Callable[[Path], bool] | None = None) -> Iterator[Path]:
     """Create ``path`` for a command's output and yield it; refuse a non-empty folder unless ``force``
     (docs/architecture.md, command-line contract) and a folder this user cannot write into. If the work inside fails
     (bad input found later, a full disk, ^C), what this command created is removed again: the folder (and
     any parents it made) when it did not exist, else the entries it added, so no half-written output is
     left looking like a result; unless ``resumable(out)`` says it holds a state to resume (a training run's
-    ``last.pt``)."""
+    ``last.pt``). A non-empty folder for which ``restart(out)`` holds (what this command leaves when it is
+    killed before it has a state to resume from) is emptied and used without ``force``; it is checked under
+    the writer lock, so a live writer's folder is never taken for one."""
     out = Path(path)
     top = out.absolute()
     while not top.parent.exists():
@@ -102,6 +105,9 @@ def output_folder(path: str, force: bool, flag: str = "--out",
     with writer_lock(path, flag):  # held for the whole command: the emptiness check below cannot race
         if out.exists() and not out.is_dir():
             raise UsageError(f"{flag}: {path!r} exists and is not a folder")
+        if out.is_dir() and any(out.iterdir()) and not force and restart is not None and restart(out):
+            for p in list(out.iterdir()):
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
         if out.is_dir() and any(out.iterdir()) and not force:
             raise UsageError(f"{flag}: {path!r} is not empty; pass --force to overwrite")
         with _created(out, top, flag, resumable) as made:

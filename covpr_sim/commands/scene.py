@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UsageError
+from ..errors import UsageError, naming
 from ..records import CameraIntrinsics, Pose
 from ._common import output_folder
 
@@ -186,12 +186,18 @@ def run(args: argparse.Namespace) -> int:
             sheet = contact_sheet([v.rgb for v in res], [lab for _, lab in poses])
             n_views = len(res)
     with output_folder(args.out, args.force) as out:  # everything is computed: now write, all or nothing
-        (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
-        (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
-        grid.save_npz(out / FREE_SPACE_NPZ)
-        write_png(out / TOPDOWN_PNG, render_topdown(layout, grid, lights=lights if ext is not None else ()).image)
+        with naming(out / SCENE_JSON):  # a full disk's error names the file
+            (out / SCENE_JSON).write_text(scene_json, encoding="utf-8")
+        with naming(out / SCENE_GLB):
+            (out / SCENE_GLB).write_bytes(export_scene_glb(scene))
+        with naming(out / FREE_SPACE_NPZ):
+            grid.save_npz(out / FREE_SPACE_NPZ)
+        topdown = render_topdown(layout, grid, lights=lights if ext is not None else ()).image
+        with naming(out / TOPDOWN_PNG):
+            write_png(out / TOPDOWN_PNG, topdown)
         if sheet is not None:
-            write_png(out / VIEWS_PNG, sheet)
+            with naming(out / VIEWS_PNG):
+                write_png(out / VIEWS_PNG, sheet)
     tris = sum(len(g.faces) for g in scene.geometry.values())
     if layout is not None:
         what = f"{args.family} seed {args.seed}, {len(layout.rooms)} rooms"

@@ -68,8 +68,17 @@ def move(grid, start: np.ndarray, heading_rad: float, distance_m: float,
     start = np.asarray(start, dtype=np.float64)
     if distance_m <= 0:
         return start, 0.0, None
-    goal = start + distance_m * np.array([math.cos(heading_rad), math.sin(heading_rad)])
-    pts = segment_points(start, goal, grid.resolution_m / SAMPLES_PER_CELL)
+    heading = np.array([math.cos(heading_rad), math.sin(heading_rad)])
+    goal = start + distance_m * heading
+    # everything off the grid is blocked: a drive longer than the way to the grid's farthest corner (plus a
+    # cell) is checked only that far and stops where it would anyway (1e6 m would sample 1.6e8 points,
+    # 1e308 m overflow)
+    h, w = grid.shape
+    lo = np.asarray(grid.origin_xy_m, dtype=np.float64)
+    hi = lo + grid.resolution_m * np.array([w, h])
+    reach = float(np.hypot(*np.maximum(np.abs(start - lo), np.abs(start - hi)))) + grid.resolution_m
+    checked = start + reach * heading if distance_m > reach else goal
+    pts = segment_points(start, checked, grid.resolution_m / SAMPLES_PER_CELL)
     k, what = first_blocked(grid, pts, discs)
     if k is None:
         return goal, float(distance_m), None

@@ -357,6 +357,7 @@ class Simulator:
         """
         from ..render.view import Appearance
 
+        self._check_open()  # the moved variant is uploaded to the GL context
         occ = []
         for k, o in enumerate(occluders):
             o = tuple(float(v) for v in o)
@@ -404,8 +405,7 @@ class Simulator:
         from ..render.view import render_view
 
         i = self._index(i)
-        if self.renderer is None:
-            raise SimulatorError("simulator: closed (its GL context was released)")
+        self._check_open()
         res = render_view(self.renderer, self._poses, i, self._appearance, bodies=self.bodies, depth=True,
                           ids=self.instance)
         row = sees_row(i, self._poses, res.depth_m, self._body_points, self.camera, self.camera_height_m)
@@ -433,6 +433,10 @@ class Simulator:
         self.close()
 
     # -- helpers --------------------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self.renderer is None:
+            raise SimulatorError("simulator: closed (its GL context was released); build a new Simulator")
+
     def _index(self, i) -> int:
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < len(self.robots):
             raise SimulatorError(f"robot: expected an index in 0..{len(self.robots) - 1}, got {i!r}")
