@@ -714,7 +714,7 @@ def test_a_full_disk_names_the_path(tmp_path, capsys):
     assert not (tmp_path / "last.pt.tmp").exists()
 
 
-def test_a_full_disk_during_training_is_one_line_naming_the_checkpoint(syn, tmp_path, capsys, monkeypatch):
+def test_a_full_disk_during_training_is_one_line_naming_the_checkpoint(syn, run_copy, capsys, monkeypatch):
     import errno
 
     from covpr.training import checkpoint
@@ -723,9 +723,10 @@ def test_a_full_disk_during_training_is_one_line_naming_the_checkpoint(syn, tmp_
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(checkpoint.torch, "save", full)
-    assert covpr_main(["train", "smoke", "--data", str(syn), "--out", str(tmp_path / "t"), *TINY_TRAIN]) == 2
-    one_line_error(capsys, "error: " + str(tmp_path / "t" / "checkpoints" / "epoch_001.pt") + ": No space left")
-    assert not (tmp_path / "t").exists()  # nothing to resume: nothing left
+    assert _resume(syn, run_copy) == 2
+    one_line_error(capsys, "error: " + str(run_copy / "checkpoints" / "epoch_002.pt") + ": No space left")
+    assert (run_copy / "checkpoints/last.pt").is_file()  # epoch 1's state is kept: resumable once there is room
+    assert not list((run_copy / "checkpoints").glob("*.tmp"))
 
 
 def test_a_binary_preset_is_named_once(tmp_path, capsys):
