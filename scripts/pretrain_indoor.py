@@ -10,6 +10,8 @@
    ``docs/results/covpr_indoor/training.json`` (per-epoch loss and val recall, wall time, machine).
 
 Each step is skipped when its output is complete, so rerunning the command after any interruption goes on.
+``--export-now`` skips steps 1 and 2 and exports the best checkpoint of the run as it stands (a run stopped
+by the time budget before its plateau: the card's ``stopped`` field then says ``budget``).
 """
 
 from __future__ import annotations
@@ -37,8 +39,9 @@ def _run(cmd: list[str]) -> None:
     subprocess.run(cmd, check=True, cwd=REPO)
 
 
-def export(run: Path, data: Path, wall_s: dict[str, float]) -> str:
-    """best.pt's backbone in fp16 -> the shipped file; returns its sha256."""
+def export(run: Path, data: Path, wall_s: dict[str, float], budget: bool = False) -> str:
+    """best.pt's backbone in fp16 -> the shipped file; returns its sha256. ``budget``: the run was stopped
+    before it ended (recorded as ``stopped = "budget"``)."""
     import torch
 
     from covpr.machine import machine_info
@@ -51,7 +54,8 @@ def export(run: Path, data: Path, wall_s: dict[str, float]) -> str:
     summary = json.loads((run / "summary.json").read_text())
     meta = {"spec": SPEC.name, "config": CONFIG.name, "layer": ck.config.model.layer,
             "image_size": ck.config.data.image_size, "best_epoch": summary["best_epoch"],
-            "best_val_recall@1": summary["best_val_recall@1"], "stopped": summary["stopped"]}
+            "best_val_recall@1": summary["best_val_recall@1"],
+            "stopped": summary["stopped"] or ("budget" if budget else None)}
     Path(INDOOR_FILE).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(INDOOR_FILE + ".tmp")
     torch.save({"backbone": backbone, "meta": meta}, tmp)
@@ -77,8 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", default=str(REPO / "out" / "pretrain_run"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], help="training overrides (covpr train --set)")
+    ap.add_argument("--export-now", action="store_true",
+                    help="export the run's best checkpoint as it stands (stopped by the time budget)")
+    ap.add_argument("--wall-s", type=float, default=None, help="with --export-now: the training wall time to record")
     a = ap.parse_args(argv)
     data, run = Path(a.data), Path(a.run)
+    if a.export_now:
+        print(f"covpr-indoor weights: {export(run, data, {'train_s': a.wall_s}, budget=True)}")
+        return 0
     bin_ = Path(sys.executable).parent
     wall: dict[str, float] = {}
     t0 = time.perf_counter()

@@ -75,3 +75,21 @@ def test_pretraining_buildings_are_shared_with_no_other_spec():
         if spec.scenes.family == "mesh":
             continue
         assert not mine & _buildings(spec), other.name
+
+
+def test_the_committed_weights_match_their_hash_size_and_card():
+    """The file in the repository: at most 12 MB, its sha256 the one in the code, loadable, and the numbers of
+    docs/results/covpr_indoor/training.json (the card's source) are the ones it was exported with."""
+    import json
+
+    if backbone.INDOOR_SHA256 is None:
+        pytest.fail("covpr/models/backbone.py: INDOOR_SHA256 is None but the weights are committed") \
+            if Path(backbone.INDOOR_FILE).is_file() else pytest.skip("the shipped weights are not built yet")
+    path = Path(backbone.INDOOR_FILE)
+    assert path.stat().st_size <= 12 * 2 ** 20
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == backbone.INDOOR_SHA256
+    card = json.loads((REPO / "docs" / "results" / "covpr_indoor" / "training.json").read_text())
+    assert card["sha256"] == backbone.INDOOR_SHA256 and card["bytes"] == path.stat().st_size
+    net = ResNet18("layer3")
+    load_backbone_weights(net, "covpr-indoor")
+    assert all(torch.isfinite(v).all() for v in net.state_dict().values() if v.is_floating_point())
