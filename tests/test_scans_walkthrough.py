@@ -25,9 +25,9 @@ pytestmark = [pytest.mark.gl, pytest.mark.e2e]
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "scans_walkthrough.md"
 
-TRAIN_TINY = ["data.image_size=32", "model.num_clusters=8", "train.epochs=1", "train.max_queries_per_epoch=8",
-              "train.kmeans_images=20", "train.kmeans_features_per_image=8", "train.neg_pool_size=50",
-              "train.num_negatives=4"]
+TRAIN_TINY = ["data.image_size=32", "model.num_clusters=8", "train.epochs=1", "train.max_queries_per_epoch=4",
+              "train.kmeans_images=12", "train.kmeans_features_per_image=8", "train.neg_pool_size=30",
+              "train.num_negatives=2"]  # one step of 4 queries
 TINY = {  # what the test adds to each documented command (last value of a flag wins)
     "scene": ["--views", "2"],
     "generate": ["--workers", "1", "--no-progress"] + [a for s in (
@@ -40,7 +40,7 @@ TINY = {  # what the test adds to each documented command (last value of a flag 
     "bench": ["--no-progress"] + [a for s in (
         "bench.seeds=[0]", 'bench.fusions=["srf"]', 'bench.methods=["single", "avg", "reorder", "srf"]',
         "bench.equal_training=false", "bench.quality_curve=false", "bench.gem_fusions=[]", "bench.share=[]",
-        "bench.bootstrap=200", "bench.qualitative=2", "bench.failures=2", "fusion_training.train.epochs=1",
+        "bench.bootstrap=100", "bench.qualitative=2", "bench.failures=2", "fusion_training.train.epochs=1",
         *[f"training.{t}" for t in TRAIN_TINY]) for a in ("--set", s)],
 }
 
