@@ -37,12 +37,27 @@ def test_no_reference_to_a_design_file_outside_the_repository():
     assert not bad, "point these at docs/architecture.md instead:\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("doc", ["README.md", "CONTRIBUTING.md", "docs/architecture.md"])
+@pytest.mark.parametrize("doc", ["README.md", "CONTRIBUTING.md", "CHANGELOG.md", "docs/architecture.md",
+                                 "docs/speed.md", "docs/scans_walkthrough.md", "docs/scenes.md", "docs/simulator.md"])
 def test_relative_links_resolve(doc):
     text = (REPO / doc).read_text(encoding="utf-8")
     targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
     missing = [t for t in targets if "://" not in t and not (REPO / doc).parent.joinpath(t).exists()]
     assert not missing, f"{doc} links to missing files: {missing}"
+
+
+def test_readme_is_a_front_door():
+    """About 200 lines for a newcomer: measurements live in docs/speed.md (current figures, each with its
+    machine and command), corrections of earlier figures in CHANGELOG.md, the path from scans in
+    docs/scans_walkthrough.md."""
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert len(readme.splitlines()) <= 220, f"README.md has {len(readme.splitlines())} lines"
+    for target in ("(docs/speed.md)", "(CHANGELOG.md)", "(docs/scans_walkthrough.md)", "(docs/reliability.md)"):
+        assert target in readme, target
+    assert not re.search(r"correction|withdrawn|previous README|older README", readme, re.I)
+    speed = (REPO / "docs" / "speed.md").read_text(encoding="utf-8")
+    for section in re.split(r"\n## ", speed)[1:]:  # every figure comes with the command that measures it
+        assert re.search(r"benchmarks/\w+\.py|make demo|make test", section), section.splitlines()[0]
 
 
 def test_readme_links_the_developer_docs():
