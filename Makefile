@@ -14,7 +14,8 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
-# The scale-out tests (a local Ray cluster, torchrun with 2 processes): about 2 more minutes; CI runs them too.
+# The scale-out tests (a local Ray cluster, torchrun with 2 processes) and the longest end-to-end run (a
+# merge of one-seed bench runs against a two-seed run): a few more minutes; CI runs them too.
 test-scale: $(STAMP)
 	$(PY) -m pytest -q -m slow
 

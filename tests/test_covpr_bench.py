@@ -227,6 +227,7 @@ def test_presets_load_and_bad_keys_are_named(tmp_path):
     assert main(["bench", "--preset", "nope", "--out", str(tmp_path / "y")]) == 2
 
 
+@pytest.mark.slow  # three bench runs: about 1.5 minutes on 2 idle cores; CI runs it in `make test-scale`
 def test_merge_of_one_seed_runs_equals_a_two_seed_run(tmp_path, capsys):
     """Seeds run as separate jobs (sharing the datasets) and merged give the numbers of one two-seed run;
     merge refuses a repeated seed and runs of another preset."""
