@@ -66,13 +66,37 @@ def export(run: Path, data: Path, wall_s: dict[str, float], budget: bool = False
                   flags=re.M)
     BACKBONE_PY.write_text(text)
     manifest = json.loads((data / "manifest.json").read_text())
+    from covpr.training.trainer import read_log
+
+    timing = {r["epoch"]: {k: r[k] for k in ("seconds", "cache_seconds", "step_seconds", "images", "images_per_s")
+                           if k in r}
+              for r, _ in read_log(run / "log.jsonl") if r.get("event") == "epoch"}
+    epochs = [{**e, **timing.get(e["epoch"], {})} for e in summary["epochs"]]
+    last = run / epochs[-1]["checkpoint"]
+    wall = {**wall_s, "train_s": last.stat().st_mtime - (run / "config.toml").stat().st_mtime}
+    val = _val_interval(run, data)
     CARD_JSON.parent.mkdir(parents=True, exist_ok=True)
     CARD_JSON.write_text(json.dumps({**meta, "sha256": digest, "bytes": Path(INDOOR_FILE).stat().st_size,
-                                     "epochs": summary["epochs"], "epochs_run": summary["epochs_run"],
-                                     "wall_s": wall_s, "machine": machine_info(with_torch=True),
+                                     "epochs": epochs, "epochs_run": summary["epochs_run"],
+                                     "max_epochs": summary["max_epochs"], "patience": summary["patience"],
+                                     "best_val": val, "wall_s": wall, "machine": machine_info(with_torch=True),
                                      "dataset_counts": manifest["counts"]},
                                     indent=2) + "\n")
     return digest
+
+
+def _val_interval(run: Path, data: Path) -> dict:
+    """best.pt on the val split: recall@1/5/10 with their 95% intervals (bootstrap over the val groups)."""
+    import shutil
+
+    from covpr.evaluation.evaluate import evaluate_checkpoint
+
+    out = run / "val_eval"
+    shutil.rmtree(out, ignore_errors=True)
+    res, path = evaluate_checkpoint(run / "checkpoints" / "best.pt", data, ["single"], out, split="val")
+    m = json.loads(Path(path).read_text())["methods"]["single"]
+    return {"groups": res.num_queries, "buildings": len(json.loads((data / "manifest.json").read_text())["splits"]["val"]),
+            **{f"recall@{k}": {"mean": m[f"recall@{k}"], "ci95": m["ci95"][f"recall@{k}"]} for k in res.ks}}
 
 
 def main(argv: list[str] | None = None) -> int:
