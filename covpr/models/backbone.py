@@ -163,7 +163,7 @@ INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__fil
 """The shipped indoor backbone: ResNet18 to layer3 pretrained as a single-agent PlaceNet on
 ``datasets/pretrain.toml`` (60 procedural buildings of all three families), stored in fp16; model card:
 docs/covpr_indoor.md. Rebuilt by ``scripts/pretrain_indoor.py``."""
-INDOOR_SHA256: str | None = None
+INDOOR_SHA256: str | None = "318b0cd977f7caf2e665762c433c1598d79f583abb7c52ec5d5a81e08bac5be2"
 """sha256 of :data:`INDOOR_FILE` as committed (None: the weights are not in this checkout yet). The file is
 refused unless it matches, so a corrupt or substituted file never initialises a model."""
 
