@@ -3,8 +3,9 @@
     python benchmarks/gates_eval.py --checkpoint RUN/checkpoints/best.pt --out OUT [--data DIR] [--size 128]
 
 Generates (once, into ``--data``, default ``OUT/data``) the test splits of ``sweep``, ``heading`` and
-``gibson_like`` and the val split of ``gibson_far`` (gibson_like's 3 val apartments with collaborators 0.5
-to 8 m away) at ``--size`` px; calibrates the gates on that val split; evaluates single, query-time SRF and
+``gibson_like``, its val split, and the val split of ``gibson_far`` (gibson_like's 3 val apartments with
+collaborators 0.5 to 8 m away) at ``--size`` px; calibrates the gates on both val splits together (near and
+far collaborators, as the study does); evaluates single, query-time SRF and
 the three gated SRFs on each test split with the model; writes the study's per-query files and
 ``runs/study_0.json`` and builds ``results.json`` and ``report.md`` with the study's own analysis
 (:func:`covpr.study.merge.finish_report`): per-bin gains with building-level intervals, the gates' targets,
@@ -34,7 +35,9 @@ def dataset_args(size: int, quick: bool) -> dict[str, tuple[str, list[str]]]:
     """role -> (spec, --set overrides)."""
     cam = [f"camera.width={size}", f"camera.height={size}"]
     test_only = ["scenes.train=0", "scenes.val=0", "queries.train=0", "queries.val=0"]
+    val_only = ["scenes.train=0", "scenes.test=0", "queries.train=0", "queries.test=0"]
     out = {"gibson_like": ("gibson_like", cam + test_only),
+           "gibson_like_val": ("gibson_like", cam + val_only),
            "sweep": ("sweep", cam + ["database.spacing_m=1.5"]),
            "heading": ("heading", cam),
            "gibson_far": ("gibson_like", cam + ["name=gibson_far", "scenes.train=0", "scenes.test=0",
@@ -42,6 +45,7 @@ def dataset_args(size: int, quick: bool) -> dict[str, tuple[str, list[str]]]:
     if quick:
         small = ["database.spacing_m=2.5", "database.headings=2"]
         out = {"gibson_like": ("gibson_like", cam + test_only + small + ["scenes.test=5", "queries.test=25"]),
+               "gibson_like_val": ("gibson_like", cam + val_only + small + ["scenes.val=2", "queries.val=30"]),
                "sweep": ("sweep", cam + small + ["scenes.test=5", "queries.test=30", "queries.distance_bins_m=[1, 3, 8]"]),
                "heading": ("heading", cam + small + ["scenes.test=5", "queries.test=24"]),
                "gibson_far": ("gibson_like", cam + small + [
@@ -109,8 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     model.eval()
     e = cfg.eval
     t0 = time.perf_counter()
-    cal = calibrate_model(model, data / "gibson_far", "val", cfg.data.image_size, e.batch_size, e.threshold_m,
-                          e.range_noise_m)
+    cal = calibrate_model(model, [data / "gibson_like_val", data / "gibson_far"], "val", cfg.data.image_size,
+                          e.batch_size, e.threshold_m, e.range_noise_m)
     print("gates:", describe(cal), flush=True)
     wall = {"calibrate_s": time.perf_counter() - t0}
     rows, values, datasets = [], [], {}

@@ -175,7 +175,7 @@ def test_calibration_closes_the_gate_on_harmful_collaborators_and_never_uses_tes
     desc = Descriptors(db.astype(np.float32), agents.astype(np.float32), np.ones((q, 2), bool))
     split = fake_split([(1.0,) if n else (6.0,) for n in near], db_position=pos, db_scene=np.zeros(n_db, np.int64),
                        query_position=pos[truth])
-    cal = calibrate(desc, split, threshold_m=1.5, range_noise_m=0.3)
+    cal = calibrate([(desc, split)], threshold_m=1.5, range_noise_m=0.3)
     assert 1.0 < cal.range_max_m < 6.0
     keep = keep_mask("srf-range", desc, split, cal, 1.5)[:, 0]
     assert keep[near].all() and not keep[~near].any()
@@ -187,8 +187,17 @@ def test_calibration_closes_the_gate_on_harmful_collaborators_and_never_uses_tes
     assert tau["fused"][0] == 0 and tau["fused"][-1] == 1  # the grid runs from fusing never to fusing always
     assert cal.objective["srf-range"]["recall@1"][0] < max(cal.objective["srf-range"]["recall@1"])
     with pytest.raises(ValueError, match="test split"):
-        calibrate(desc, fake_split([(1.0,)] * q, split="test", db_position=pos, db_scene=np.zeros(n_db, np.int64),
-                                   query_position=pos[truth]), 1.5)
+        calibrate([(desc, fake_split([(1.0,)] * q, split="test", db_position=pos, db_scene=np.zeros(n_db, np.int64),
+                                     query_position=pos[truth]))], 1.5)
+    # two calibration splits are pooled: the same groups split in two give the same parameters
+    half = np.arange(q) < q // 2
+    parts = [(desc.take_queries(np.flatnonzero(m)),
+              fake_split([(1.0,) if n else (6.0,) for n in near[m]], db_position=pos, db_scene=np.zeros(n_db, np.int64),
+                         query_position=pos[truth][m])) for m in (half, ~half)]
+    for (_, sp), m in zip(parts, (half, ~half), strict=True):
+        sp.queries = [g for g, keep in zip(split.queries, m, strict=True) if keep]  # the same query ids: same noise
+    two = calibrate(parts, threshold_m=1.5, range_noise_m=0.3)
+    assert (two.tau, two.range_max_m, two.consistent_k) == (cal.tau, cal.range_max_m, cal.consistent_k)
     assert GateCalibration.from_dict(json.loads(json.dumps(cal.to_dict()))) == cal
 
 

@@ -14,10 +14,11 @@ Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collabor
   every robot). Each robot retrieves with its own descriptor; the collaborator sends its k database
   indices (4k bytes) first and its descriptor only when asked.
 
-Calibration (:func:`calibrate`): on a calibration split (the study: ``gibson_far``'s val split, whose
-collaborators stand 0.5 to 8 m away in held-out buildings; ``covpr eval``: the evaluated dataset's val
-split, else its train split), each gate's parameter is the value of a fixed grid that maximises R@1 of the
-fused descriptor; ties go to the value that fuses least. The grid for ``tau`` is the 0, 5, ..., 100th
+Calibration (:func:`calibrate`): on calibration splits (the study: the val splits of ``gibson_like``,
+collaborators within 1 m, and ``gibson_far``, 0.5 to 8 m, both in held-out buildings, so the gates see
+collaborators that share the view and ones that do not; ``covpr eval``: the evaluated dataset's val split,
+else its train split, or ``--calibrate-on``), each gate's parameter is the value of a fixed grid that
+maximises R@1 of the fused descriptor over all their groups; ties go to the value that fuses least. The grid for ``tau`` is the 0, 5, ..., 100th
 percentiles of the calibration similarities (and -1: always fuse); ``r_max`` 0 to 8 m in 0.5 m steps;
 ``k`` 1, 3, 5 or 10. The chosen values and the whole objective are recorded (:class:`GateCalibration`).
 """
@@ -25,6 +26,7 @@ percentiles of the calibration similarities (and -1: always fuse); ``r_max`` 0 t
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -133,7 +135,7 @@ def fused_fraction(keep: np.ndarray, valid: np.ndarray) -> np.ndarray:
         return np.where(n > 0, (keep & valid).sum(1) / np.maximum(n, 1), np.nan)
 
 
-def _r1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float) -> float:
+def _hits1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float) -> int:
     import torch
 
     from ..models.fusion import fuse
@@ -145,48 +147,63 @@ def _r1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float) -> float
     ranked = retrieve(desc.database, fused, 1)[1]
     hits = hits_at_k(ranked, split.query_position, split.db_position, (1,), threshold_m, split.query_scene,
                      split.db_scene)
-    return float(hits[:, 0].mean()) if len(hits) else 0.0
+    return int(hits[:, 0].sum())
 
 
-def _choose(grid: Sequence[Any], masks: Sequence[np.ndarray], desc, split, threshold_m: float
+def _choose(grid: Sequence[Any], masks: Sequence[Sequence[np.ndarray]], parts, threshold_m: float
             ) -> tuple[Any, dict[str, list]]:
-    valid = desc.valid[:, 1:]
-    r1 = [_r1(desc, split, m, threshold_m) for m in masks]
-    fused = [float(np.nanmean(fused_fraction(m, valid))) if valid.any() else 0.0 for m in masks]
+    """The grid value whose masks (one per calibration part) give the most R@1 hits over all parts (ties:
+    the value that fuses least), and the objective."""
+    total = sum(len(split.queries) for _, split in parts)
+    n_coll = sum(int(d.valid[:, 1:].sum()) for d, _ in parts)
+    r1 = [sum(_hits1(d, s, m, threshold_m) for (d, s), m in zip(parts, ms, strict=True)) / max(total, 1)
+          for ms in masks]
+    fused = [sum(int((m & d.valid[:, 1:]).sum()) for (d, _), m in zip(parts, ms, strict=True)) / max(n_coll, 1)
+             for ms in masks]
     best = max(range(len(grid)), key=lambda i: (round(r1[i], 12), -fused[i]))
     return grid[best], {"grid": [float(g) for g in grid], "recall@1": [round(v, 6) for v in r1],
                         "fused": [round(v, 6) for v in fused]}
 
 
-def calibrate(desc: Descriptors, split, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NOISE_M,
+def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NOISE_M,
               source: str = "") -> GateCalibration:
-    """Choose every gate's parameter on ``split`` (never a test split) by R@1 of the fused descriptor."""
-    if getattr(split, "split", "") == "test":
-        raise ValueError("gate calibration: the test split must not choose the gates' parameters")
-    valid = desc.valid[:, 1:]
-    c = similarities(desc)
-    known = c[valid]
+    """Choose every gate's parameter on the calibration splits ``parts`` (a list of (descriptors, split), or
+    one pair; never a test split) by R@1 of the fused descriptor over all their groups."""
+    if isinstance(parts, tuple) and len(parts) == 2 and isinstance(parts[0], Descriptors):
+        parts = [parts]
+    parts = list(parts)
+    for _, split in parts:
+        if getattr(split, "split", "") == "test":
+            raise ValueError("gate calibration: the test split must not choose the gates' parameters")
+    sims = [similarities(d) for d, _ in parts]
+    known = np.concatenate([c[d.valid[:, 1:]] for c, (d, _) in zip(sims, parts, strict=True)])
     taus = sorted({-1.0, *(float(np.percentile(known, p)) for p in TAU_PERCENTILES)} if known.size else {-1.0})
     taus = taus[::-1]  # from fusing least to fusing most: ties go to the first
-    tau, obj_tau = _choose(taus, [c > t for t in taus], desc, split, threshold_m)
-    ranges = measured_range(split, range_noise_m)[:, : valid.shape[1]]
-    rmax, obj_range = _choose(list(RANGE_GRID_M), [ranges <= r for r in RANGE_GRID_M], desc, split, threshold_m)
-    k, obj_k = _choose(list(K_GRID), [agreement(desc, split, k, threshold_m) for k in K_GRID], desc, split,
+    tau, obj_tau = _choose(taus, [[c > t for c in sims] for t in taus], parts, threshold_m)
+    ranges = [measured_range(s, range_noise_m)[:, : d.valid.shape[1] - 1] for d, s in parts]
+    rmax, obj_range = _choose(list(RANGE_GRID_M), [[r <= x for r in ranges] for x in RANGE_GRID_M], parts,
+                              threshold_m)
+    k, obj_k = _choose(list(K_GRID), [[agreement(d, s, k, threshold_m) for d, s in parts] for k in K_GRID], parts,
                        threshold_m)
+    where = ", ".join(f"{s.manifest.name}:{s.split}" for _, s in parts)
     return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m),
-                           source or f"{split.manifest.name}:{split.split}, {len(split.queries)} groups",
+                           source or f"{where}, {sum(len(s.queries) for _, s in parts)} groups",
                            {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k})
 
 
-def calibrate_model(model, data_root, split: str, image_size: int, batch_size: int, threshold_m: float,
+def calibrate_model(model, roots, split: str, image_size: int, batch_size: int, threshold_m: float,
                     range_noise_m: float = DEFAULT_RANGE_NOISE_M) -> GateCalibration:
-    """Embed ``split`` of ``data_root`` with ``model`` and :func:`calibrate` on it."""
+    """Embed ``split`` of each dataset in ``roots`` (one folder or several) with ``model`` and
+    :func:`calibrate` on all of them together."""
     from ..data.reader import open_split
     from .descriptors import compute_descriptors
 
-    data = open_split(data_root, split)
-    desc = compute_descriptors(model, data, image_size, batch_size)
-    return calibrate(desc, data, threshold_m, range_noise_m)
+    roots = [roots] if isinstance(roots, str | os.PathLike) else list(roots)
+    parts = []
+    for root in roots:
+        data = open_split(root, split)
+        parts.append((compute_descriptors(model, data, image_size, batch_size), data))
+    return calibrate(parts, threshold_m, range_noise_m)
 
 
 def calibration_split(manifest) -> str:

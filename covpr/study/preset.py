@@ -268,10 +268,11 @@ class RunSpec:
         return tuple(r for r in EVAL_ROLES.get(self.label, default) if getattr(preset.datasets, r).enabled)
 
 
-def gate_calibration_role(preset: BenchPreset) -> str:
-    """The dataset whose val split calibrates the gates: ``gibson_far`` (collaborators 0.5 to 8 m away, in
-    held-out buildings) when the study has it, else ``gibson_like``; never a test split."""
-    return "gibson_far" if preset.datasets.gibson_far.enabled else "gibson_like"
+def gate_calibration_roles(preset: BenchPreset) -> tuple[str, ...]:
+    """The datasets whose val splits calibrate the gates together: ``gibson_like`` (collaborators within
+    1 m) and, when the study has it, ``gibson_far`` (0.5 to 8 m away), both in held-out buildings, so the
+    gates see collaborators that share the view and ones that do not; never a test split."""
+    return ("gibson_like", "gibson_far") if preset.datasets.gibson_far.enabled else ("gibson_like",)
 
 
 def run_specs(preset: BenchPreset) -> list[RunSpec]:
@@ -411,4 +412,4 @@ def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
 
 __all__ = ["BENCH_PRESETS", "DEFAULT_ENDPOINTS", "EVAL_ROLES", "GATE_MODEL", "HEADLINE_MODEL", "ROLES", "TEST_ROLES", "BenchPreset",
            "BenchSettings", "DatasetEntry", "Endpoint", "RunSpec", "config_sha256", "flatten_overrides",
-           "gate_calibration_role", "load_bench_preset", "run_specs", "spec_file", "training_config"]
+           "gate_calibration_roles", "load_bench_preset", "run_specs", "spec_file", "training_config"]

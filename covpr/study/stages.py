@@ -84,7 +84,7 @@ from .preset import (
     config_sha256,
     default_specs_dir,
     flatten_overrides,
-    gate_calibration_role,
+    gate_calibration_roles,
     load_bench_preset,
     run_specs,
     spec_file,
@@ -177,7 +177,7 @@ class Bench:
                                                spec.match and f"train-{spec.match}_s{s}"))),
                      where="train") for spec, s in self.runs]
         st += data(test_roles)
-        cal = (gate_calibration_role(p),) if any(m in GATED for m in p.methods) else ()
+        cal = gate_calibration_roles(p) if any(m in GATED for m in p.methods) else ()
         st += [Stage(f"eval-{spec.name(s)}-{r}", lambda spec=spec, s=s, r=r: self._evaluate(spec, s, r),
                      needs=(f"train-{spec.name(s)}", *dict.fromkeys(
                          made[x] for x in (r, "gibson_like", *(cal if spec.label == GATE_MODEL else ())) if x in made)),
@@ -364,13 +364,13 @@ class Bench:
         path = self.run_dir(run) / GATES_JSON
         if path.is_file():
             return GateCalibration.from_dict(json.loads(path.read_text()))
-        root = self.data_dir(gate_calibration_role(self.preset))
-        split = calibration_split(read_manifest(root))
-        if split != "val":
-            raise ConfigError(f"datasets.{gate_calibration_role(self.preset)}: the gated methods are calibrated on "
-                              "its val split, and it has no val query groups")
+        roles = gate_calibration_roles(self.preset)
+        roots = [self.data_dir(r) for r in roles if calibration_split(read_manifest(self.data_dir(r))) == "val"]
+        if not roots:
+            raise ConfigError(f"datasets.{' / '.join(roles)}: the gated methods are calibrated on their val splits, "
+                              "and none has val query groups")
         e = cfg.eval
-        cal = calibrate_model(model, root, split, cfg.data.image_size, e.batch_size, e.threshold_m, e.range_noise_m)
+        cal = calibrate_model(model, roots, "val", cfg.data.image_size, e.batch_size, e.threshold_m, e.range_noise_m)
         write_atomic(path, json.dumps(cal.to_dict(), indent=2) + "\n")
         return cal
 
