@@ -107,6 +107,7 @@ def killed_and_resumed(tmp_path_factory):
     return preset, out, killed
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     preset, out, killed = killed_and_resumed
     assert killed, "the bench finished before it could be killed"
@@ -190,6 +191,7 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
         + ["hits_s0.jsonl.gz", "values_s0.jsonl.gz"])
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 def test_rerun_skips_every_stage(killed_and_resumed, capsys):
     preset, out, _ = killed_and_resumed
     if not (out / "results.json").exists():

@@ -100,6 +100,7 @@ def test_workers_1_and_2_give_identical_trees(tmp_path):
     assert tree_digest(tmp_path / "w1") == tree_digest(tmp_path / "w2")
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 def test_killed_run_resumed_equals_clean_run(tmp_path, cli):
     args = [TINY, *SMALL, "--set", "queries.test=12", "--quiet"]
     clean, killed = tmp_path / "clean", tmp_path / "killed"

@@ -114,6 +114,7 @@ def _study_with_building_effect(rng, buildings=12, seeds=3, sigma_b=0.12):
     return hits, base, scene
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 def test_hierarchical_bootstrap_covers_95_percent_with_a_building_effect():
     """1,000 simulated studies with a between-building effect: the building-level interval covers the true
     gain (0) in 95% +- 3% of them, while resampling groups as if independent does not."""

@@ -33,6 +33,7 @@ def test_retrieval_json(tmp_path):
     assert doc["exact_engine"] in ("faiss", "torch")
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 @pytest.mark.gl
 def test_render_fps_json(tmp_path):
     doc = run_benchmark("render_fps", tmp_path, "--scene", "box", "--sizes", "32", "--workers", "1",

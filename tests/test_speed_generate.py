@@ -20,6 +20,7 @@ def tree_digest(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow  # long: runs in `make test-scale` (CI runs it too), keeping `make test` short
 @pytest.mark.gl
 @pytest.mark.e2e
 def test_scene_cache_and_encoder_thread_equal_a_cold_run(tmp_path, monkeypatch):
