@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -23,6 +24,7 @@ from .records import (
     resolve_in,
     write_atomic,
 )
+from .spec import QueriesSpec
 
 EGO, COLLAB, POSITIVE = (220, 40, 40), (40, 90, 230), (30, 170, 60)  # RGB
 
@@ -79,7 +81,8 @@ def preview(root: str | os.PathLike, out: str | os.PathLike, split: str = "test"
     db, qs = read_split(root, split, manifest)
     if not qs:
         raise UsageError(f"--split: {split!r} has no query groups")
-    radius = float(manifest.spec["queries"]["positive_radius_m"])
+    queries = manifest.spec.get("queries") if isinstance(manifest.spec, Mapping) else None
+    radius = float((queries or {}).get("positive_radius_m", QueriesSpec.positive_radius_m))  # other writers: the default
     db_xy = {}
     for f in db:
         db_xy.setdefault(f.scene_id, []).append((f.pose.x_m, f.pose.y_m))

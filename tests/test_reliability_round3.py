@@ -783,3 +783,13 @@ def test_a_full_disk_under_scene_names_the_file(tmp_path, capsys):
     assert sim_main(["scene", "--family", "apartment", "--out", str(out), "--force", "--views", "0"]) == 2
     one_line_error(capsys, f"{out / 'scene.glb'}: No space left on device")
     assert [p.name for p in out.iterdir()] == ["scene.glb"]  # what it added is gone again
+
+
+@pytest.mark.gl
+def test_preview_of_a_dataset_whose_spec_has_no_queries_section(syn, tmp_path, capsys):
+    """A manifest written by another tool (here the tests' synthetic writer) lacks the generator's spec
+    sections: preview takes the default positive radius (it raised KeyError) and goes on to the next check,
+    here the scene layout those datasets do not have: one line, exit 2, nothing written."""
+    assert sim_main(["preview", str(syn), "--split", "test", "--out", str(tmp_path / "p.png")]) == 2
+    one_line_error(capsys, "scene.json")
+    assert not (tmp_path / "p.png").exists()
