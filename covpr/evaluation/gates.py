@@ -167,10 +167,8 @@ def _choose(grid: Sequence[Any], masks: Sequence[Sequence[np.ndarray]], parts, t
 
 def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NOISE_M,
               source: str = "") -> GateCalibration:
-    """Choose every gate's parameter on the calibration splits ``parts`` (a list of (descriptors, split), or
-    one pair; never a test split) by R@1 of the fused descriptor over all their groups."""
-    if isinstance(parts, tuple) and len(parts) == 2 and isinstance(parts[0], Descriptors):
-        parts = [parts]
+    """Choose every gate's parameter on the calibration splits ``parts`` (a list of (descriptors, split);
+    never a test split) by R@1 of the fused descriptor over all their groups."""
     parts = list(parts)
     for _, split in parts:
         if getattr(split, "split", "") == "test":
