@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     from covpr.study.merge import finish_report
     from covpr.study.per_query import groups_of_split, hit_rows, sha256_file, write_jsonl_gz
     from covpr.study.preset import BenchPreset
-    from covpr.study.stages import chance_recall
+    from covpr.study.stages import dataset_meta
     from covpr_sim.config_loader import to_mapping
 
     out = Path(a.out)
@@ -130,12 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         values += [{"dataset": role, "seed": 0, "trained": "none", "group": r.query_id, "name": f"fused:{r.method}",
                     "value": r.fused} for r in res.per_query if r.fused is not None]
         write_jsonl_gz(out / "per_query" / f"groups_{role}.jsonl.gz", groups_of_split(split))
-        man = split.manifest
-        dist = [d for g in split.queries for d in g.distance_m]
-        datasets[role] = {"name": man.name, "spec_sha256": man.spec_sha256, "counts": man.counts, "test": True,
-                          "chance_recall@1": chance_recall(split, e.threshold_m),
-                          "mean_distance_m": float(np.mean(dist)) if dist else None,
-                          "distance_range_m": [float(min(dist)), float(max(dist))] if dist else None,
+        datasets[role] = {**dataset_meta(split, e.threshold_m, test=True),
                           "groups_sha256": sha256_file(out / "per_query" / f"groups_{role}.jsonl.gz")}
         wall[f"eval_{role}_s"] = time.perf_counter() - t0
         print(f"{role}: " + ", ".join(f"{m} {r[e.ks[0]]:.3f}" for m, r in res.recall.items()), flush=True)

@@ -18,6 +18,16 @@ from .errors import UsageError, os_error_line
 from .records import RecordError
 
 COMMANDS = ("scene", "render", "generate", "validate", "preview", "export")
+INPUT_ERRORS = (UsageError, RecordError, ConfigError, SpecError, OSError)
+"""What every entry point (these commands, the examples) reports as one line with exit 2: bad input, and
+a file the system refused to read or write."""
+
+
+def error_line(e: BaseException) -> str:
+    """The message of one of :data:`INPUT_ERRORS` as one line (an OSError as ``path: reason``)."""
+    if isinstance(e, OSError):
+        return os_error_line(e)
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,11 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         e = e.restyled("cli") if e.style == "python" else e
         print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
-    except (UsageError, RecordError, ConfigError, SpecError) as e:
-        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2
-    except OSError as e:  # the environment said no (permission denied, disk full): one line, what and why
-        print(f"error: {os_error_line(e)}", file=sys.stderr)
+    except INPUT_ERRORS as e:  # bad input, or the environment said no (permission denied, disk full)
+        print(f"error: {error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -96,29 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.tiny:
         args.size, args.steps = 48, min(args.steps, 6)
+    from covpr_sim.cli import INPUT_ERRORS, error_line  # SimulatorError is a UsageError
+
     try:
         return drive(args)
-    except project_errors() as e:  # bad input: one line, exit 2, as the project's commands do
-        print(f"error: {one_line(e)}", file=sys.stderr)
+    except INPUT_ERRORS as e:  # bad input: one line, exit 2, as the project's commands do
+        print(f"error: {error_line(e)}", file=sys.stderr)
         return 2
-
-
-def project_errors() -> tuple[type[BaseException], ...]:
-    """The project's bad-input errors (what ``covpr-sim`` maps to exit 2) and refused file operations."""
-    from covpr_sim.config_loader import ConfigError
-    from covpr_sim.errors import UsageError  # SimulatorError is one
-    from covpr_sim.records import RecordError
-    from scenes.errors import SpecError
-
-    return UsageError, ConfigError, RecordError, SpecError, OSError
-
-
-def one_line(e: BaseException) -> str:
-    if isinstance(e, OSError):
-        from covpr_sim.errors import os_error_line
-
-        return os_error_line(e)
-    return str(e).splitlines()[0] if str(e) else type(e).__name__
 
 
 def drive(args: argparse.Namespace) -> int:

@@ -498,15 +498,7 @@ class Bench:
         for role in p.roles():
             test = role in p.roles(test_only=True)
             split = open_split(self.data_dir(role), "test" if test else "train")
-            man = split.manifest
-            q = split.queries
-            datasets[role] = {"name": man.name, "spec_sha256": man.spec_sha256, "counts": man.counts,
-                              "test": test, "chance_recall@1": chance_recall(split, thr) if test else None,
-                              "mean_distance_m": float(np.mean([d for g in q for d in g.distance_m]))
-                              if any(g.distance_m for g in q) else None,
-                              "distance_range_m": [float(min(d for g in q for d in g.distance_m)),
-                                                   float(max(d for g in q for d in g.distance_m))]
-                              if any(g.distance_m for g in q) else None}
+            datasets[role] = dataset_meta(split, thr, test)
             if test:
                 datasets[role]["groups_sha256"] = sha256_file(self.out / PER_QUERY_DIR / GROUPS_FILE.format(role=role))
         training = {}
@@ -688,6 +680,15 @@ def optimizer_steps(run: Path) -> int:
             except json.JSONDecodeError:  # a torn last line (a kill): not a step
                 continue
     return n
+
+
+def dataset_meta(split, threshold_m: float, test: bool) -> dict[str, Any]:
+    """A dataset's entry in study.json (``groups_sha256`` is added by the caller for test splits)."""
+    man, dist = split.manifest, [d for g in split.queries for d in g.distance_m]
+    return {"name": man.name, "spec_sha256": man.spec_sha256, "counts": man.counts, "test": test,
+            "chance_recall@1": chance_recall(split, threshold_m) if test else None,
+            "mean_distance_m": float(np.mean(dist)) if dist else None,
+            "distance_range_m": [float(min(dist)), float(max(dist))] if dist else None}
 
 
 def chance_recall(split, threshold_m: float) -> float:
