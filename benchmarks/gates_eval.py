@@ -6,7 +6,7 @@ Generates (once, into ``--data``, default ``OUT/data``) the test splits of ``swe
 ``gibson_like``, its val split, and the val split of ``gibson_far`` (gibson_like's 3 val apartments with
 collaborators 0.5 to 8 m away) at ``--size`` px; calibrates the gates on both val splits together (near and
 far collaborators, as the study does); evaluates single, query-time SRF and
-the three gated SRFs on each test split with the model; writes the study's per-query files and
+every gated SRF on each test split with the model; writes the study's per-query files and
 ``runs/study_0.json`` and builds ``results.json`` and ``report.md`` with the study's own analysis
 (:func:`covpr.study.merge.finish_report`): per-bin gains with building-level intervals, the gates' targets,
 how often each gate fuses. One model and one training seed: the intervals cover buildings and groups, not
@@ -28,7 +28,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-METHODS = ("single", "srf", "srf-tau", "srf-range", "srf-consistent")
+from covpr.config import GATED_METHODS  # noqa: E402
+
+METHODS = ("single", "srf", *GATED_METHODS)
 
 
 def dataset_args(size: int, quick: bool) -> dict[str, tuple[str, list[str]]]:

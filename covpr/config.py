@@ -24,7 +24,7 @@ from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
-GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent")
+GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate")
 """Gated SRF (covpr.models.fusion, covpr.evaluation.gates): query-time methods, calibrated on a val split."""
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED_METHODS)
 DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]

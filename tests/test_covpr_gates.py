@@ -1,4 +1,4 @@
-"""Gated SRF (srf-tau, srf-range, srf-consistent): the fusion's properties for any gate, the gates' decisions
+"""Gated SRF (srf-tau, srf-range, srf-consistent, srf-learned-gate): the fusion's properties for any gate, the gates' decisions
 against hand-made cases and naive references, calibration on a split that is never the test split, and
 ``covpr eval`` end to end on a synthetic dataset."""
 
@@ -19,8 +19,11 @@ from covpr.evaluation.gates import (
     GateCalibration,
     agreement,
     calibrate,
+    fit_logistic,
     fused_fraction,
     keep_mask,
+    learned_features,
+    learned_scores,
     measured_range,
     similarities,
 )
@@ -86,12 +89,15 @@ def test_gated_fusion_needs_its_gate():
 class FakeGroup:
     query_id: str
     distance_m: tuple[float, ...]
+    overlap: tuple[float, ...] = ()
 
 
 def fake_split(distances, seed=7, split="val", db_position=None, db_scene=None, query_position=None):
+    """Collaborators within 2 m share the ego's view (overlap 0.8), farther ones do not (0)."""
     q = len(distances)
     return SimpleNamespace(
-        queries=[FakeGroup(f"s_q{i:05d}", tuple(d)) for i, d in enumerate(distances)],
+        queries=[FakeGroup(f"s_q{i:05d}", tuple(d), tuple(0.8 if x <= 2 else 0.0 for x in d))
+                 for i, d in enumerate(distances)],
         max_agents=1 + max((len(d) for d in distances), default=0),
         manifest=SimpleNamespace(spec={"seed": seed}, name="fake"), split=split,
         db_position=db_position, db_scene=db_scene, query_position=query_position,
@@ -179,7 +185,9 @@ def test_calibration_closes_the_gate_on_harmful_collaborators_and_never_uses_tes
     assert 1.0 < cal.range_max_m < 6.0
     keep = keep_mask("srf-range", desc, split, cal, 1.5)[:, 0]
     assert keep[near].all() and not keep[~near].any()
-    for method, chosen in (("srf-tau", cal.tau), ("srf-range", cal.range_max_m), ("srf-consistent", cal.consistent_k)):
+    assert cal.learned["collaborators"] == q and cal.learned["positives"] == int(near.sum())
+    for method, chosen in (("srf-tau", cal.tau), ("srf-range", cal.range_max_m), ("srf-consistent", cal.consistent_k),
+                           ("srf-learned-gate", cal.learned["threshold"])):
         obj = cal.objective[method]
         r1 = obj["recall@1"][obj["grid"].index(chosen)]
         assert r1 == max(obj["recall@1"])
@@ -198,7 +206,59 @@ def test_calibration_closes_the_gate_on_harmful_collaborators_and_never_uses_tes
         sp.queries = [g for g, keep in zip(split.queries, m, strict=True) if keep]  # the same query ids: same noise
     two = calibrate(parts, threshold_m=1.5, range_noise_m=0.3)
     assert (two.tau, two.range_max_m, two.consistent_k) == (cal.tau, cal.range_max_m, cal.consistent_k)
+    np.testing.assert_allclose(two.learned["weights"], cal.learned["weights"], rtol=1e-9, atol=1e-12)
     assert GateCalibration.from_dict(json.loads(json.dumps(cal.to_dict()))) == cal
+    with pytest.raises(ValueError, match="no learned gate"):
+        keep_mask("srf-learned-gate", desc, split, GateCalibration(0.5, 1.0, 1), 1.5)
+
+
+def test_logistic_fit_equals_a_generic_optimiser_and_separates_shared_views():
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((400, 4)) * [1.0, 2.0, 0.5, 3.0] + [0.0, 1.0, -2.0, 5.0]
+    y = (x @ [1.5, -0.5, 2.0, 0.0] + rng.standard_normal(400) > 0.3)
+    fit = fit_logistic(x, y, ridge=1e-2)
+    z = (x - x.mean(0)) / x.std(0)
+
+    def loss(beta):  # the same penalised negative log-likelihood
+        t = z @ beta[:4] + beta[4]
+        return np.sum(np.logaddexp(0, t) - y * t) + 0.5 * 1e-2 * len(x) * np.sum(beta[:4] ** 2)
+
+    ref = minimize(loss, np.zeros(5), method="BFGS", options={"gtol": 1e-10}).x
+    np.testing.assert_allclose(fit["weights"], ref[:4], atol=1e-4)
+    assert abs(fit["bias"] - ref[4]) < 1e-4
+    p = learned_scores(x, fit)
+    assert ((p > 0.5) == y).mean() > 0.85
+    const = fit_logistic(x, np.ones(400, bool))  # one class only: a constant score
+    assert const["weights"] == [0.0] * 4 and np.all(learned_scores(x, const) == 0.5)
+
+
+def test_learned_features_equal_a_naive_reference():
+    rng = np.random.default_rng(4)
+    db = rng.standard_normal((50, 16)).astype(np.float32)
+    db /= np.linalg.norm(db, axis=1, keepdims=True)
+    agents = rng.standard_normal((12, 3, 16)).astype(np.float32)
+    agents /= np.linalg.norm(agents, axis=2, keepdims=True)
+    valid = np.ones((12, 3), bool)
+    valid[::3, 2] = False
+    desc = Descriptors(db, agents, valid)
+    pos = rng.uniform(0, 30, (50, 3))
+    scene = (np.arange(50) % 2).astype(np.int64)
+    split = fake_split([(1.0, 2.0)] * 12, db_position=pos, db_scene=scene)
+    f = learned_features(desc, split)
+    assert f.shape == (12, 2, 6)
+    for i in range(12):
+        s = [db @ agents[i, a] for a in range(3)]
+        top = [np.argsort(-v, kind="stable")[:5] for v in s]
+        for j in (1, 2):
+            if not valid[i, j]:
+                assert not f[i, j - 1].any()
+                continue
+            gaps = [np.linalg.norm(pos[a] - pos[b]) if scene[a] == scene[b] else 20.0 for a in top[0] for b in top[j]]
+            want = [agents[i, 0] @ agents[i, j], s[0].max(), s[j].max(), agents[i, j] @ db[top[0][0]],
+                    agents[i, 0] @ db[top[j][0]], np.log1p(min(min(gaps), 20.0))]
+            np.testing.assert_allclose(f[i, j - 1], want, rtol=1e-5, atol=1e-6)
 
 
 # --- covpr eval end to end ----------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "(e.g. pca256-int8), +ego to compress the ego too; PCA / scales are fit on the train "
                         "split's database of --data")
     p.add_argument("--calibrate-on", default=None, metavar="DIR",
-                   help="the gated methods (srf-tau, srf-range, srf-consistent) choose their parameters on this "
+                   help="the gated methods (srf-tau, srf-range, srf-consistent, srf-learned-gate) choose their parameters on this "
                         "dataset's val split, else its train split (default: --data's); never the evaluated split")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)

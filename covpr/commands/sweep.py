@@ -22,7 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="images per forward pass")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda", "auto"), help="where the network runs")
     p.add_argument("--calibrate-on", default=None, metavar="DIR",
-                   help="the gated methods (srf-tau, srf-range, srf-consistent) choose their parameters on this "
+                   help="the gated methods (srf-tau, srf-range, srf-consistent, srf-learned-gate) choose their parameters on this "
                         "dataset's val split, else its train split (default: --data's); never the evaluated split")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
     p.set_defaults(run=run)

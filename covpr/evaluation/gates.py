@@ -1,4 +1,4 @@
-"""The gates of gated SRF (``srf-tau``, ``srf-range``, ``srf-consistent``; the fusion itself is
+"""The gates of gated SRF (``srf-tau``, ``srf-range``, ``srf-consistent``, ``srf-learned-gate``; the fusion itself is
 :func:`covpr.models.fusion.fuse`): which collaborators an ego fuses, and how each gate's one parameter is
 chosen on data that is never the test split.
 
@@ -13,6 +13,13 @@ Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collabor
   database images lies within ``eval.threshold_m`` of one of the ego's top-k (database poses are known to
   every robot). Each robot retrieves with its own descriptor; the collaborator sends its k database
   indices (4k bytes) first and its descriptor only when asked.
+- ``srf-learned-gate``: fuse when a logistic score of query-time evidence ``p_n = sigmoid(w . z_n + b) >
+  p_min``; ``z_n`` are the standardised :data:`LEARNED_FEATURES` (the similarity c_n, each robot's top-1
+  database similarity, each robot's descriptor against the other's top-1 database image, and how far apart
+  the two robots' top-5 database images lie). ``w, b`` are fit (ridge-regularised logistic regression,
+  Newton steps, deterministic) to predict a shared view (``overlap_n >= SHARED_OVERLAP``) on the calibration
+  splits, a mix of near and far collaborators; ``p_min`` is then chosen like ``tau``. Needs collaborator n's
+  descriptor (no bytes saved).
 
 Calibration (:func:`calibrate`): on calibration splits (the study: the val splits of ``gibson_like``,
 collaborators within 1 m, and ``gibson_far``, 0.5 to 8 m, both in held-out buildings, so the gates see
@@ -20,7 +27,7 @@ collaborators that share the view and ones that do not; ``covpr eval``: the eval
 else its train split, or ``--calibrate-on``), each gate's parameter is the value of a fixed grid that
 maximises R@1 of the fused descriptor over all their groups; ties go to the value that fuses least. The grid for ``tau`` is the 0, 5, ..., 100th
 percentiles of the calibration similarities (and -1: always fuse); ``r_max`` 0 to 8 m in 0.5 m steps;
-``k`` 1, 3, 5 or 10. The chosen values and the whole objective are recorded (:class:`GateCalibration`).
+``k`` 1, 3, 5 or 10; ``p_min`` the percentiles of the calibration scores. The chosen values and the whole objective are recorded (:class:`GateCalibration`).
 """
 
 from __future__ import annotations
@@ -41,6 +48,13 @@ TAU_PERCENTILES = tuple(range(0, 101, 5))
 RANGE_GRID_M = tuple(x / 2 for x in range(17))
 K_GRID = (1, 3, 5, 10)
 DEFAULT_RANGE_NOISE_M = 0.3
+LEARNED_FEATURES = ("similarity", "ego_top1", "collaborator_top1", "collaborator_vs_ego_top1",
+                    "ego_vs_collaborator_top1", "log_top5_gap_m")
+"""The learned gate's inputs per collaborator n (cosines; the gap is log(1 + metres), capped at AGREE_CAP_M)."""
+SHARED_OVERLAP = 0.3
+AGREE_K = 5
+AGREE_CAP_M = 20.0
+RIDGE = 1e-2
 
 
 @dataclass(frozen=True)
@@ -51,6 +65,8 @@ class GateCalibration:
     range_max_m  : srf-range's largest measured range fused, metres.
     consistent_k : srf-consistent's list length.
     range_noise_m: sigma of the range noise, metres (calibration and evaluation use the same).
+    learned      : srf-learned-gate's model: ``features``, ``mean``, ``std``, ``weights`` (per feature),
+                   ``bias``, ``threshold`` (p_min), ``positives`` / ``collaborators`` it was fit on.
     source       : what they were calibrated on (dataset, split, groups).
     objective    : method -> {"grid": [...], "recall@1": [...], "fused": [...]} on the calibration split.
     """
@@ -59,6 +75,7 @@ class GateCalibration:
     range_max_m: float
     consistent_k: int
     range_noise_m: float = DEFAULT_RANGE_NOISE_M
+    learned: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
     objective: Mapping[str, Mapping[str, list]] = field(default_factory=dict, repr=False)
 
@@ -68,7 +85,7 @@ class GateCalibration:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> GateCalibration:
         return cls(float(d["tau"]), float(d["range_max_m"]), int(d["consistent_k"]), float(d["range_noise_m"]),
-                   str(d.get("source", "")), dict(d.get("objective", {})))
+                   dict(d.get("learned", {})), str(d.get("source", "")), dict(d.get("objective", {})))
 
 
 def similarities(desc: Descriptors) -> np.ndarray:
@@ -114,6 +131,76 @@ def agreement(desc: Descriptors, split, k: int, radius_m: float) -> np.ndarray:
     return out
 
 
+def learned_features(desc: Descriptors, split) -> np.ndarray:
+    """(Q, N, F) the learned gate's :data:`LEARNED_FEATURES` of each collaborator (0 where there is none)."""
+    from .retrieval import retrieve
+
+    q, a, d = desc.agents.shape
+    sims, idx = retrieve(desc.database, desc.agents.reshape(q * a, d), AGREE_K)
+    sims, idx = sims.reshape(q, a, AGREE_K), idx.reshape(q, a, AGREE_K)
+    db = desc.database.astype(np.float64)
+    ego, coll = desc.agents[:, 0].astype(np.float64), desc.agents[:, 1:].astype(np.float64)
+    top1 = db[np.maximum(idx[:, :, 0], 0)]  # (Q, A, D) each agent's best database image
+    pos, scene = split.db_position, split.db_scene
+    gap = np.full((q, a - 1), AGREE_CAP_M)
+    for i in range(q):
+        e = idx[i, 0][idx[i, 0] >= 0]
+        for j in range(1, a):
+            c = idx[i, j][idx[i, j] >= 0]
+            if desc.valid[i, j] and len(e) and len(c):
+                dist = np.linalg.norm(pos[e][:, None] - pos[c][None], axis=2)
+                dist = np.where(scene[e][:, None] == scene[c][None], dist, AGREE_CAP_M)
+                gap[i, j - 1] = min(float(dist.min()), AGREE_CAP_M)
+    f = np.stack([similarities(desc),
+                  np.repeat(sims[:, :1, 0].astype(np.float64), a - 1, axis=1),
+                  sims[:, 1:, 0].astype(np.float64),
+                  np.einsum("qnd,qd->qn", coll, top1[:, 0]),
+                  np.einsum("qd,qnd->qn", ego, top1[:, 1:]),
+                  np.log1p(gap)], axis=2)
+    return np.where(desc.valid[:, 1:, None], np.nan_to_num(f, neginf=-1.0), 0.0)
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, ridge: float = RIDGE, steps: int = 100) -> dict[str, Any]:
+    """Ridge-regularised logistic regression of y (n,) bool on x (n, F) by Newton steps on the standardised
+    features (the bias is not penalised); returns ``mean``, ``std``, ``weights`` (F,), ``bias``. With one
+    class only (or no rows) the weights are 0 and the bias 0: a constant score that no threshold splits."""
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    f = x.shape[1]
+    mean = x.mean(0) if len(x) else np.zeros(f)
+    std = x.std(0) if len(x) else np.ones(f)
+    std = np.where(std > 1e-12, std, 1.0)
+    beta = np.zeros(f + 1)
+    if 0 < y.sum() < len(y):
+        a = np.hstack([(x - mean) / std, np.ones((len(x), 1))])
+        pen = np.full(f + 1, ridge * len(x))
+        pen[-1] = 0.0
+        for _ in range(steps):
+            p = 1.0 / (1.0 + np.exp(-(a @ beta)))
+            grad = a.T @ (y - p) - pen * beta
+            hess = (a * (p * (1 - p))[:, None]).T @ a + np.diag(pen) + 1e-9 * np.eye(f + 1)
+            step = np.linalg.solve(hess, grad)
+            beta += step
+            if np.abs(step).max() < 1e-10:
+                break
+    return {"mean": mean.tolist(), "std": std.tolist(), "weights": beta[:f].tolist(), "bias": float(beta[f])}
+
+
+def learned_scores(features: np.ndarray, model: Mapping[str, Any]) -> np.ndarray:
+    """(...) the learned gate's p = sigmoid(w . (x - mean) / std + b) of features (..., F)."""
+    z = (features - np.asarray(model["mean"])) / np.asarray(model["std"])
+    return 1.0 / (1.0 + np.exp(-(z @ np.asarray(model["weights"]) + float(model["bias"]))))
+
+
+def shared_view(split, n: int) -> np.ndarray:
+    """(Q, n) bool: collaborator j shares the ego's view (overlap >= :data:`SHARED_OVERLAP`)."""
+    out = np.zeros((len(split.queries), n), bool)
+    for i, g in enumerate(split.queries):
+        ov = list(g.overlap)[:n]
+        out[i, : len(ov)] = np.asarray(ov) >= SHARED_OVERLAP
+    return out
+
+
 def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radius_m: float) -> np.ndarray:
     """(Q, N) bool gate of ``method`` (one of :data:`~covpr.models.fusion.GATED`) under ``cal``."""
     valid = desc.valid[:, 1:]
@@ -123,6 +210,10 @@ def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radiu
         keep = measured_range(split, cal.range_noise_m)[:, : valid.shape[1]] <= cal.range_max_m
     elif method == "srf-consistent":
         keep = agreement(desc, split, cal.consistent_k, radius_m)
+    elif method == "srf-learned-gate":
+        if not cal.learned:
+            raise ValueError("srf-learned-gate: the calibration holds no learned gate (recalibrate)")
+        keep = learned_scores(learned_features(desc, split), cal.learned) > float(cal.learned["threshold"])
     else:
         raise ValueError(f"gate: expected one of {', '.join(GATED)}, got {method!r}")
     return keep & valid
@@ -183,10 +274,31 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
                               threshold_m)
     k, obj_k = _choose(list(K_GRID), [[agreement(d, s, k, threshold_m) for d, s in parts] for k in K_GRID], parts,
                        threshold_m)
+    learned, obj_learned = _calibrate_learned(parts, threshold_m)
     where = ", ".join(f"{s.manifest.name}:{s.split}" for _, s in parts)
-    return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m),
+    return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m), learned,
                            source or f"{where}, {sum(len(s.queries) for _, s in parts)} groups",
-                           {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k})
+                           {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k,
+                            "srf-learned-gate": obj_learned})
+
+
+def _calibrate_learned(parts, threshold_m: float) -> tuple[dict[str, Any], dict[str, list]]:
+    """Fit the learned gate's logistic model to the shared-view labels of every calibration collaborator,
+    then choose its threshold by R@1 (as ``tau``)."""
+    feats = [learned_features(d, s) for d, s in parts]
+    labels = [shared_view(s, d.valid.shape[1] - 1) for d, s in parts]
+    valid = [d.valid[:, 1:] for d, _ in parts]
+    x = np.concatenate([f[v] for f, v in zip(feats, valid, strict=True)]) if parts else np.zeros((0, 6))
+    y = np.concatenate([lab[v] for lab, v in zip(labels, valid, strict=True)]) if parts else np.zeros(0, bool)
+    model = fit_logistic(x, y)
+    scores = [learned_scores(f, model) for f in feats]
+    known = np.concatenate([p[v] for p, v in zip(scores, valid, strict=True)]) if parts else np.zeros(0)
+    grid = sorted({-1.0, *(float(np.percentile(known, q)) for q in TAU_PERCENTILES)} if known.size else {-1.0})
+    grid = grid[::-1]
+    p_min, objective = _choose(grid, [[p > t for p in scores] for t in grid], parts, threshold_m)
+    return {"features": list(LEARNED_FEATURES), **model, "threshold": float(p_min),
+            "label": f"overlap >= {SHARED_OVERLAP:g}", "positives": int(y.sum()), "collaborators": int(len(y))}, \
+        objective
 
 
 def calibrate_model(model, roots, split: str, image_size: int, batch_size: int, threshold_m: float,
@@ -217,6 +329,7 @@ def check_calibration(cal: GateCalibration | None, methods: Sequence[str]) -> No
 
 def describe(cal: GateCalibration) -> str:
     """One line for logs and reports."""
+    learned = f", learned gate p > {cal.learned['threshold']:.3f}" if cal.learned else ""
     return (f"tau = {cal.tau:.4f}, r_max = {cal.range_max_m:g} m (range noise sigma {cal.range_noise_m:g} m), "
-            f"k = {cal.consistent_k}; calibrated on {cal.source}")
+            f"k = {cal.consistent_k}{learned}; calibrated on {cal.source}")
 

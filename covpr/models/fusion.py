@@ -18,14 +18,14 @@ With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators
   averaged: srf's ``1/N`` means a copy of the ego in the team reweights the other collaborators, while here
   a collaborator identical to the ego adds ``Yn - c_n Y0 = 0`` and changes nothing, for any N and any gate.
 
-- gated SRF, ``srf-tau``, ``srf-range``, ``srf-consistent`` (:mod:`covpr.evaluation.gates` decides the gate):
+- gated SRF, ``srf-tau``, ``srf-range``, ``srf-consistent``, ``srf-learned-gate`` (:mod:`covpr.evaluation.gates` decides the gate):
   srf-learned's form with srf's gate switched by a per-collaborator 0/1 ``keep_n``::
 
       Y = s(Y0 + sum_n h_n (Yn - c_n Y0)),   g_n = keep_n max(c_n, 0),   h_n = g_n / (1 + g_n max(c_n, 0))
 
   For one collaborator, an open gate gives exactly srf and a closed one exactly Y0; a closed gate for every
   collaborator gives the single-agent descriptor, whatever they sent. ``keep_n`` depends on collaborator n
-  alone (its similarity, its range, its own retrieval), so the fusion stays permutation invariant.
+  alone (its similarity, its range, its own retrieval, their learned score), so the fusion stays permutation invariant.
 
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
 collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;

@@ -38,7 +38,7 @@ models everywhere; the equal-training control wherever a fusion gain is reported
 against it; the far-training control where it answers its question); other fusion models: gibson_like,
 sweep and heading; GeM models: gibson_like. Disabled roles are skipped."""
 GATE_MODEL = "none"
-"""The model the gated SRFs (``srf-tau``, ``srf-range``, ``srf-consistent``) are evaluated on: they are
+"""The model the gated SRFs (``srf-tau``, ``srf-range``, ``srf-consistent``, ``srf-learned-gate``) are evaluated on: they are
 query-time methods, and on the single-agent model a closed gate gives exactly its single-agent result."""
 COMPRESSED = ("avg", "srf", "srf-learned")
 """Models whose own fusion method gets the recall-versus-bytes curve (``bench.share``)."""
