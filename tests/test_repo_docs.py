@@ -80,15 +80,37 @@ def test_every_committed_spec_loads(path):
     load_spec(path)  # strict: an unknown key or a bad value raises, naming it
 
 
-def test_readme_results_block_is_generated_from_the_committed_study():
-    """The README's results tables are the committed study's, by construction: ``covpr bench rebuild
-    docs/results/cpu --readme README.md`` writes the block, and it must equal what the records give."""
+def test_readme_results_blocks_are_generated_from_the_committed_studies():
+    """The README's results tables are the committed studies', by construction: ``covpr bench rebuild DIR
+    --readme README.md`` writes each block, and it must equal what the records give."""
     import json
+    import re
 
     from covpr.study.report import README_BEGIN, README_END, readme_summary
 
     text = (REPO / "README.md").read_text()
-    begin = README_BEGIN.format(folder="docs/results/cpu")
-    block = text[text.index(begin) + len(begin) + 1: text.index(README_END)]
-    results = json.loads((REPO / "docs" / "results" / "cpu" / "results.json").read_text())
-    assert block == readme_summary(results)
+    head = re.escape(README_BEGIN.split("{folder}")[0])
+    folders = re.findall(head + r"(\S+) ", text)
+    assert "docs/results/cpu" in folders
+    for folder in folders:
+        begin = README_BEGIN.format(folder=folder)
+        start = text.index(begin) + len(begin) + 1
+        block = text[start: text.index(README_END, start)]
+        results = json.loads((REPO / folder / "results.json").read_text())
+        assert block == readme_summary(results), folder
+
+
+def test_readme_block_of_a_gated_study_has_its_gate_targets_and_two_blocks_are_kept_apart():
+    import json
+
+    from covpr.study.report import README_BEGIN, README_END, readme_summary, replace_readme_block
+
+    results = json.loads((REPO / "docs" / "results" / "gates_covpr_indoor" / "results.json").read_text())
+    block = readme_summary(results)
+    assert "Gated fusion on the single-agent model" in block and "`srf-tau`" in block
+    assert "no decided loss (sweep, heading)" in block
+    doc = "\n".join([README_BEGIN.format(folder="a"), "old a", README_END, "between",
+                      README_BEGIN.format(folder="b"), "old b", README_END, ""])
+    doc = replace_readme_block(replace_readme_block(doc, "b", "new b\n"), "a", "new a\n")
+    assert doc.split("\n")[1:3] == ["new a", README_END] and "between" in doc and "new b" in doc
+    assert "old" not in doc

@@ -149,13 +149,25 @@ def readme_summary(results: Mapping[str, Any]) -> str:
                     rows) + [""]
     if results.get("claims"):
         L += ["The paper's claims, each by its declared endpoint:", "", claims_table(results).rstrip("\n"), ""]
+    pc = results.get("positive_control")
+    if pc and pc.get("values"):
+        L += ["Positive control (the ego's image degraded, a collaborator within 1 m seeing at least half of its "
+              "view clearly):", ""]
+        L += grouped_table(pc, "ego degraded", k, label=lambda v: "yes" if v else "no", scope=scope(results, "control"))
+    if (results.get("gated") or {}).get("methods"):
+        g = results["gated"]
+        L += [f"Gated fusion on the single-agent model at R@{k} (targets: no decided loss in any sweep or heading "
+              f"bin, gain from {g['far_m']:g} m on within +-{100 * g['margin']:g} point, not below SRF where the "
+              "view is shared nor on `gibson_like`):", ""]
+        L += gate_tables(results)
     return "\n".join(L).rstrip("\n") + "\n"
 
 
 def replace_readme_block(text: str, folder: str, block: str) -> str:
     """``text`` with the results block of ``folder`` replaced by ``block`` (the markers must be there)."""
     begin = README_BEGIN.format(folder=folder)
-    i, j = text.find(begin), text.find(README_END)
+    i = text.find(begin)
+    j = text.find(README_END, max(i, 0))
     if i < 0 or j < i:
         raise ValueError(f"no results block for {folder}: add the lines {begin!r} and {README_END!r}")
     return text[: i + len(begin)] + "\n" + block + text[j:]
@@ -454,6 +466,27 @@ GATE_TARGETS = (("no_decided_loss", "no decided loss (sweep, heading)"),
                 ("gibson_not_below_srf", "gibson_like not below SRF"))
 
 
+def gate_tables(results: Mapping[str, Any]) -> list[str]:
+    """The gates' numbers (decided losses, far gain, differences to SRF, fusion rate) and which targets each
+    meets: the report's "Gated fusion" section and the README block."""
+    g = results["gated"]
+    rows = []
+    for m, r in g["methods"].items():
+        losses = "; ".join(f"{name.replace('_', ' ')}: {', '.join(map(str, v['decided_losses'])) or 'none'}"
+                           f" of {v['bins']}" for name, v in r.get("losses", {}).items())
+        rows.append([f"`{m}`", losses or "n/a", fmt(r.get("far_gain"), signed=True, p=True),
+                     fmt(r.get("near_vs_srf"), signed=True, p=True), fmt(r.get("shared_vs_srf"), signed=True, p=True),
+                     fmt(r.get("gibson_vs_srf"), signed=True, p=True),
+                     fmt((r.get("fused_by_distance") or {}).get("overall"))])
+    L = _table(["gate", "bins with a decided loss", f"gain from {g['far_m']:g} m on", "minus SRF, nearest bin",
+                f"minus SRF, overlap > {g['shared_overlap']:g}", "minus SRF, gibson_like", "fuses (sweep)"], rows)
+    L += ["", scope(results, "sweep") + "; " + scope(results, "gibson_like") + ".", ""]
+    L += _table(["gate"] + [t for _, t in GATE_TARGETS],
+                [[f"`{m}`"] + [{True: "met", False: "missed", None: "n/a"}[r["targets"].get(key)]
+                               for key, _ in GATE_TARGETS] for m, r in g["methods"].items()]) + [""]
+    return L
+
+
 def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
     """The gated fusions against their targets (covpr.study.gates)."""
     g = results.get("gated")
@@ -470,20 +503,7 @@ def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
          f"over the bins), a mean gain over the sweep from {far:g} m on within +-{margin * 100:g} point, at least "
          "SRF's gain where the view is shared (the difference's interval includes 0 or favours the gate), and "
          "not worse than SRF on `gibson_like`.", ""]
-    rows = []
-    for m, r in g["methods"].items():
-        losses = "; ".join(f"{name.replace('_', ' ')}: {', '.join(map(str, v['decided_losses'])) or 'none'}"
-                           f" of {v['bins']}" for name, v in r.get("losses", {}).items())
-        rows.append([f"`{m}`", losses or "n/a", fmt(r.get("far_gain"), signed=True, p=True),
-                     fmt(r.get("near_vs_srf"), signed=True, p=True), fmt(r.get("shared_vs_srf"), signed=True, p=True),
-                     fmt(r.get("gibson_vs_srf"), signed=True, p=True),
-                     fmt((r.get("fused_by_distance") or {}).get("overall"))])
-    L += _table(["gate", "bins with a decided loss", f"gain from {far:g} m on", "minus SRF, nearest bin",
-                 f"minus SRF, overlap > {g['shared_overlap']:g}", "minus SRF, gibson_like", "fuses (sweep)"], rows)
-    L += ["", scope(results, "sweep") + "; " + scope(results, "gibson_like") + ".", ""]
-    L += _table(["gate"] + [t for _, t in GATE_TARGETS],
-                [[f"`{m}`"] + [{True: "met", False: "missed", None: "n/a"}[r["targets"].get(key)]
-                               for key, _ in GATE_TARGETS] for m, r in g["methods"].items()]) + [""]
+    L += gate_tables(results)
     by = next((r["fused_by_distance"] for r in g["methods"].values() if r.get("fused_by_distance")), None)
     if by:
         L += ["How often each gate fuses, per sweep distance bin (share of groups, 95% intervals):", ""]
