@@ -142,7 +142,7 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert comp["bytes"]["pca16-sign"] < comp["bytes"]["pca16-int8"] < comp["bytes"]["fp16"] < comp["bytes"]["none"]
     assert comp["link"]["rows"] and "p_value" in comp["gain"]["srf"]["fp16"]
     eq = res["controls"]["equal_training"]["datasets"]
-    assert set(eq) == {"gibson_like", "sweep", "team", "heading"}   # evaluated wherever a fusion gain is reported
+    assert set(eq) == {"gibson_like", "sweep"}   # where the paper's fusion claims are made
     assert "srf" in eq["gibson_like"]["gain@1"] and "p_value" in eq["gibson_like"]["gain@1"]["srf"]
     assert "srf" in eq["sweep"]["per_bin"]["gain"]
     assert "gain_vs_equal_training@1" in res["methods"]["srf"]
@@ -207,6 +207,35 @@ def test_rerun_skips_every_stage(killed_and_resumed, capsys):
     assert "another preset" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # uses the killed-and-resumed run above (make test-scale)
+def test_quality_curve_takes_the_best_epoch_from_its_evaluation(killed_and_resumed):
+    """The curve's best epoch reuses the ``none`` model's evaluation: recomputing that epoch's checkpoint on
+    the same split gives exactly the hits the curve holds."""
+    from covpr.data.reader import open_split
+    from covpr.evaluation.evaluate import evaluate_model, hits_matrix
+    from covpr.models.checkpoint import load_checkpoint
+    from covpr.study.per_query import read_jsonl_gz
+    from covpr.study.stages import _model_from_checkpoint
+
+    preset, out, _ = killed_and_resumed
+    if not (out / "results.json").exists():
+        assert main(["bench", "--preset", str(preset), "--out", str(out), "--no-progress"]) == 0
+    ck = load_checkpoint(out / "runs" / "none_s0" / "checkpoints" / "epoch_001.pt")
+    assert load_checkpoint(out / "runs" / "none_s0" / "checkpoints" / "best.pt").epoch == ck.epoch == 1
+    curve = read_jsonl_gz(out / "evals" / "none_s0" / "gibson_like" / "curve_hits.jsonl.gz")
+    methods = sorted({r["method"] for r in curve})
+    assert {"single", "srf"} <= set(methods) and {r["trained"] for r in curve} == {"none@e1"}
+    split = open_split(out / "data" / "gibson_like", "test")
+    e = ck.config.eval
+    res, _ = evaluate_model(_model_from_checkpoint(ck), split, tuple(methods), ck.config.data.image_size, e.ks,
+                            e.threshold_m, e.batch_size, e.reorder_depth)
+    ids = [q.query_id for q in split.queries]
+    for m in methods:
+        got = {r["group"]: [r[f"hit@{k}"] for k in e.ks] for r in curve if r["method"] == m}
+        want = {g: [int(bool(x)) for x in h] for g, h in zip(ids, hits_matrix(res, m), strict=True)}
+        assert got == want, m
+
+
 def test_presets_load_and_bad_keys_are_named(tmp_path):
     for name in ("smoke", "cpu", "indoor", "paper"):
         p = load_bench_preset(name)
@@ -251,6 +280,13 @@ def test_merge_of_one_seed_runs_equals_a_two_seed_run(tmp_path, capsys):
     before = (tmp_path / "m" / "results.json").read_text()
     assert main(["bench", "rebuild", str(tmp_path / "m")]) == 0
     assert json.loads((tmp_path / "m" / "results.json").read_text())["methods"] == json.loads(before)["methods"]
+    # a portable seed (study.json and per_query/ copied out of its run, no checkpoints) merges the same
+    portable = tmp_path / "portable_s1"
+    portable.mkdir()
+    shutil.copy(tmp_path / "s1" / "study.json", portable)
+    shutil.copytree(tmp_path / "s1" / "per_query", portable / "per_query")
+    assert main(["bench", "merge", str(tmp_path / "s0"), str(portable), "--out", str(tmp_path / "mp")]) == 0
+    assert json.loads((tmp_path / "mp" / "results.json").read_text())["methods"] == merged["methods"]
     capsys.readouterr()
     assert main(["bench", "merge", str(tmp_path / "s0"), str(tmp_path / "both"), "--out", str(tmp_path / "x")]) == 2
     assert "seed 0" in capsys.readouterr().err

@@ -32,11 +32,13 @@ TEST_ROLES = ("gibson_like", "sweep", "team", "heading", "control")
 """Roles with a test split that the models are evaluated on (``gibson_far`` only trains)."""
 
 EVAL_ROLES = {"none": TEST_ROLES, "srf": TEST_ROLES, "avg": ("gibson_like",),
-              "none-ft": TEST_ROLES, "srf-far": ("gibson_like", "sweep")}
-"""Datasets each model is evaluated on (what the analyses need: every method of the single-agent and SRF
-models everywhere; the equal-training control wherever a fusion gain is reported, so gains can be quoted
-against it; the far-training control where it answers its question); other fusion models: gibson_like,
-sweep and heading; GeM models: gibson_like. Disabled roles are skipped."""
+              "none-ft": ("gibson_like", "sweep"), "srf-far": ("gibson_like", "sweep")}
+"""Datasets each model is evaluated on (what the analyses need): every method of the single-agent and SRF
+models everywhere; the equal-training control where the paper's fusion claims are made, the main dataset
+and the sweep, so their gains are quoted against it, per distance bin too (on team, heading and the
+positive control it would add three evaluations per seed for numbers no declared endpoint reads); the
+far-training control where it answers its question; other fusion models: gibson_like, sweep and heading;
+GeM models: gibson_like. Disabled roles are skipped."""
 GATE_MODEL = "none"
 """The model the gated SRFs (``srf-tau``, ``srf-range``, ``srf-consistent``, ``srf-learned-gate``) are evaluated on: they are
 query-time methods, and on the single-agent model a closed gate gives exactly its single-agent result."""

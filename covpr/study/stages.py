@@ -184,7 +184,8 @@ class Bench:
                      where="eval") for spec, s in self.runs for r in spec.eval_roles(p)]
         if p.bench.quality_curve:
             st += [Stage(f"curve-none_s{s}-{r}", lambda s=s, r=r: self._curve(s, r),
-                         needs=(f"train-none_s{s}", *((made[r],) if r in made else ())), where="eval")
+                         needs=(f"train-none_s{s}", f"eval-none_s{s}-{r}", *((made[r],) if r in made else ())),
+                         where="eval")
                    for s in p.bench.seeds for r in CURVE_ROLES if getattr(p.datasets, r).enabled]
         st.append(Stage("grids", self._grids_stage, needs=tuple(x.name for x in st if x.name.startswith("eval-"))))
         st.append(Stage("report", self._report, needs=tuple(x.name for x in st)))
@@ -375,7 +376,9 @@ class Bench:
         return cal
 
     def _curve(self, seed: int, role: str) -> dict[str, Any]:
-        """Query-time methods on every epoch checkpoint of the seed's single-agent run (``none@e<epoch>``)."""
+        """Query-time methods on every epoch checkpoint of the seed's single-agent run (``none@e<epoch>``).
+        The best epoch is the ``none`` model itself: its hits are taken from that model's evaluation of the
+        role (``eval-none``, the same weights and settings) instead of being computed a second time."""
         from ..data.reader import open_split
         from ..evaluation.evaluate import evaluate_model, hits_matrix
         from ..models.checkpoint import load_checkpoint
@@ -388,8 +391,14 @@ class Bench:
         methods = tuple(m for m in CURVE_METHODS if m in self.preset.methods)
         rows: list[dict[str, Any]] = []
         epochs = sorted(run.glob("epoch_*.pt"))
+        best = load_checkpoint(run / "best.pt").epoch
+        done = self.eval_dir(f"none_s{seed}", role) / "per_query.jsonl"
         for path in epochs:
             ck = load_checkpoint(path)
+            if ck.epoch == best and done.is_file():
+                ks = ck.config.eval.ks
+                rows += [r for r in _eval_hit_rows(done, role, seed, f"none@e{best}", ks) if r["method"] in methods]
+                continue
             model = _model_from_checkpoint(ck)
             e = ck.config.eval
             res, _ = evaluate_model(model, split, methods, ck.config.data.image_size, e.ks, e.threshold_m,
@@ -453,7 +462,6 @@ class Bench:
         """``OUT/per_query/``: the groups of every evaluated dataset and each seed's hits (every evaluation's
         ``per_query.jsonl`` plus its extra hits), in the portable form of :mod:`covpr.study.per_query`."""
         from ..data.reader import open_split
-        from ..evaluation.evaluate import read_per_query
         from .per_query import groups_of_split, read_jsonl_gz, write_jsonl_gz
 
         pq = self.out / PER_QUERY_DIR
@@ -469,9 +477,7 @@ class Bench:
                     continue
                 for role in spec.eval_roles(self.preset):
                     d = self.eval_dir(spec.name(s), role)
-                    for r in read_per_query(d / "per_query.jsonl"):
-                        rows.append({"dataset": role, "seed": s, "trained": spec.label, "method": r["method"],
-                                     "group": r["query_id"], **{f"hit@{k}": int(bool(r["hits"][f"@{k}"])) for k in ks}})
+                    rows += _eval_hit_rows(d / "per_query.jsonl", role, s, spec.label, ks)
                     if (d / EXTRA_HITS).is_file():
                         rows += read_jsonl_gz(d / EXTRA_HITS)
                     if spec.label == "none" and (d / CURVE_HITS).is_file():
@@ -606,6 +612,14 @@ def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list
 
     limit = min(num_train - 1, dim)
     return [c for c in codes if (parse_share(c).pca_dim or 0) <= limit]
+
+
+def _eval_hit_rows(path: Path, role: str, seed: int, trained: str, ks: Sequence[int]) -> list[dict[str, Any]]:
+    """An evaluation's ``per_query.jsonl`` -> the lines of ``hits_s<seed>.jsonl.gz`` (trained label ``trained``)."""
+    from ..evaluation.evaluate import read_per_query
+
+    return [{"dataset": role, "seed": seed, "trained": trained, "method": r["method"], "group": r["query_id"],
+             **{f"hit@{k}": int(bool(r["hits"][f"@{k}"])) for k in ks}} for r in read_per_query(path)]
 
 
 def _model_from_checkpoint(ck):
