@@ -250,6 +250,9 @@ def test_presets_load_and_bad_keys_are_named(tmp_path):
         load_bench_preset("smoke", ["bench.share=pca12x"])                       # checked before anything runs
     with pytest.raises(ConfigError, match="bench.bogus"):
         load_bench_preset("smoke", ["bench.bogus=1"])
+    with pytest.raises(ConfigError, match="bench.curve_roles"):
+        load_bench_preset("smoke", ["bench.curve_roles=gibson_far"])             # the curve needs a test split
+    assert load_bench_preset("indoor").bench.curve_roles == ("gibson_like",)
     with pytest.raises(ConfigError, match="train.epochs"):
         load_bench_preset("smoke", ["training.train.epochs=0"])
     (tmp_path / "x").mkdir()

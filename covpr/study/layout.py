@@ -31,6 +31,7 @@ CURVE_HITS = "curve_hits.jsonl.gz"
 """In ``OUT/evals/<run>/<role>/``: hits of every epoch checkpoint of a single-agent run (trained label
 ``none@e<epoch>``), the quality curve."""
 CURVE_ROLES = ("gibson_like", "sweep")
+"""The default datasets of the quality curve (``bench.curve_roles``)."""
 CURVE_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")
 GROUPS_FILE = "groups_{role}.jsonl.gz"
 HITS_FILE = "hits_s{seed}.jsonl.gz"

@@ -25,6 +25,7 @@ from covpr_sim.records import dumps
 from ..config import EVAL_METHODS, FUSIONS, RunConfig, config_to_dict, load_config
 from ..errors import ConfigError, UsageError
 from ..evaluation.stats import ADJUSTMENTS
+from .layout import CURVE_ROLES
 
 BENCH_PRESETS = ("smoke", "cpu", "indoor", "paper")
 ROLES = ("gibson_like", "sweep", "team", "heading", "control", "gibson_far")
@@ -161,7 +162,9 @@ class BenchSettings:
     ``datasets.gibson_like.path`` (or ``.spec``) set. Empty = every role the preset enables."""
     quality_curve: bool = False
     """Evaluate query-time fusion on every epoch checkpoint of each seed's single-agent model, on
-    ``gibson_like`` and the sweep: the gain of collaboration as a function of descriptor quality."""
+    ``curve_roles``: the gain of collaboration as a function of descriptor quality."""
+    curve_roles: tuple[str, ...] = CURVE_ROLES
+    """The test datasets of the quality curve (each epoch checkpoint is one evaluation of each)."""
     gem_fusions: tuple[str, ...] = ()
     """Second aggregator: GeM models, ``"none"`` (trained from scratch) then these fusions from it."""
     share: tuple[str, ...] = ()
@@ -195,6 +198,9 @@ class BenchSettings:
         for f in (*self.fusions, *[g for g in self.gem_fusions if g != "none"]):
             if f not in FUSIONS or f == "none":
                 raise ConfigError(f"bench.fusions: expected some of {', '.join(FUSIONS[1:])}, got {f!r}")
+        bad = [r for r in self.curve_roles if r not in TEST_ROLES]
+        if bad:
+            raise ConfigError(f"bench.curve_roles: expected some of {', '.join(TEST_ROLES)}, got {bad[0]!r}")
         for m in self.methods:
             if m not in EVAL_METHODS:
                 raise ConfigError(f"bench.methods: expected some of {', '.join(EVAL_METHODS)}, got {m!r}")

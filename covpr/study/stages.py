@@ -56,7 +56,6 @@ from .layout import (
     BENCH_JSON,
     CURVE_HITS,
     CURVE_METHODS,
-    CURVE_ROLES,
     EVALS_DIR,
     EXTRA_HITS,
     FORMAT,
@@ -186,7 +185,7 @@ class Bench:
             st += [Stage(f"curve-none_s{s}-{r}", lambda s=s, r=r: self._curve(s, r),
                          needs=(f"train-none_s{s}", f"eval-none_s{s}-{r}", *((made[r],) if r in made else ())),
                          where="eval")
-                   for s in p.bench.seeds for r in CURVE_ROLES if getattr(p.datasets, r).enabled]
+                   for s in p.bench.seeds for r in p.bench.curve_roles if getattr(p.datasets, r).enabled]
         st.append(Stage("grids", self._grids_stage, needs=tuple(x.name for x in st if x.name.startswith("eval-"))))
         st.append(Stage("report", self._report, needs=tuple(x.name for x in st)))
         return st
