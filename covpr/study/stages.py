@@ -300,6 +300,7 @@ class Bench:
         from ..training.trainer import CKPT_DIR
 
         ck = load_checkpoint(self.run_dir(run) / CKPT_DIR / "best.pt")
+        _pin_threads(ck.config)
         model = _model_from_checkpoint(ck)
         model.to(resolve_device(ck.config.train.device))  # the device the preset trains on (paper: auto)
         return model, ck.config
@@ -398,6 +399,7 @@ class Bench:
                 ks = ck.config.eval.ks
                 rows += [r for r in _eval_hit_rows(done, role, seed, f"none@e{best}", ks) if r["method"] in methods]
                 continue
+            _pin_threads(ck.config)
             model = _model_from_checkpoint(ck)
             e = ck.config.eval
             res, _ = evaluate_model(model, split, methods, ck.config.data.image_size, e.ks, e.threshold_m,
@@ -611,6 +613,17 @@ def feasible_share_codes(codes: Sequence[str], num_train: int, dim: int) -> list
 
     limit = min(num_train - 1, dim)
     return [c for c in codes if (parse_share(c).pca_dim or 0) <= limit]
+
+
+def _pin_threads(cfg) -> None:
+    """Evaluate with the thread count the model trained with (``train.num_threads``), as the training stage
+    of the same process would have left it: a run resumed at an evaluation stage gives the same bytes as
+    one that never stopped (thread counts round differently, :func:`covpr.training.trainer.pin_threads`)."""
+    import torch
+
+    from ..training.trainer import pin_threads
+
+    pin_threads(cfg.train.num_threads or torch.get_num_threads())
 
 
 def _eval_hit_rows(path: Path, role: str, seed: int, trained: str, ks: Sequence[int]) -> list[dict[str, Any]]:
