@@ -91,7 +91,7 @@ def test_readme_results_blocks_are_generated_from_the_committed_studies():
     text = (REPO / "README.md").read_text()
     head = re.escape(README_BEGIN.split("{folder}")[0])
     folders = re.findall(head + r"(\S+) ", text)
-    assert "docs/results/cpu" in folders
+    assert "docs/results/indoor" in folders  # the study of the strong-descriptor regime
     for folder in folders:
         begin = README_BEGIN.format(folder=folder)
         start = text.index(begin) + len(begin) + 1

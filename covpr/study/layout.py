@@ -30,6 +30,9 @@ EXTRA_HITS = "extra_hits.jsonl.gz"
 CURVE_HITS = "curve_hits.jsonl.gz"
 """In ``OUT/evals/<run>/<role>/``: hits of every epoch checkpoint of a single-agent run (trained label
 ``none@e<epoch>``), the quality curve."""
+CURVE_TRAINED = "none@e"
+"""The trained label of an epoch checkpoint in the quality curve is ``none@e<epoch>``. Runs stop on their own
+plateau, so seeds reach different epochs: a merged study keeps the epochs every seed has."""
 CURVE_ROLES = ("gibson_like", "sweep")
 """The default datasets of the quality curve (``bench.curve_roles``)."""
 CURVE_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster")

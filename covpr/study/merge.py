@@ -56,7 +56,8 @@ def regime_of(metas: Sequence[Mapping[str, Any]]) -> Regime:
     runs = [v for meta in metas for v in meta["training"].values()]
     single = [v.get("optimizer_steps") for v in runs if v.get("label") == "none"]
     steps = float(sum(single) / len(single)) if single and all(s is not None for s in single) else None
-    plateau = bool(runs) and all(v.get("stop_reason") == "plateau" for v in runs)
+    # an equal-training control runs exactly its fusion model's epochs by design: its plateau is that model's
+    plateau = bool(runs) and all(v.get("stop_reason") == "plateau" for v in runs if not v.get("matches"))
     return Regime(str(weights), int(size), steps, plateau)
 
 

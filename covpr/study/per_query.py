@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import UsageError
-from .layout import GROUPS_FILE, HITS_FILE, VALUES_FILE
+from .layout import CURVE_TRAINED, GROUPS_FILE, HITS_FILE, VALUES_FILE
 
 SUBSET_MARK = "@first"
 """Methods ``<method>@first<n>`` are evaluated on the largest groups only: their rows cover that subset."""
@@ -211,6 +211,8 @@ class Study:
         for d, series in acc.items():
             hits[d] = {}
             for key, by in series.items():
+                if key[0].startswith(CURVE_TRAINED) and any(s not in by for s in seeds):
+                    continue  # an epoch that some seeds' single-agent runs, stopped earlier, never reached
                 for s in seeds:
                     if s not in by:
                         raise UsageError(f"{folder}: {HITS_FILE.format(seed=s)} has no rows of {d} {key[0]}/{key[1]} "

@@ -285,13 +285,16 @@ class Bench:
             self.log(f"  resuming {spec.name(seed)} from {CKPT_DIR}/last.pt")
         s = train(cfg, self.data_dir(spec.role), run, resume=resume, progress=self.progress)
         init_run = f"{spec.init}_s{seed}" if spec.init else ""
+        # the recipe shared by the seeds: an equal-training control's config before its epochs are matched
+        # (the matched count is the outcome of this seed's fusion run, not part of the recipe)
+        recipe = cfg if match is None else training_config(self.preset, spec, seed, init)
         return {"label": spec.label, "fusion": spec.fusion, "seed": seed, "data": spec.role, "init": spec.init,
                 "matches": spec.match or None,
                 "epochs": s.epochs, "best_epoch": s.best_epoch, "best_val_recall@1": s.best_recall_at_1,
                 "optimizer_steps": optimizer_steps(run), "stop_reason": s.stop_reason,
                 "image_size": cfg.data.image_size, "weights": cfg.model.weights, "precision": cfg.train.precision,
                 "train_queries": s.train_queries, "images_per_s": s.images_per_s,
-                "config_sha256": config_sha256(cfg, init_run), "recipe_sha256": config_sha256(cfg, init_run, seed=False)}
+                "config_sha256": config_sha256(cfg, init_run), "recipe_sha256": config_sha256(recipe, init_run, seed=False)}
 
     # --- evaluation ---------------------------------------------------------------------------------
     def _load_model(self, run: str):
