@@ -115,6 +115,23 @@ def test_damaged_per_query_files_are_refused(tmp_path, damage, message):
         Study.load(run / "per_query", KS)
 
 
+def test_quality_curve_epochs_are_kept_where_every_seed_reached_them(tmp_path):
+    """Runs stop on their own plateau: seed 0's single-agent run has epochs 1 and 2, seed 1's only epoch 1.
+    The merged curve keeps epoch 1; a series other than the curve missing from one seed is still refused."""
+    run = write_study(tmp_path / "run", seeds=(0, 1))
+
+    def curve(epochs):
+        return lambda rows: rows + [{**r, "trained": f"none@e{e}"} for e in epochs for r in rows
+                                    if r["trained"] == "none" and r["method"] in ("single", "srf")]
+    _rewrite_hits(run / "per_query" / "hits_s0.jsonl.gz", curve((1, 2)))
+    _rewrite_hits(run / "per_query" / "hits_s1.jsonl.gz", curve((1,)))
+    study = Study.load(run / "per_query", KS)
+    assert study.has("gibson_like", "none@e1", "srf") and not study.has("gibson_like", "none@e2", "srf")
+    _rewrite_hits(run / "per_query" / "hits_s1.jsonl.gz", lambda rows: [r for r in rows if r["method"] != "avg"])
+    with pytest.raises(UsageError, match="that the other seeds have"):
+        Study.load(run / "per_query", KS)
+
+
 def test_merge_checks_what_it_merges_and_writes_nothing_when_refused(tmp_path, capsys):
     a, b = write_study(tmp_path / "a", seeds=(0,)), write_study(tmp_path / "b", seeds=(1,))
     merged = json.loads(merge_runs([a, b], tmp_path / "m").with_name("results.json").read_text())
