@@ -38,6 +38,7 @@ from ..evaluation.stats import (
     slope_estimate,
     verdict,
 )
+from .layout import CURVE_TRAINED
 from .per_query import Study
 from .preset import DEFAULT_ENDPOINTS, HEADLINE_MODEL, Endpoint
 
@@ -510,11 +511,11 @@ def _quality_curve(study: Study, rss: Mapping[str, Resample], adjustment: str) -
     out: dict[str, Any] = {}
     k = study.ks[0]
     for d in study.groups:
-        epochs = sorted({int(t.split("@e")[1]) for (t, m) in study.hits.get(d, {}) if t.startswith("none@e")})
+        epochs = sorted({int(t[len(CURVE_TRAINED):]) for (t, m) in study.hits.get(d, {}) if t.startswith(CURVE_TRAINED)})
         if not epochs:
             continue
         rs = rss[d]
-        labels = [f"none@e{e}" for e in epochs]
+        labels = [f"{CURVE_TRAINED}{e}" for e in epochs]
         methods = sorted({m for (t, m) in study.hits[d] if t == labels[0] and m != "single"})
         single = [recall_estimate(study.get(d, t, "single", k), rs) for t in labels]
         gains = {m: [gain_estimate(study.get(d, t, m, k), study.get(d, t, "single", k), rs) for t in labels]

@@ -56,6 +56,7 @@ from .layout import (
     BENCH_JSON,
     CURVE_HITS,
     CURVE_METHODS,
+    CURVE_TRAINED,
     EVALS_DIR,
     EXTRA_HITS,
     FORMAT,
@@ -400,7 +401,7 @@ class Bench:
             ck = load_checkpoint(path)
             if ck.epoch == best and done.is_file():
                 ks = ck.config.eval.ks
-                rows += [r for r in _eval_hit_rows(done, role, seed, f"none@e{best}", ks) if r["method"] in methods]
+                rows += [r for r in _eval_hit_rows(done, role, seed, f"{CURVE_TRAINED}{best}", ks) if r["method"] in methods]
                 continue
             _pin_threads(ck.config)
             model = _model_from_checkpoint(ck)
@@ -408,7 +409,7 @@ class Bench:
             res, _ = evaluate_model(model, split, methods, ck.config.data.image_size, e.ks, e.threshold_m,
                                     e.batch_size, e.reorder_depth)
             for m in methods:
-                rows += hit_rows(role, seed, f"none@e{ck.epoch}", m, ids, hits_matrix(res, m), e.ks)
+                rows += hit_rows(role, seed, f"{CURVE_TRAINED}{ck.epoch}", m, ids, hits_matrix(res, m), e.ks)
         out = self.eval_dir(f"none_s{seed}", role)
         out.mkdir(parents=True, exist_ok=True)
         write_jsonl_gz(out / CURVE_HITS, rows)
