@@ -427,19 +427,45 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
     """Write to a temporary sibling, fsync, then rename: readers never see a half-written file, and a failed
-    write removes its temporary file (its OSError names ``path``, a full disk's too)."""
+    write removes its temporary file (its OSError names ``path``, a full disk's too).
+
+    The temporary file has a random name (``NAME.<random>.tmp``) created exclusively (``tempfile.mkstemp``:
+    ``O_CREAT | O_EXCL | O_NOFOLLOW``), so a planted ``NAME.tmp`` or any other link is never written through,
+    and two writers of one file never share a temporary file. The rename replaces a link at ``path`` itself,
+    never its target. The file gets the mode a plain ``open`` would give (0o666 less the umask)."""
+    import tempfile
+
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    payload = data.encode("utf-8") if isinstance(data, str) else data
     try:
-        with naming(path), open(tmp, "wb") as f:
-            f.write(data.encode("utf-8") if isinstance(data, str) else data)
+        fd, name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    except OSError as e:  # name the file being written, not the random temporary name
+        raise OSError(e.errno, e.strerror or str(e), os.fspath(path)) from None
+    tmp = Path(name)
+    try:
+        with naming(path), os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
+            f.write(payload)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as e:  # its names are the temporary file's and the target's: say the target's
+            raise OSError(e.errno, e.strerror or str(e), os.fspath(path)) from None
     except BaseException:  # a full disk or a kill: leave no temporary file behind
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it (``/proc/self/status``; elsewhere set and restored)."""
+    with contextlib.suppress(OSError, ValueError, StopIteration):
+        with open("/proc/self/status", encoding="ascii") as f:
+            return int(next(line for line in f if line.startswith("Umask:")).split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def derive_seed(seed: int, *keys: str | int) -> int:
