@@ -38,14 +38,14 @@ from ..evaluation.stats import (
     slope_estimate,
     verdict,
 )
+from .estimates import clean, est, overlap_bin
+from .gates import gated_results
 from .layout import CURVE_TRAINED
 from .per_query import Study
 from .preset import DEFAULT_ENDPOINTS, HEADLINE_MODEL, Endpoint
 
 NEAR_WALL_M = 1.0
 """An ego view whose median depth is under this faces a near wall (an uninformative view)."""
-OVERLAP_BINS = (0.0, 0.1, 0.3, 0.5, 1.0001)
-"""Edges of the view-overlap bins (fraction of the ego's view the collaborator also sees)."""
 BOOTSTRAP_SEED = 20241
 """Root seed of every bootstrap draw (each dataset derives its own from it and its name)."""
 EQUAL_TRAINING = "none-ft"
@@ -105,13 +105,6 @@ def headline_series(study: Study, dataset: str, methods: Sequence[str]) -> list[
     return out
 
 
-def _est(e: Estimate) -> dict[str, Any]:
-    d = e.to_dict()
-    if e.p_value is not None:
-        d["decided"] = e.decided()
-    return d
-
-
 def grouped(study: Study, rs: Resample, dataset: str, values: np.ndarray, series: Sequence[Series],
             baseline: Series, order: Sequence[Any] | None = None, ks: Sequence[int] | None = None,
             adjustment: str = "holm") -> dict[str, Any]:
@@ -121,19 +114,19 @@ def grouped(study: Study, rs: Resample, dataset: str, values: np.ndarray, series
     present = [v for v in values if v is not None]
     vals = list(order) if order is not None else sorted(set(present), key=lambda v: (str(type(v)), v))
     masks = [np.array([v is not None and v == x for v in values]) for x in vals]
-    out: dict[str, Any] = {"values": [_clean(v) for v in vals], "n": [int(m.sum()) for m in masks],
+    out: dict[str, Any] = {"values": [clean(v) for v in vals], "n": [int(m.sum()) for m in masks],
                            "buildings": [rs.buildings_in(m) for m in masks], "baseline": baseline.label,
                            "trained": {s.label: s.trained for s in [baseline, *series]}, "recall": {}, "gain": {},
                            "family": {"size": len(vals) * len(ks), "adjustment": adjustment,
                                       "cells": "values x K of one series"}}
     for s in [baseline, *[x for x in series if x != baseline]]:
-        out["recall"][s.label] = {f"@{k}": [_est(recall_estimate(study.get(dataset, s.trained, s.method, k), rs, m))
+        out["recall"][s.label] = {f"@{k}": [est(recall_estimate(study.get(dataset, s.trained, s.method, k), rs, m))
                                             for m in masks] for k in ks}
         if s != baseline:
             cells = {k: [gain_estimate(study.get(dataset, s.trained, s.method, k),
                                        study.get(dataset, baseline.trained, baseline.method, k), rs, m)
                          for m in masks] for k in ks}
-            out["gain"][s.label] = {f"@{k}": [_est(e) for e in es] for k, es in _adjusted(cells, adjustment).items()}
+            out["gain"][s.label] = {f"@{k}": [est(e) for e in es] for k, es in _adjusted(cells, adjustment).items()}
     return out
 
 
@@ -147,25 +140,9 @@ def _adjusted(cells: Mapping[Any, Sequence[Estimate]], adjustment: str) -> dict[
     return out
 
 
-def _clean(v: Any) -> Any:
-    if isinstance(v, bool) or v is None or isinstance(v, str):
-        return v
-    f = float(v)
-    return int(f) if f.is_integer() else round(f, 6)
-
-
 def _frac(values: np.ndarray, fn: Callable[[Any], bool]) -> float | None:
     known = [v for v in values if v is not None]
     return float(np.mean([fn(v) for v in known])) if known else None
-
-
-def _overlap_bin(v: float | None) -> str | None:
-    if v is None:
-        return None
-    for lo, hi in zip(OVERLAP_BINS[:-1], OVERLAP_BINS[1:], strict=True):
-        if lo <= v < hi:
-            return f"{lo:.1f}-{min(hi, 1.0):.1f}"
-    return None
 
 
 def _distance(study: Study, d: str) -> np.ndarray:
@@ -209,7 +186,7 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
         depth = study.column(d, "ego_view_depth_m")
         info = {"n": len(study.groups[d]), "buildings": rs.buildings_in(), "seeds": len(study.seeds),
                 "scheme": rs.scheme,
-                "single_recall": {f"@{k}": _est(recall_estimate(study.get(d, "none", "single", k), rs)) for k in ks},
+                "single_recall": {f"@{k}": est(recall_estimate(study.get(d, "none", "single", k), rs)) for k in ks},
                 "near_wall_frac": _frac(depth, lambda v: v < NEAR_WALL_M),
                 "mean_overlap": _frac(study.column(d, "overlap"), float),
                 "same_room_frac": _frac(study.column(d, "same_room"), bool),
@@ -232,21 +209,21 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
             r: dict[str, Any] = {"trained_with": s.trained}
             for k in ks:
                 h = study.get(main, s.trained, s.method, k)
-                r[f"recall@{k}"] = _est(recall_estimate(h, rs))
+                r[f"recall@{k}"] = est(recall_estimate(h, rs))
                 if s.label != "single":
-                    r[f"gain@{k}"] = _est(gain_estimate(h, study.get(main, "none", "single", k), rs))
+                    r[f"gain@{k}"] = est(gain_estimate(h, study.get(main, "none", "single", k), rs))
                     if study.has(main, s.trained, "single"):
-                        r[f"gain_vs_same_model_alone@{k}"] = _est(
+                        r[f"gain_vs_same_model_alone@{k}"] = est(
                             gain_estimate(h, study.get(main, s.trained, "single", k), rs))
                     if study.has(main, EQUAL_TRAINING, "single") and s.trained != "none":
-                        r[f"gain_vs_equal_training@{k}"] = _est(
+                        r[f"gain_vs_equal_training@{k}"] = est(
                             gain_estimate(h, study.get(main, EQUAL_TRAINING, "single", k), rs))
             doc["methods"][s.label] = r
         doc["cross_evaluation"] = {}
         trained = sorted({t for (t, m) in study.hits[main] if "|" not in m and "@" not in m},
                          key=lambda t: (t != "none", t))
         for t in trained:
-            doc["cross_evaluation"][t] = {m: {f"recall@{k}": _est(recall_estimate(study.get(main, t, m, k), rs))
+            doc["cross_evaluation"][t] = {m: {f"recall@{k}": est(recall_estimate(study.get(main, t, m, k), rs))
                                               for k in ks}
                                           for m in methods if study.has(main, t, m)}
         doc["conditions"] = _conditions(study, rs, main, hs, base, adjustment)
@@ -265,8 +242,6 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                  base, ks=(k1,), adjustment=adjustment)
     if "team" in doc["datasets"]:
         doc["team_size"] = _team(study, rss["team"], methods, base, adjustment)
-    from .gates import gated_results
-
     gated = gated_results(study, rss, methods, adjustment, {t: doc.get(t) for t in ("distance_sweep", "heading",
                                                                                      "team_size")})
     if gated:
@@ -357,7 +332,7 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
             ok = np.isfinite(x)
             lin = slope_estimate(hm, hb, x, rs, ok)
             logd = slope_estimate(hm, hb, np.log(np.where(ok, np.maximum(x, 1e-3), np.nan)), rs, ok)
-            secondary = {"linear_slope_per_m": _est(lin), "slope_per_log_m": _est(logd)}
+            secondary = {"linear_slope_per_m": est(lin), "slope_per_log_m": est(logd)}
             measured = (f"R@{ep.k} gain ({sm[1]} - {sb[1]}) at <= {ep.near_m:g} m minus at >= {ep.far_m:g} m: "
                         f"{e.value:+.3f} [{e.ci95[0]:+.3f}, {e.ci95[1]:+.3f}] ({int(near.sum())} and "
                         f"{int(far.sum())} groups); secondary: linear slope {100 * lin.value:+.2f} points/m "
@@ -369,7 +344,7 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
                                                                "method": "/".join(sm), "baseline": "/".join(sb),
                                                                "threshold": ep.threshold,
                                                                "direction": ep.direction},
-               "measured": measured, "estimate": _est(e), "direction": ep.direction, "verdict": v, "how": how,
+               "measured": measured, "estimate": est(e), "direction": ep.direction, "verdict": v, "how": how,
                "rule": "reproduced when the 95% interval excludes 0 in the claimed direction", "regime": where,
                "groups": e.n, "buildings": e.buildings, "seeds": len(study.seeds)}
         if v == "not decided at this size":
@@ -406,9 +381,9 @@ def _controls(study: Study, rss: Mapping[str, Resample], methods: Sequence[str],
         r: dict[str, Any] = {}
         for k in study.ks:
             b = study.get(d, eq.trained, eq.method, k)
-            r[f"recall@{k}"] = _est(recall_estimate(b, rs))
-            r[f"extra_training_gain@{k}"] = _est(gain_estimate(b, study.get(d, "none", "single", k), rs))
-            r[f"gain@{k}"] = {s.label: _est(gain_estimate(study.get(d, s.trained, s.method, k), b, rs)) for s in hs}
+            r[f"recall@{k}"] = est(recall_estimate(b, rs))
+            r[f"extra_training_gain@{k}"] = est(gain_estimate(b, study.get(d, "none", "single", k), rs))
+            r[f"gain@{k}"] = {s.label: est(gain_estimate(study.get(d, s.trained, s.method, k), b, rs)) for s in hs}
         col = {"sweep": "distance_bin_m", "heading": "heading_bin_deg"}.get(d)
         if col and hs:
             r["per_bin"] = grouped(study, rs, d, study.column(d, col), hs, eq, ks=(study.ks[0],), adjustment=adjustment)
@@ -427,15 +402,15 @@ def _controls(study: Study, rss: Mapping[str, Resample], methods: Sequence[str],
         out["training_distance"] = {
             "what": "SRF trained with collaborators 0.5 to 8 m away (srf-far) against SRF trained at up to 1 m "
                     "(srf), both evaluated on the sweep",
-            f"slope@{k}": {"srf": _est(slope_estimate(near, base, x, rs, ok)),
-                           "srf-far": _est(slope_estimate(far, base, x, rs, ok)),
-                           "difference": _est(slope_estimate(far, near, x, rs, ok))},
-            f"gain_far_minus_near@{k}": _est(gain_estimate(far, near, rs, ok)),
+            f"slope@{k}": {"srf": est(slope_estimate(near, base, x, rs, ok)),
+                           "srf-far": est(slope_estimate(far, base, x, rs, ok)),
+                           "difference": est(slope_estimate(far, near, x, rs, ok))},
+            f"gain_far_minus_near@{k}": est(gain_estimate(far, near, rs, ok)),
             "per_bin": grouped(study, rs, d, study.column(d, "distance_bin_m"),
                                [Series("srf", "srf", "srf"), Series("srf-far", "srf-far", "srf")],
                                BASE, ks=(k,), adjustment=adjustment)}
         if study.has("gibson_like", "srf-far", "srf"):
-            out["training_distance"][f"gibson_like_recall@{k}"] = _est(
+            out["training_distance"][f"gibson_like_recall@{k}"] = est(
                 recall_estimate(study.get("gibson_like", "srf-far", "srf", k), rss["gibson_like"]))
     return out
 
@@ -458,7 +433,7 @@ def _explain(study: Study, rs: Resample, d: str, hs: Sequence[Series], base: Ser
              visibility: bool = False, adjustment: str = "holm") -> dict[str, Any]:
     k = (study.ks[0],)
     fused = [s for s in hs if s.label in ("avg", "srf", "srf-learned")]
-    out = {"overlap": grouped(study, rs, d, np.array([_overlap_bin(v) for v in study.column(d, "overlap")],
+    out = {"overlap": grouped(study, rs, d, np.array([overlap_bin(v) for v in study.column(d, "overlap")],
                                                      dtype=object), fused, base, ks=k, adjustment=adjustment)}
     room = study.column(d, "same_room")
     if len({v for v in room if v is not None}) == 2:
@@ -472,7 +447,7 @@ def _explain(study: Study, rs: Resample, d: str, hs: Sequence[Series], base: Ser
             for flag in (True, False):
                 m = np.array([v is flag or v == flag for v in vis]) & np.isfinite(x)
                 out["slope_by_visibility"][str(flag).lower()] = {
-                    s.label: _est(slope_estimate(study.get(d, s.trained, s.method, k[0]),
+                    s.label: est(slope_estimate(study.get(d, s.trained, s.method, k[0]),
                                                  study.get(d, base.trained, base.method, k[0]), x, rs, m))
                     for s in fused}
     return out
@@ -488,19 +463,19 @@ def _why(study: Study, rs: Resample, d: str, adjustment: str) -> dict[str, Any] 
     collab = Series("collaborator alone", "none", "collab")
     out: dict[str, Any] = {}
     c1 = (study.values.get(d) or {}).get(("none", "c1"))
-    for by, col in (("overlap", np.array([_overlap_bin(v) for v in study.column(d, "overlap")], dtype=object)),
+    for by, col in (("overlap", np.array([overlap_bin(v) for v in study.column(d, "overlap")], dtype=object)),
                     ("distance", study.column(d, "distance_bin_m") if any(
                         v is not None for v in study.column(d, "distance_bin_m")) else None)):
         if col is None:
             continue
         g = grouped(study, rs, d, col, [collab], BASE, ks=(k,), adjustment=adjustment)
         if c1 is not None:
-            g["similarity_c1"] = [_est(recall_estimate(np.nan_to_num(c1), rs, np.array(
+            g["similarity_c1"] = [est(recall_estimate(np.nan_to_num(c1), rs, np.array(
                 [v is not None and v == x for v in col]) & np.isfinite(c1).all(axis=0))) for x in g["values"]]
         out[by] = g
     if c1 is not None:
         ok = np.isfinite(c1).all(axis=0)
-        out["similarity_c1"] = _est(recall_estimate(np.nan_to_num(c1), rs, ok))
+        out["similarity_c1"] = est(recall_estimate(np.nan_to_num(c1), rs, ok))
     return out
 
 
@@ -520,8 +495,8 @@ def _quality_curve(study: Study, rss: Mapping[str, Resample], adjustment: str) -
         single = [recall_estimate(study.get(d, t, "single", k), rs) for t in labels]
         gains = {m: [gain_estimate(study.get(d, t, m, k), study.get(d, t, "single", k), rs) for t in labels]
                  for m in methods}
-        out[d] = {"epochs": epochs, "k": k, "single_recall": [_est(e) for e in single],
-                  "gain": {m: [_est(e) for e in _adjusted({0: es}, adjustment)[0]] for m, es in gains.items()},
+        out[d] = {"epochs": epochs, "k": k, "single_recall": [est(e) for e in single],
+                  "gain": {m: [est(e) for e in _adjusted({0: es}, adjustment)[0]] for m, es in gains.items()},
                   "family": {"size": len(epochs), "adjustment": adjustment, "cells": "epochs of one method"}}
     return out
 
@@ -534,7 +509,7 @@ def _sweep(study: Study, rs: Resample, methods: Sequence[str], base: Series, adj
     out = grouped(study, rs, d, study.column(d, "distance_bin_m"), hs, base, adjustment=adjustment)
     x = _distance(study, d)
     ok = np.isfinite(x)
-    out["slope"] = {f"@{k}": {s.label: _est(slope_estimate(study.get(d, s.trained, s.method, k),
+    out["slope"] = {f"@{k}": {s.label: est(slope_estimate(study.get(d, s.trained, s.method, k),
                                                             study.get(d, "none", "single", k), x, rs, ok))
                               for s in hs if s != base} for k in study.ks}
     out["slope_units"] = "gain (recall fraction) per metre of inter-robot distance"
@@ -559,7 +534,7 @@ def _team(study: Study, rs: Resample, methods: Sequence[str], base: Series, adju
         full = np.array([g.agents == most for g in study.groups[d]])
         for n in ns:
             h = study.get(d, s.trained, f"{s.method}@first{n}", k)
-            rows.append(_est(recall_estimate(h, rs, full)))
+            rows.append(est(recall_estimate(h, rs, full)))
         nested[s.label] = {"values": ns, "recall": {f"@{k}": rows}}
     if nested:
         out["nested"] = nested
@@ -579,12 +554,12 @@ def _compression(study: Study, rs: Resample, d: str, methods: Sequence[str], bas
         have = [c for c in codes if study.has(d, s.trained, f"{s.method}|{c}")]
         if not have:
             continue
-        out["recall"][s.label] = {c: _est(recall_estimate(study.get(d, s.trained, f"{s.method}|{c}", k), rs))
+        out["recall"][s.label] = {c: est(recall_estimate(study.get(d, s.trained, f"{s.method}|{c}", k), rs))
                                   for c in have}
         cells = _adjusted({c: [gain_estimate(study.get(d, s.trained, f"{s.method}|{c}", k),
                                              study.get(d, base.trained, base.method, k), rs)] for c in have},
                           adjustment)
-        out["gain"][s.label] = {c: _est(es[0]) for c, es in cells.items()}
+        out["gain"][s.label] = {c: est(es[0]) for c, es in cells.items()}
     out["family"] = {"cells": "share codes of one series", "adjustment": adjustment, "size": len(codes)}
     return out
 
@@ -599,9 +574,9 @@ def _gem(study: Study, rs: Resample, d: str) -> dict[str, Any] | None:
     rows = [gbase] + [Series(f"gem {t[4:]}", t, t[4:]) for t in runs if t != "gem-none" and study.has(d, t, t[4:])]
     rows += [Series(f"gem-none with {m}", "gem-none", m) for m in ("avg", "srf") if study.has(d, "gem-none", m)]
     for s in rows:
-        r = {f"recall@{k}": _est(recall_estimate(study.get(d, s.trained, s.method, k), rs)) for k in k_all}
+        r = {f"recall@{k}": est(recall_estimate(study.get(d, s.trained, s.method, k), rs)) for k in k_all}
         if s != gbase:
-            r.update({f"gain@{k}": _est(gain_estimate(study.get(d, s.trained, s.method, k),
+            r.update({f"gain@{k}": est(gain_estimate(study.get(d, s.trained, s.method, k),
                                                       study.get(d, "gem-none", "single", k), rs)) for k in k_all})
         out["methods"][s.label] = {"trained": s.trained, "method": s.method, **r}
     return out

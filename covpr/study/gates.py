@@ -24,7 +24,7 @@ import numpy as np
 
 from ..config import GATED_METHODS
 from ..evaluation.stats import Resample, gain_estimate, recall_estimate
-from .analysis import _clean, _est, _overlap_bin
+from .estimates import clean, est, overlap_bin
 from .per_query import Study
 from .preset import GATE_MODEL, HEADLINE_MODEL
 
@@ -49,9 +49,9 @@ def _fused(study: Study, d: str, g: str, rs: Resample, col: np.ndarray) -> dict[
         return None
     ok = np.isfinite(v).all(axis=0)
     vals, masks = _masks(col)
-    return {"values": [_clean(x) for x in vals],
-            "rate": [_est(recall_estimate(np.nan_to_num(v), rs, m & ok)) for m in masks],
-            "overall": _est(recall_estimate(np.nan_to_num(v), rs, ok))}
+    return {"values": [clean(x) for x in vals],
+            "rate": [est(recall_estimate(np.nan_to_num(v), rs, m & ok)) for m in masks],
+            "overall": est(recall_estimate(np.nan_to_num(v), rs, ok))}
 
 
 def _losses(table: Mapping[str, Any], label: str) -> dict[str, Any]:
@@ -86,25 +86,25 @@ def gated_results(study: Study, rss: Mapping[str, Resample], methods: Sequence[s
             dist = np.array([np.nan if b is None else float(b) for b in study.column("sweep", "distance_bin_m")])
             far = dist >= FAR_M
             e = gain_estimate(h, single, rs, far)
-            r["far_gain"] = _est(e)
+            r["far_gain"] = est(e)
             r["far_within_margin"] = bool(abs(e.value) <= MARGIN)
             r["far_equivalent"] = bool(-MARGIN <= e.ci95[0] and e.ci95[1] <= MARGIN)
-            overlap = np.array([_overlap_bin(v) for v in study.column("sweep", "overlap")], dtype=object)
+            overlap = np.array([overlap_bin(v) for v in study.column("sweep", "overlap")], dtype=object)
             shared = np.array([v is not None and v > SHARED_OVERLAP for v in study.column("sweep", "overlap")])
             if study.has("sweep", srf("sweep"), "srf") and np.isfinite(dist).any():
                 hs = study.get("sweep", srf("sweep"), "srf", k)
                 near = dist == np.nanmin(dist)
                 r["near_bin_m"] = float(np.nanmin(dist))
-                r["near_vs_srf"] = _est(gain_estimate(h, hs, rs, near))
-                r["shared_vs_srf"] = _est(gain_estimate(h, hs, rs, shared)) if shared.any() else None
+                r["near_vs_srf"] = est(gain_estimate(h, hs, rs, near))
+                r["shared_vs_srf"] = est(gain_estimate(h, hs, rs, shared)) if shared.any() else None
             r["fused_by_distance"] = _fused(study, "sweep", g, rs, study.column("sweep", "distance_bin_m"))
             r["fused_by_overlap"] = _fused(study, "sweep", g, rs, overlap)
         if "gibson_like" in rss and study.has("gibson_like", GATE_MODEL, g) and study.has("gibson_like", srf(
                 "gibson_like"), "srf"):
             rs = rss["gibson_like"]
-            r["gibson_vs_srf"] = _est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
+            r["gibson_vs_srf"] = est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
                                                     study.get("gibson_like", srf("gibson_like"), "srf", k), rs))
-            r["gibson_gain"] = _est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
+            r["gibson_gain"] = est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
                                                   study.get("gibson_like", "none", "single", k), rs))
         r["targets"] = _targets(r)
         out["methods"][g] = r
