@@ -343,14 +343,10 @@ def test_preview_read_only_or_full_disk_is_an_error(ds, tmp_path, capsys, monkey
     one_line_error(capsys, "covpr-montage.png")
     import covpr_sim.records as R
 
-    real_open = open
+    def full(fd):  # the write of the montage's temporary file, as a full disk answers it
+        raise OSError(errno.ENOSPC, "No space left on device")
 
-    def full(path, mode="r", *a, **k):
-        if "w" in mode and str(path).endswith(".png.tmp"):
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        return real_open(path, mode, *a, **k)
-
-    monkeypatch.setattr("builtins.open", full)
+    monkeypatch.setattr(R.os, "fsync", full)
     out = tmp_path / "m.png"
     assert sim_main(["preview", str(root), "--out", str(out)]) == 2
     one_line_error(capsys, "No space left")

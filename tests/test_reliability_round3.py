@@ -688,6 +688,8 @@ FULL = Path("/dev/full")
 @pytest.mark.skipif(not FULL.exists(), reason="needs /dev/full (a device that is always full)")
 def test_a_full_disk_names_the_path(tmp_path, capsys):
     """/dev/full answers every write with ENOSPC, an OSError without a file name: each writer names its file."""
+    import tempfile
+
     import torch
 
     from covpr.training.checkpoint import save_checkpoint
@@ -696,10 +698,21 @@ def test_a_full_disk_names_the_path(tmp_path, capsys):
     from covpr_sim.writer import write_bytes
 
     target = tmp_path / "x.json"
-    (tmp_path / "x.json.tmp").symlink_to(FULL)
-    with pytest.raises(OSError) as e:
-        write_atomic(target, b"{}" * 10000)
+    real_mkstemp = tempfile.mkstemp
+
+    def onto_full(*a, **k):  # the temporary file write_atomic creates, on a full disk
+        fd, name = real_mkstemp(*a, **k)
+        full = os.open(FULL, os.O_WRONLY)
+        os.dup2(full, fd)
+        os.close(full)
+        return fd, name
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tempfile, "mkstemp", onto_full)
+        with pytest.raises(OSError) as e:
+            write_atomic(target, b"{}" * 10000)
     assert os_error_line(e.value) == f"{target}: No space left on device"
+    assert list(tmp_path.iterdir()) == []  # its temporary file is gone
     (tmp_path / "img.png").symlink_to(FULL)
     with pytest.raises(OSError) as e:
         write_bytes(tmp_path, "img.png", b"x" * 100_000, {})

@@ -18,7 +18,7 @@ from conftest import REPO
 
 from covpr.cli import main as covpr_main
 from covpr_sim.cli import main as sim_main
-from covpr_sim.commands._common import lock_path, writer_lock
+from covpr_sim.commands._common import lock_holder, writer_lock
 from covpr_sim.errors import UsageError
 
 HOLD = textwrap.dedent("""
@@ -46,10 +46,10 @@ def test_second_writer_is_refused_with_the_holders_pid_and_a_killed_holder_leave
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
-    assert lock_path(out).exists()                  # the file of a dead holder stays ...
-    with writer_lock(out):                          # ... but its lock went with it
-        assert lock_path(out).read_text().strip() == str(os.getpid())
-    assert not lock_path(out).exists()
+    assert out.is_dir() and not any(out.iterdir())  # the lock is on the folder: no lock file to go stale
+    with writer_lock(out):                          # the dead holder's lock went with it
+        assert lock_holder(os.stat(out)) == str(os.getpid())
+    assert lock_holder(os.stat(out)) == "unknown"
 
 
 def test_a_waiting_writer_goes_on_when_the_first_is_done(tmp_path):
@@ -79,7 +79,7 @@ def test_every_writing_command_refuses_a_second_writer(tmp_path, capsys):
             assert fn(argv) == 2, argv
             err = capsys.readouterr().err
             assert f"pid {p.pid}" in err and err.count("\n") == 1, (argv, err)
-        assert not out.exists()                     # nothing was written
+        assert not any(out.iterdir())               # nothing was written (the holder made the folder)
     finally:
         p.kill()
         p.wait()

@@ -14,61 +14,171 @@ from pathlib import Path
 from ..errors import UsageError
 
 LOCK_NAME = ".{name}.covpr-lock"
-"""The lock file of an output folder ``P/NAME``: ``P/.NAME.covpr-lock``, beside the folder (inside it, it
-would make an empty folder non-empty)."""
+"""The lock file of a single output file ``P/NAME`` (``covpr-sim preview --out``, ``bench rebuild --readme``):
+``P/.NAME.covpr-lock`` in the file's real folder. An output folder needs none: its lock is held on the folder."""
 
 
-def lock_path(path: str | os.PathLike) -> Path:
-    """Beside the folder; where its parent cannot be written, in the temporary folder, named by the path."""
-    import hashlib
+def _missing_dirs(real: Path) -> list[Path]:
+    """The folders of ``real`` (a resolved path) that do not exist yet, the deepest first."""
+    missing = []
+    while not real.exists() and not real.is_symlink() and real != real.parent:
+        missing.append(real)
+        real = real.parent
+    return missing
 
-    out = Path(path).absolute()
-    if os.access(out.parent, os.W_OK) or not out.parent.exists():
-        return out.parent / LOCK_NAME.format(name=out.name)
-    return Path(tempfile.gettempdir()) / f"covpr-{hashlib.sha1(str(out).encode()).hexdigest()[:16]}.lock"
+
+def _make_dirs(missing: list[Path], path: str | os.PathLike, flag: str) -> list[Path]:
+    """Create ``missing`` (deepest first) from the top; the ones this call made, deepest first."""
+    made = []
+    try:
+        for d in reversed(missing):
+            try:
+                os.mkdir(d)
+            except FileExistsError:  # another writer made it first: not ours to remove
+                continue
+            made.insert(0, d)
+    except OSError as e:
+        _remove_empty(made)
+        raise UsageError(f"{flag}: cannot write into {str(path)!r} ({e.strerror or type(e).__name__})") from None
+    return made
+
+
+def _remove_empty(made: list[Path]) -> None:
+    for d in made:  # deepest first; a folder something was written into stays
+        with contextlib.suppress(OSError):
+            os.rmdir(d)
+
+
+def lock_holder(st: os.stat_result) -> str:
+    """The pid holding an ``flock`` on the file or folder of ``st`` (Linux ``/proc/locks``), or "unknown"."""
+    dev = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    pids, by_inode = [], []
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/locks").read_text().splitlines():
+            f = line.split()
+            if len(f) < 6 or "->" in f or f[1] != "FLOCK":  # "->": a process waiting, not the holder
+                continue
+            if f[5] == dev:
+                pids.append(f[4])
+            elif f[5].rsplit(":", 1)[-1] == str(st.st_ino):  # overlay file systems may show another device
+                by_inode.append(f[4])
+    found = pids or (by_inode if len(by_inode) == 1 else [])
+    return found[0] if found else "unknown"
+
+
+def _busy(flag: str, path: str | os.PathLike, holder: str) -> UsageError:
+    return UsageError(f"{flag}: {str(path)!r} is being written by another process (pid {holder}); wait for it to "
+                      "finish or choose another folder")
 
 
 @contextlib.contextmanager
 def writer_lock(path: str | os.PathLike, flag: str = "--out", wait: bool = False) -> Iterator[None]:
-    """Hold the one-writer lock of the output folder ``path`` for the whole block: an exclusive ``flock``
-    on its lock file, which records the holder's pid. A second writer is refused (:class:`UsageError`
-    naming the holder's pid), or with ``wait`` blocks until the first is done (runs of one study sharing
-    its datasets). The kernel drops the lock when its holder dies, so a killed writer leaves no stale lock;
-    the file itself is removed when the block ends."""
-    lock = lock_path(path)
+    """Hold the one-writer lock of the output folder ``path`` for the whole block: an exclusive ``flock`` on
+    the folder itself (an fd of its real path, opened no-follow), so every spelling of it (a symbolic link,
+    ``a/b/..``, any ``TMPDIR``) meets the same lock, no file has to be created for it, and none can be
+    deleted or planted under it. The folder is created when missing (and removed again at the end while
+    empty, with the parents this call made). A second writer is refused (:class:`UsageError` naming the
+    holder's pid, from ``/proc/locks``), or with ``wait`` blocks until the first is done (runs of one study
+    sharing its datasets). The kernel drops the lock when its holder dies, so a killed writer leaves no
+    stale lock."""
+    import stat
+
+    real = Path(os.path.realpath(path))
+    if real.exists() and not real.is_dir():
+        raise UsageError(f"{flag}: {str(path)!r} exists and is not a folder")
+    made = _make_dirs(_missing_dirs(real), path, flag)
+    fd = -1
     try:
-        lock.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"{flag}: cannot write into {str(path)!r} ({e.strerror or type(e).__name__})") from None
-    while True:
-        try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as e:
-            raise UsageError(f"{flag}: cannot write into {str(lock.parent)!r} ({e.strerror or type(e).__name__})"
-                             ) from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        while True:
+            try:
+                fd = os.open(real, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
+            except OSError as e:
+                raise UsageError(f"{flag}: cannot lock {str(path)!r} ({e.strerror or type(e).__name__})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = lock_holder(os.fstat(fd))
+                os.close(fd)
+                fd = -1
+                raise _busy(flag, path, holder) from None
+            try:  # the holder before us may have removed (or replaced) the folder: lock the one on disk
+                now, ours = os.stat(real, follow_symlinks=False), os.fstat(fd)
+                same = stat.S_ISDIR(now.st_mode) and (now.st_dev, now.st_ino) == (ours.st_dev, ours.st_ino)
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
             os.close(fd)
-            raise UsageError(f"{flag}: {str(path)!r} is being written by another process (pid {holder}); wait for "
-                             "it to finish or choose another folder") from None
-        try:  # the holder before us may have removed the file after we opened it: lock the one on disk
-            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        os.close(fd)
-        time.sleep(0.01)
+            fd = -1
+            made += _make_dirs(_missing_dirs(real), path, flag)
+            time.sleep(0.01)
+        yield
+    finally:
+        _remove_empty(made)  # still holding the lock: a waiting writer finds the folder gone and makes it anew
+        if fd >= 0:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike, flag: str = "--out") -> Iterator[None]:
+    """The one-writer lock of a single output file ``path``: an exclusive ``flock`` on ``.NAME.covpr-lock``
+    in the file's real folder (:data:`LOCK_NAME`), created there no-follow through an fd of that folder, and
+    only ever written (the holder's pid) when it is a plain file of one link, so a planted link or hard link
+    is refused and nothing outside is truncated. Refused like :func:`writer_lock`; removed at the end."""
+    import stat
+
+    real = Path(os.path.realpath(path))
+    if real.is_dir():
+        raise UsageError(f"{flag}: {str(path)!r} is a folder; expected a file")
+    made = _make_dirs(_missing_dirs(real.parent), path, flag)
+    name = LOCK_NAME.format(name=real.name)
+    dfd = fd = -1
     try:
+        try:
+            dfd = os.open(real.parent, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        except OSError as e:
+            raise UsageError(f"{flag}: cannot write into {str(real.parent)!r} ({e.strerror or type(e).__name__})"
+                             ) from None
+        while True:
+            try:
+                fd = os.open(name, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644, dir_fd=dfd)
+            except OSError as e:  # ELOOP: a link planted under the lock's name
+                raise UsageError(f"{flag}: cannot lock {str(path)!r}: {real.parent / name} "
+                                 f"({e.strerror or type(e).__name__})") from None
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+                os.close(fd)
+                fd = -1
+                raise UsageError(f"{flag}: cannot lock {str(path)!r}: {real.parent / name} is not a plain file "
+                                 "of its own (a link?); remove it")
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or lock_holder(st)
+                os.close(fd)
+                fd = -1
+                raise _busy(flag, path, holder) from None
+            try:  # the holder before us may have removed the file after we opened it: lock the one on disk
+                now = os.stat(name, dir_fd=dfd, follow_symlinks=False)
+                same = (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino)
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+            fd = -1
+            time.sleep(0.01)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield
     finally:
-        with contextlib.suppress(OSError):
-            os.unlink(lock)
-        os.close(fd)
+        if fd >= 0:
+            with contextlib.suppress(OSError):
+                os.unlink(name, dir_fd=dfd)
+            os.close(fd)
+        if dfd >= 0:
+            os.close(dfd)
+        _remove_empty(made)
 
 
 def die_with_parent() -> None:

@@ -18,11 +18,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..errors import UsageError
     from ..preview import preview
+    from ._common import file_lock
 
     if not str(args.out).lower().endswith(".png"):
         raise UsageError(f"--out: expected a .png path, got {args.out!r}")
     if not 1 <= args.groups <= 100:  # one 320-pixel row per group: 100 rows is already a 32k-pixel image
         raise UsageError(f"--groups: expected 1..100, got {args.groups}")
-    n = preview(args.dir, args.out, split=args.split, groups=args.groups)
+    with file_lock(args.out):  # two previews of one file: the second is refused, not raced
+        n = preview(args.dir, args.out, split=args.split, groups=args.groups)
     print(f"wrote {args.out} ({n} query groups)")
     return 0
