@@ -165,13 +165,26 @@ def test_slope_recovers_a_known_trend():
     assert e.ci95[0] < -0.02 < e.ci95[1] and e.ci95[1] < 0 and e.buildings == 20
 
 
-def test_detectable_gain_at_80_percent_power_is_1_43_half_widths():
+def test_detectable_gain_follows_the_expanded_interval_rule():
+    """The gain detected with 80% power is (c + z_0.8) SE, c the expanded interval's reach in SE: 1 + z_0.8 /
+    c half-widths (1.37 for 12 buildings, 1.38 for 16), not the normal rule's 2.80 SE (1.22 half-widths for
+    12 buildings); a cell of a Holm family needs more."""
+    from scipy.stats import norm
+
+    from covpr.evaluation.stats import critical_value
+
     rng = np.random.default_rng(5)
     h = (rng.random((3, 400)) < 0.5).astype(float)
     b = (rng.random((3, 400)) < 0.5).astype(float)
     e = gain_estimate(h, b, Resample.draw(3, np.repeat(np.arange(16), 25), 4000, rng=2))
     half = (e.ci95[1] - e.ci95[0]) / 2
-    assert detectable_gain(e) / half == pytest.approx(1.43, rel=0.15)
+    c = critical_value(16)
+    assert half / e.se == pytest.approx(c, rel=0.06)
+    assert detectable_gain(e, 16) / half == pytest.approx(1 + norm.ppf(0.8) / c, rel=0.06)
+    assert detectable_gain(e) == detectable_gain(e, e.buildings)
+    assert critical_value(12) == pytest.approx(2.299, abs=1e-3)
+    assert (critical_value(12) + norm.ppf(0.8)) / (norm.ppf(0.975) + norm.ppf(0.8)) == pytest.approx(7.4 / 6.6, rel=0.01)
+    assert detectable_gain(e, 16, family=45) == pytest.approx((norm.ppf(1 - 0.025 / 45) + norm.ppf(0.8)) * e.se)
 
 
 def test_interval_ends_are_stable_across_bootstrap_seeds():

@@ -38,9 +38,22 @@ that disagree decide nothing.
 replicates cut into 20 batches). An end within 3 Monte-Carlo errors of 0 is recomputed from a draw 8 times
 larger (:meth:`Resample.refined`), so a verdict does not move with the bootstrap seed.
 
-**Power.** :func:`detectable_gain` is the gain a two-sided 5% test detects with 80% power at the dataset's
-size and discordance: ``(z_0.975 + z_0.8) * SE`` with SE the bootstrap standard error of the observed gain
-(1.43 times the half-width of its interval).
+**Non-inferiority (:func:`noninferiority`).** A claim of absence ("no loss from 3 m on", "not below SRF")
+is tested as such: ``method - baseline`` is *non-inferior* with margin ``delta`` (a recall fraction, 0.01 =
+one point) when the one-sided 95% lower bound of the paired gain lies above ``-delta``. The bound comes from
+the same hierarchical bootstrap (buildings, seeds) and the same expanded percentile rule with its one-sided
+tail, ``a = Phi(-sqrt(J / (J - 1)) * t_{J-1, 0.95})``; it is *inferior* when the one-sided upper bound lies
+below ``-delta``, and undecided otherwise. Pooled over the bins a claim covers, it is one test, so no
+multiplicity adjustment applies; "is there any loss in some bin" stays the Holm family of the bins.
+
+**Power.** :func:`detectable_gain` is the gain the rule actually applied detects with 80% power: an
+interval decides when it excludes 0, i.e. when the gain exceeds ``c * SE`` with ``c = sqrt(J / (J - 1)) *
+t_{J-1, 0.975}`` (the expanded interval's half-width in standard errors: 2.30 for J = 12 buildings, 2.38 for
+J = 10), and within a family of m cells Holm also asks for a p-value under ``0.05 / m`` (``c`` at least
+``z_{1 - 0.025 / m}``); so the detectable gain is ``(c + z_0.8) * SE``, 1.37 times the half-width for J =
+12 (the normal rule ``(z_0.975 + z_0.8) * SE`` is 1.22 times it, and understates what the study can detect
+by 12%). :meth:`NonInferiority.detectable_margin` is the same for a non-inferiority test: the smallest margin
+it shows with 80% power when the true difference is 0, ``(c_one_sided + z_0.8) * SE``.
 """
 
 from __future__ import annotations
@@ -174,14 +187,25 @@ class Resample:
         """(S, Q) -> (B,) replicate means over seeds and (masked) groups."""
         return self.combine(self.per_seed(values, mask))
 
-    def tail(self, mask: np.ndarray | None = None) -> float:
-        """The lower percentile (fraction) of the expanded percentile interval for the clusters in ``mask``."""
-        from scipy.stats import norm, t
+    def tail(self, mask: np.ndarray | None = None, one_sided: bool = False) -> float:
+        """The lower percentile (fraction) of the expanded percentile interval for the clusters in ``mask``
+        (``one_sided``: of the one-sided (1 - ALPHA) bound)."""
+        from scipy.stats import norm
 
-        m = self.clusters_in(mask)
-        if m < 2:
-            return (1 - LEVEL) / 2
-        return float(norm.cdf(-math.sqrt(m / (m - 1)) * t.ppf(1 - (1 - LEVEL) / 2, m - 1)))
+        return float(norm.cdf(-critical_value(self.clusters_in(mask), one_sided)))
+
+
+def critical_value(clusters: int, one_sided: bool = False) -> float:
+    """How many bootstrap standard errors the expanded percentile interval reaches from the estimate with
+    ``clusters`` resampled clusters: ``sqrt(J / (J - 1)) * t_{J-1, 1 - ALPHA / 2}`` (``one_sided``: ``t_{J-1,
+    1 - ALPHA}``); the normal quantile with fewer than 2 clusters."""
+    from scipy.stats import norm, t
+
+    q = 1 - ALPHA if one_sided else 1 - ALPHA / 2
+    m = int(clusters)
+    if m < 2:
+        return float(norm.ppf(q))
+    return float(math.sqrt(m / (m - 1)) * t.ppf(q, m - 1))
 
 
 @dataclass(frozen=True)
@@ -276,11 +300,14 @@ def _interval(replicates: np.ndarray, a: float) -> tuple[tuple[float, float], fl
     return (float(lo), float(hi)), float(r.std(ddof=1)), mc
 
 
-def _bootstrap(stat, rs: Resample, mask: np.ndarray | None) -> tuple[tuple[float, float], float, float, int]:
-    """Interval of ``stat(rs) -> (B,)``, refined once when an end lies within 3 Monte-Carlo errors of 0."""
-    a = rs.tail(mask)
+def _bootstrap(stat, rs: Resample, mask: np.ndarray | None, one_sided: bool = False, ref: float = 0.0
+               ) -> tuple[tuple[float, float], float, float, int]:
+    """Interval of ``stat(rs) -> (B,)``, refined once when an end lies within 3 Monte-Carlo errors of ``ref``
+    (the value a decision compares it with: 0, or ``-margin``). ``one_sided``: the two one-sided (1 - ALPHA)
+    bounds instead of the two-sided interval."""
+    a = rs.tail(mask, one_sided)
     ci, se, mc = _interval(stat(rs), a)
-    if math.isfinite(mc) and min(abs(ci[0]), abs(ci[1])) < REFINE_WITHIN_MC * mc:
+    if math.isfinite(mc) and min(abs(ci[0] - ref), abs(ci[1] - ref)) < REFINE_WITHIN_MC * mc:
         fine = rs.refined()
         ci, se, mc = _interval(stat(fine), a)
         return ci, se, mc, fine.num_resamples
@@ -426,12 +453,90 @@ def slope_estimate(hits: np.ndarray, base: np.ndarray, x: np.ndarray, rs: Resamp
     return Estimate(float(np.mean(per)), ci, n, per, None, rs.buildings_in(mask), se, mc, b)
 
 
-def detectable_gain(e: Estimate) -> float:
-    """The gain a two-sided :data:`ALPHA` test detects with :data:`POWER` at this estimate's standard
-    error: ``(z_0.975 + z_0.8) * SE``."""
+def detectable_gain(e: Estimate, clusters: int | None = None, family: int = 1) -> float:
+    """The gain the study's decision rule detects with :data:`POWER` at this estimate's standard error:
+    ``(c + z_0.8) * SE``, ``c`` = :func:`critical_value` of the ``clusters`` its interval resampled (default
+    ``e.buildings``), at least ``z_{1 - ALPHA / (2 family)}`` for a cell of a Holm family of ``family`` cells
+    (module docstring)."""
     from scipy.stats import norm
 
-    return float((norm.ppf(1 - ALPHA / 2) + norm.ppf(POWER)) * e.se) if math.isfinite(e.se) else math.nan
+    if not math.isfinite(e.se):
+        return math.nan
+    c = critical_value(e.buildings if clusters is None else clusters)
+    if family > 1:
+        c = max(c, float(norm.ppf(1 - ALPHA / (2 * family))))
+    return float((c + norm.ppf(POWER)) * e.se)
+
+
+@dataclass(frozen=True)
+class NonInferiority:
+    """A non-inferiority test of a paired gain (module docstring).
+
+    estimate : the paired gain ``method - baseline`` (recall fraction) with its two-sided interval and test.
+    margin   : delta > 0, recall fraction (0.01 = one point): non-inferior means the gain is above -delta.
+    lower    : one-sided (1 - ALPHA) lower bound of the gain (expanded percentile, building level).
+    upper    : one-sided (1 - ALPHA) upper bound.
+    clusters : clusters the bounds resampled (buildings, or groups under scheme "groups").
+    mc_error : the larger Monte-Carlo error of the two bounds; ``resamples``: replicates behind them.
+    """
+
+    estimate: Estimate
+    margin: float
+    lower: float
+    upper: float
+    clusters: int
+    mc_error: float = math.nan
+    resamples: int = 0
+
+    def decided(self) -> int:
+        """+1 non-inferior (lower bound above -margin), -1 inferior (upper bound below -margin), 0 not
+        decided (or fewer than :data:`MIN_GROUPS` groups)."""
+        if self.estimate.n < MIN_GROUPS or not (math.isfinite(self.lower) and math.isfinite(self.upper)):
+            return 0
+        return 1 if self.lower > -self.margin else (-1 if self.upper < -self.margin else 0)
+
+    def detectable_margin(self) -> float:
+        """The smallest margin this test shows with :data:`POWER` when the true difference is 0:
+        ``(c_one_sided + z_0.8) * SE``."""
+        from scipy.stats import norm
+
+        se = self.estimate.se
+        return float((critical_value(self.clusters, True) + norm.ppf(POWER)) * se) if math.isfinite(se) else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"gain": self.estimate.to_dict(), "margin": _f(self.margin),
+                "lower_one_sided": _f(self.lower), "upper_one_sided": _f(self.upper),
+                "level_one_sided": 1 - ALPHA, "clusters": self.clusters, "mc_error": _f(self.mc_error),
+                "resamples": self.resamples, "decided": self.decided(),
+                "detectable_margin": _f(self.detectable_margin())}
+
+
+def noninferiority(hits: np.ndarray, base: np.ndarray, rs: Resample, margin: float,
+                   mask: np.ndarray | None = None) -> NonInferiority:
+    """Is ``hits`` (S, Q) 0/1 non-inferior to ``base`` (S, Q), the same groups and seeds, with ``margin``
+    (recall fraction > 0), over the (masked) groups? The decision: the one-sided (1 - ALPHA) lower bound of
+    the paired gain from the hierarchical bootstrap lies above ``-margin``."""
+    if not 0 < margin < 1:
+        raise ValueError(f"noninferiority: margin is a recall fraction in (0, 1), got {margin}")
+    d = np.asarray(hits, np.float64) - np.asarray(base, np.float64)
+    e = gain_estimate(hits, base, rs, mask)
+    if e.n == 0:
+        return NonInferiority(e, float(margin), math.nan, math.nan, 0)
+    (lo, hi), _, mc, b = _bootstrap(lambda r: r.mean(d, mask), rs, mask, one_sided=True, ref=-float(margin))
+    return NonInferiority(e, float(margin), lo, hi, rs.clusters_in(mask), mc, b)
+
+
+def noninferiority_verdict(t: NonInferiority | None, trained_to_plateau: bool = True) -> str | None:
+    """The verdict of a claim of absence: "reproduced" when non-inferior; "contradicted" (models trained to
+    a plateau) or "not reproduced at this budget" when decidedly inferior; else "not decided at this size"."""
+    if t is None or not math.isfinite(t.estimate.value):
+        return None
+    side = t.decided()
+    if side == 0:
+        return "not decided at this size"
+    if side == 1:
+        return "reproduced"
+    return "contradicted" if trained_to_plateau else "not reproduced at this budget"
 
 
 def verdict(e: Estimate | None, direction: int, trained_to_plateau: bool = True) -> str | None:
@@ -450,5 +555,7 @@ def verdict(e: Estimate | None, direction: int, trained_to_plateau: bool = True)
 
 
 __all__ = ["ADJUSTMENTS", "ALPHA", "LEVEL", "MIN_BUILDINGS", "MIN_GROUPS", "NUM_RESAMPLES", "P_FLOOR", "POWER",
-           "Estimate", "Resample", "adjust", "contrast_estimate", "detectable_gain", "format_p", "gain_estimate", "linear_estimate",
-           "ratio_interval", "recall_estimate", "sign_flip_p", "slope_estimate", "verdict"]
+           "Estimate", "NonInferiority", "Resample", "adjust", "contrast_estimate", "critical_value",
+           "detectable_gain", "format_p", "gain_estimate", "linear_estimate", "noninferiority",
+           "noninferiority_verdict", "ratio_interval", "recall_estimate", "sign_flip_p", "slope_estimate",
+           "verdict"]
