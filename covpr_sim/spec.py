@@ -358,32 +358,34 @@ def load_spec(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Dataset
     return spec
 
 
-def _sha256_file(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def check_scans_disjoint(scenes_spec: ScenesSpec, base_dir: str | os.PathLike) -> None:
-    """ConfigError (exit 2) when one mesh file serves two splits of ``scenes.meshes``: the same resolved
-    path (a symbolic link or a spelling such as ``./a.glb`` included) or the same bytes under another name.
-    Test results would leak from training otherwise. Only files of equal size are hashed, so large scans
-    cost a hash only when they may be copies."""
+    """ConfigError (exit 2, one line naming both entries) when one building serves two splits of
+    ``scenes.meshes``: test results would leak from training otherwise.
+
+    A building is identified by its content, not its bytes: two entries in different splits are refused
+    when they share a file (the same resolved path, a symbolic link or a spelling such as ``./a.glb``
+    included), and when their geometry is the same building (:mod:`scenes.scan_identity`: the triangles'
+    vertex cells once turned upright by the spec's up axis and aligned by their bounding box), so a GLB and
+    its folder of OBJ parts, a copy with a comment added, a re-export or a translated or moved file are
+    refused as well. Every entry of a spec with two or more populated splits is read once for this."""
     from scenes.errors import SpecError
     from scenes.external import mesh_files
+    from scenes.scan_identity import first_same_building, scan_identity
+
+    def spec_error(e: SpecError) -> ConfigError:
+        msg = str(e)
+        return ConfigError("scenes.meshes: " + (msg[len("mesh: "):] if msg.startswith("mesh: ") else msg))
 
     bounds = {"train": scenes_spec.train, "val": scenes_spec.val, "test": scenes_spec.test}
     splits = [s for s, n in bounds.items() for _ in range(n)]
     seen: dict[str, tuple[str, str]] = {}  # real path -> (split, as written)
-    by_size: dict[int, list[tuple[str, str, str]]] = {}  # size -> (real path, split, as written)
+    shown_of: list[str] = []
     for entry, split in zip(scenes_spec.meshes, splits, strict=True):
         try:
             files = mesh_files(resolve_mesh(base_dir, entry))
         except SpecError as e:
-            msg = str(e)
-            raise ConfigError("scenes.meshes: " + (msg[len("mesh: "):] if msg.startswith("mesh: ") else msg)) from None
+            raise spec_error(e) from None
+        shown_of.append(entry if isinstance(entry, str) else ", ".join(entry))
         for f in files:
             shown = os.path.relpath(f, base_dir).replace(os.sep, "/")
             real = os.path.realpath(f)
@@ -392,19 +394,20 @@ def check_scans_disjoint(scenes_spec: ScenesSpec, base_dir: str | os.PathLike) -
                 raise ConfigError(f"scenes.meshes: {first!r} ({other}) and {shown!r} ({split}) are the same file: "
                                   f"{split} results would leak from {other} (hint: use another scan for {split})")
             seen.setdefault(real, (split, shown))
-            by_size.setdefault(os.path.getsize(real), []).append((real, split, shown))
-    for group in by_size.values():
-        if len({split for _, split, _ in group}) < 2:
-            continue
-        hashes: dict[str, tuple[str, str]] = {}
-        for real, split, shown in group:
-            digest = _sha256_file(real)
-            if digest in hashes and hashes[digest][0] != split:
-                other, first = hashes[digest]
-                raise ConfigError(f"scenes.meshes: {first!r} ({other}) and {shown!r} ({split}) have the same "
-                                  f"content (sha256 {digest[:12]}...): {split} results would leak from {other} "
-                                  f"(hint: use another scan for {split})")
-            hashes.setdefault(digest, (split, shown))
+    if len({s for s, n in bounds.items() if n > 0}) < 2:
+        return
+    ids = []
+    for entry in scenes_spec.meshes:
+        try:
+            ids.append(scan_identity(resolve_mesh(base_dir, entry), scenes_spec.up_axis))
+        except SpecError as e:
+            raise spec_error(e) from None
+    hit = first_same_building(ids, splits)
+    if hit is not None:
+        i, j, share = hit
+        raise ConfigError(f"scenes.meshes: {shown_of[i]!r} ({splits[i]}) and {shown_of[j]!r} ({splits[j]}) are the "
+                          f"same building ({100 * share:.0f}% of their vertex cells shared once upright and aligned): "
+                          f"{splits[j]} results would leak from {splits[i]} (hint: use another scan for {splits[j]})")
 
 
 def relative_meshes(meshes: Sequence[str | Sequence[str]], base_dir: str | os.PathLike) -> tuple:

@@ -1,0 +1,133 @@
+"""The front door for scans (issue 33): a building is identified by its content, not its bytes (the leak
+check refuses one building in two splits however it is spelled), ``covpr-sim render --pose`` takes poses in
+the frame of datasets and the Simulator, and the scene line's hints and counts say what exists.
+
+Meshes are built here (tests/scan_meshes.py); nothing is downloaded."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scan_meshes import box, walls, write_obj
+
+from covpr_sim.cli import main
+from covpr_sim.config_loader import ConfigError
+from covpr_sim.spec import load_spec
+from scenes.frames import WORLD_TO_GLTF
+from scenes.scan_identity import SAME_BUILDING_JACCARD, jaccard, same_building, scan_identity, upright_sketch
+
+T = trimesh.transformations
+
+
+def building_parts(width=9.0, depth=5.0, z0=0.0) -> dict[str, trimesh.Trimesh]:
+    """A two-room hall with a table, Z up, as named parts (floor, walls, table), standing on z0."""
+    floor = box([width, depth, 0.1], [0, 0, z0 - 0.05])
+    wall = trimesh.util.concatenate(walls(width, depth, 2.8, z0=z0) + [box([0.1, depth * 0.6, 2.8],
+                                                                         [0.7, -depth * 0.2, z0 + 1.4])])
+    table = trimesh.util.concatenate([box([1.0, 0.6, 0.05], [-2.0, 1.0, z0 + 0.725])] + [
+        box([0.05, 0.05, 0.7], [-2.0 + sx * 0.45, 1.0 + sy * 0.25, z0 + 0.35]) for sx in (-1, 1) for sy in (-1, 1)])
+    return {"floor": floor, "walls": wall, "table": table}
+
+
+def write_glb_y_up(path: Path, parts: dict[str, trimesh.Trimesh]) -> Path:
+    """One GLB holding the parts as nodes, in glTF's Y-up convention (as exporters write it)."""
+    scene = trimesh.Scene()
+    for name, mesh in parts.items():
+        scene.add_geometry(mesh, node_name=name, geom_name=name, transform=WORLD_TO_GLTF)
+    path.write_bytes(scene.export(file_type="glb"))
+    return path
+
+
+def write_obj_folder(folder: Path, parts: dict[str, trimesh.Trimesh], shift=(0.0, 0.0, 0.0)) -> Path:
+    """The same parts as a folder of Z-up OBJ files with MTLs (six-decimal text), optionally translated."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, mesh in parts.items():
+        m = mesh.copy()
+        m.apply_translation(shift)
+        write_obj(folder / f"{name}.obj", m, name)
+    return folder
+
+
+def spec_file(root: Path, train: list, test: list, up_axis: str = "auto") -> Path:
+    path = root / "spec.toml"
+    meshes = json.dumps(train + test)
+    path.write_text(f'[scenes]\nfamily = "mesh"\ntrain = {len(train)}\ntest = {len(test)}\nmeshes = {meshes}\n'
+                    f'up_axis = "{up_axis}"\n[camera]\nwidth = 32\nheight = 32\n')
+    return path
+
+
+# --- item 4: a building is identified by its content -------------------------------------------------------
+
+
+def test_a_glb_and_its_folder_of_obj_parts_are_one_building_in_two_splits(tmp_path):
+    parts = building_parts()
+    write_glb_y_up(tmp_path / "hall.glb", parts)
+    write_obj_folder(tmp_path / "hall_parts", parts)
+    with pytest.raises(ConfigError) as e:
+        load_spec(spec_file(tmp_path, ["hall.glb"], ["hall_parts"]))
+    msg = str(e.value)
+    assert "'hall.glb' (train)" in msg and "'hall_parts' (test)" in msg and "same building" in msg, msg
+    assert "\n" not in msg
+
+
+def test_the_same_files_in_one_split_and_different_buildings_across_splits_are_accepted(tmp_path):
+    parts = building_parts()
+    write_glb_y_up(tmp_path / "hall.glb", parts)
+    write_obj_folder(tmp_path / "hall_parts", parts)
+    write_obj_folder(tmp_path / "other", building_parts(width=7.0, depth=6.0))
+    spec = load_spec(spec_file(tmp_path, ["hall.glb", "hall_parts"], ["other"]))  # one building twice in train
+    assert spec.scenes.meshes == ("hall.glb", "hall_parts", "other")
+
+
+def test_a_copy_with_a_comment_line_is_refused(tmp_path):
+    parts = building_parts()
+    write_obj_folder(tmp_path / "a", parts)
+    copy = tmp_path / "b"
+    copy.mkdir()
+    for f in (tmp_path / "a").iterdir():
+        text = f.read_text()
+        (copy / f.name).write_text(("# re-saved by another tool\n" + text) if f.suffix == ".obj" else text)
+    assert (copy / "walls.obj").read_bytes() != (tmp_path / "a" / "walls.obj").read_bytes()
+    with pytest.raises(ConfigError, match=r"'a' \(train\) and 'b' \(test\) are the same building"):
+        load_spec(spec_file(tmp_path, ["a"], ["b"]))
+
+
+def test_a_translated_and_moved_copy_is_refused_with_exit_2_and_one_line(tmp_path, capsys):
+    parts = building_parts()
+    write_obj_folder(tmp_path / "scans" / "hall", parts)
+    write_obj_folder(tmp_path / "elsewhere" / "deep" / "hall", parts, shift=(31.7, -12.3, 4.05))
+    spec = spec_file(tmp_path, ["scans/hall"], ["elsewhere/deep/hall"], up_axis="z")
+    assert main(["generate", str(spec), "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err, err
+    assert "'scans/hall' (train)" in err and "'elsewhere/deep/hall' (test)" in err, err
+    assert not (tmp_path / "ds").exists()  # refused before anything was written
+
+
+def test_float32_against_decimal_text_shares_nearly_every_cell_and_other_buildings_none():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, size=(30_000, 3)).round(3)  # a decimal grid: the hard case for rounding
+    pts[:2] = [[-20.0, -20.0, -20.0], [20.0, 20.0, 20.0]]  # the bounding box, kept by the overlapping set below
+    a = upright_sketch(pts, "z")
+    b = upright_sketch(pts.astype(np.float32).astype(np.float64) + [100.0, -50.0, 3.0], "z")
+    assert jaccard(a, b) > 0.97
+    other = upright_sketch(rng.uniform(-20, 20, size=(30_000, 3)), "z")
+    assert jaccard(a, other) < 0.02
+    # the estimate tracks the exact Jaccard of two overlapping sets
+    half = upright_sketch(np.concatenate([pts[:20_000], rng.uniform(-20, 20, size=(10_000, 3))]), "z")
+    assert jaccard(a, half) == pytest.approx(0.5, abs=0.06)
+
+
+def test_identity_follows_the_up_axis_the_generator_may_use(tmp_path):
+    parts = building_parts()
+    write_glb_y_up(tmp_path / "hall.glb", parts)
+    write_obj_folder(tmp_path / "hall_parts", parts)
+    glb_auto, obj_auto = scan_identity(tmp_path / "hall.glb"), scan_identity(tmp_path / "hall_parts")
+    assert same_building(glb_auto, obj_auto) >= 0.97
+    # read with one axis for both files, the Y-up GLB and the Z-up OBJ are not the same upright building
+    assert same_building(scan_identity(tmp_path / "hall.glb", "z"), scan_identity(tmp_path / "hall_parts", "z")) \
+        < SAME_BUILDING_JACCARD
