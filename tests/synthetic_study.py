@@ -69,7 +69,7 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0, gates: bool = Fal
         if gates:
             values.sort(key=lambda r: (r["dataset"], r["trained"], r["name"], r["group"]))
             write_jsonl_gz(pq / f"values_s{s}.jsonl.gz", values)
-    from covpr.study.per_query import sha256_file
+    from covpr.study.per_query import RECORD_KEY, per_query_sha256, sha256_file
 
     preset = to_mapping(BenchPreset(name="synthetic"))
     preset["bench"]["bootstrap"] = 2000
@@ -87,6 +87,7 @@ def write_study(out: Path, seeds=(0, 1, 2), rng_seed: int = 0, gates: bool = Fal
                                        "wall_s": 1.0, "recipe_sha256": t * 8, "optimizer_steps": 100,
                                        "stop_reason": "plateau"}
                          for s in seeds for t in ("none", "srf", "avg")},
-            "stages": {"report": {"wall_s": 1.0, "skipped": False}}, "wall_time_s": 1.0}
+            "stages": {"report": {"wall_s": 1.0, "skipped": False}}, "wall_time_s": 1.0,
+            RECORD_KEY: per_query_sha256(pq)}  # what a real run records (covpr/study/stages.py)
     (out / STUDY_JSON).write_text(json.dumps(meta))
     return out

@@ -11,6 +11,7 @@
     OUT/results.json                every number with its interval (:mod:`covpr.study.analysis`)
     OUT/report.md, OUT/plots/*.png  the report (:mod:`covpr.study.report`)
     OUT/runs/study_<i>.json         in a merged folder: the study.json of each merged run
+    OUT/runs/index.json             in a merged folder: the sha256 of each runs/study_<i>.json
 """
 
 BENCH_JSON = "bench.json"
@@ -24,6 +25,9 @@ STAGES_DIR = "stages"
 PLOTS_DIR = "plots"
 PER_QUERY_DIR = "per_query"
 RUNS_DIR = "runs"
+RUNS_INDEX = "index.json"
+"""In a merged folder's ``runs/``: ``{"studies": {"study_<i>.json": sha256}}``, written by the merge and
+checked by ``bench rebuild``."""
 EVALS_DIR = "evals"
 RANKED_NPZ = "ranked.npz"
 EXTRA_HITS = "extra_hits.jsonl.gz"

@@ -13,17 +13,24 @@ Two kinds of files, gzipped JSON lines written byte-reproducibly (gzip mtime 0, 
   descriptors compressed as shared).
 
 :meth:`Study.load` checks what it reads, so a damaged or hand-edited file cannot give a wrong number: every
-row's seed is its file's, every hit is 0 or 1, every series of a dataset holds each of its groups exactly
-once for every seed (``@first<n>`` series: the same subset for every seed), and a truncated gzip, a garbage line or a row without a field is one clear error.
+row's seed is its file's, every hit is 0 or 1 and no larger K loses a hit (hit@1 = 1 with hit@5 = 0 is
+refused), every series of a dataset holds each of its groups exactly once for every seed (``@first<n>``
+series: the same subset for every seed), and a truncated gzip, a garbage line or a row without a field is one
+clear error. A row edited into another valid row is caught by the hashes instead: the run records the sha256
+of every file it wrote here (:data:`RECORD_KEY` of its ``study.json``, :func:`per_query_sha256`) and merge and
+rebuild compute nothing from a file that does not match (:func:`check_recorded`).
 """
 
 from __future__ import annotations
 
+import errno
 import gzip
 import hashlib
 import io
 import json
+import os
 import re
+import stat
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -81,6 +88,82 @@ def read_jsonl_gz(path: str | Path) -> list[dict[str, Any]]:
 
 def sha256_file(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+RECORD_KEY = "per_query_sha256"
+"""The field of a run's ``study.json`` that records ``{file name: sha256}`` of every file of its ``per_query/``."""
+
+
+def per_query_names(folder: str | Path) -> list[str]:
+    """The names of the per-query files in ``folder`` (groups, hits and values files), sorted."""
+    pats = [re.compile(re.escape(t).replace(re.escape("{role}"), r"[^/]+").replace(re.escape("{seed}"), r"\d+"))
+            for t in (GROUPS_FILE, HITS_FILE, VALUES_FILE)]
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if any(q.fullmatch(p.name) for q in pats))
+
+
+def per_query_sha256(folder: str | Path) -> dict[str, str]:
+    """``{name: sha256}`` of every per-query file of ``folder``: what a run records when it writes them."""
+    return {n: sha256_file(Path(folder) / n) for n in per_query_names(folder)}
+
+
+def read_plain(path: str | Path) -> bytes:
+    """The bytes of ``path`` when it is a regular file reached without following a link at its last
+    component (``O_NOFOLLOW``); a link, a folder or a device is a :class:`UsageError` naming it."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | getattr(os, "O_NONBLOCK", 0))
+    except OSError as e:
+        why = "a symbolic link" if e.errno == errno.ELOOP else (e.strerror or type(e).__name__)
+        raise UsageError(f"{path}: cannot be read as a plain file ({why})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise UsageError(f"{path}: not a regular file")
+        with os.fdopen(fd, "rb") as f:
+            fd = -1
+            return f.read()
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
+def check_recorded(folder: str | Path, records: Sequence[Mapping[str, Any]], where: str,
+                   names: Sequence[str] | None = None) -> bool:
+    """Compare the per-query files of ``folder`` with what the runs recorded (their :data:`RECORD_KEY`
+    tables; the same name in two runs must have one hash): every recorded file in ``names`` (default: all)
+    must be there as a plain file with its sha256, and, when every run recorded its files, no unrecorded
+    per-query file may lie beside them (:func:`~covpr.study.per_query.Study.load` would read it). Returns
+    False when some run recorded nothing (written before the hashes were: its files cannot be checked).
+    ``where`` starts every message ("bench merge: ")."""
+    folder = Path(folder)
+    want: dict[str, str] = {}
+    complete = True
+    for rec in records:
+        table = rec.get(RECORD_KEY)
+        if table is None:
+            complete = False
+            continue
+        if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
+            raise UsageError(f"{where}{RECORD_KEY} must be a table of file name -> sha256")
+        for name, sha in table.items():
+            if Path(name).name != name or name in ("", ".", ".."):
+                raise UsageError(f"{where}{RECORD_KEY}: {name!r} is not a file name of per_query/")
+            if want.setdefault(name, sha) != sha:
+                raise UsageError(f"{where}{RECORD_KEY}: the runs record {name} with two different hashes")
+    for name in sorted(want if names is None else [n for n in names if n in want]):
+        got = hashlib.sha256(read_plain(folder / name)).hexdigest() if (folder / name).exists() or \
+            (folder / name).is_symlink() else None
+        if got is None:
+            raise UsageError(f"{where}{folder / name} is missing (its run recorded it)")
+        if got != want[name]:
+            raise UsageError(f"{where}{folder / name} is not the file its run recorded (sha256 {got[:12]}, "
+                             f"recorded {want[name][:12]}): edited or replaced after the run")
+    if complete and names is None:
+        extra = [n for n in per_query_names(folder) if n not in want]
+        if extra:
+            raise UsageError(f"{where}{folder / extra[0]} is not recorded by any run")
+    return complete
 
 
 @dataclass(frozen=True)
@@ -181,6 +264,8 @@ class Study:
         seeds = tuple(sorted(per_seed))
         index = {d: {g.group: i for i, g in enumerate(gs)} for d, gs in groups.items()}
         keys = ("dataset", "seed", "trained", "method", "group", *[f"hit@{k}" for k in ks])
+        order = sorted(range(len(ks)), key=lambda j: ks[j])
+        by_k = list(zip(order[:-1], order[1:], strict=True))  # (smaller K, next larger K): hits may only grow with K
         acc: dict[str, dict[tuple[str, str], dict[int, np.ndarray]]] = {d: {} for d in groups}
         seen: dict[str, dict[tuple[str, str], dict[int, np.ndarray]]] = {d: {} for d in groups}
         for s, (path, rows) in per_seed.items():
@@ -200,6 +285,10 @@ class Study:
                 vals = [r[f"hit@{k}"] for k in ks]
                 if any(v not in (0, 1) or isinstance(v, float) for v in vals):
                     raise UsageError(f"{where}: hit values must be 0 or 1, got {vals}")
+                if any(vals[a] > vals[b] for a, b in by_k):
+                    a, b = next((a, b) for a, b in by_k if vals[a] > vals[b])
+                    raise UsageError(f"{where}: hit@{ks[a]} = 1 but hit@{ks[b]} = 0, which cannot be (a place among "
+                                     f"the top {ks[a]} is among the top {ks[b]})")
                 key = (str(r["trained"]), str(r["method"]))
                 arr = acc[d].setdefault(key, {}).setdefault(s, np.zeros((len(groups[d]), len(ks)), bool))
                 got = seen[d].setdefault(key, {}).setdefault(s, np.zeros(len(groups[d]), bool))
@@ -271,4 +360,5 @@ def _load_values(folder: Path, seeds: Sequence[int], groups: Mapping[str, Sequen
     return out
 
 
-__all__ = ["GroupInfo", "Study", "groups_of_split", "hit_rows", "read_jsonl_gz", "sha256_file", "write_jsonl_gz"]
+__all__ = ["RECORD_KEY", "GroupInfo", "Study", "check_recorded", "groups_of_split", "hit_rows", "per_query_names",
+           "per_query_sha256", "read_jsonl_gz", "read_plain", "sha256_file", "write_jsonl_gz"]

@@ -456,9 +456,11 @@ class Bench:
 
     def _report(self) -> dict[str, Any]:
         from .merge import finish_report
+        from .per_query import RECORD_KEY, per_query_sha256
 
         self.write_per_query()
         meta = self.study_meta()
+        meta[RECORD_KEY] = per_query_sha256(self.out / PER_QUERY_DIR)  # what merge and rebuild check on read
         write_atomic(self.out / STUDY_JSON, json.dumps(meta, indent=2, sort_keys=True) + "\n")
         finish_report(self.out, [meta])
         return {"report": REPORT_MD}
