@@ -321,28 +321,82 @@ def ceiling_lights(walkable: Walkable, intensity: float, camera_height_m: float 
 
 @dataclass(frozen=True, eq=False)
 class ScanView:
-    """A mesh turned Z up in its own coordinates (no floor shift), for viewing and rendering.
-    mesh: trimesh.Scene; up_axis: the axis used; lights: default ceiling lights in that frame (empty when
-    the mesh is not a plausible interior)."""
+    """A mesh ready to render, in the world frame datasets and the Simulator use.
+
+    mesh            : trimesh.Scene in the world frame (Z up, metres).
+    up_axis         : the up axis used ("y" or "z").
+    lights          : default ceiling lights, world frame (empty when the mesh is not a plausible interior).
+    source_to_world : (4, 4) float64, source mesh coordinates -> world.
+    frame           : how the world frame was found: "floor" (:func:`load_external`'s rule: the chosen
+                      storey's main level at z = 0), "scene.json" (a given ``source_to_world``) or "upright"
+                      (no plausible floor: turned upright only, no shift).
+    """
 
     mesh: trimesh.Scene
     up_axis: str
     lights: tuple[Light, ...]
+    source_to_world: np.ndarray
+    frame: str
+
+    @property
+    def floor_shift_m(self) -> float:
+        """The vertical shift from the upright source to the world frame, metres (e.g. -15.15)."""
+        return float(self.source_to_world[2, 3])
 
 
-def read_scene(sources, up_axis: str = "auto", light_intensity: float = 4.0, camera_height_m: float = 1.0) -> ScanView:
-    """Read the sources for rendering: any mesh renders. ``"auto"`` uses :func:`choose_up_axis` when the
-    mesh is a plausible interior and the format's axis (:func:`format_axis`) otherwise."""
-    scene, files = read_parts(sources)
-    tris = world_triangles(scene)
-    lights: tuple[Light, ...] = ()
+def read_scene(sources, up_axis: str = "auto", light_intensity: float = 4.0, camera_height_m: float = 1.0,
+               robot_radius_m: float = 0.25, max_step_m: float = MAX_STEP_M, storey: int | None = None,
+               frame: ScanFrame | None = None) -> ScanView:
+    """Read the sources for rendering in the frame of datasets and the Simulator, so that a pose copied from
+    one renders its view: with ``frame`` (a dataset's scene.json, :func:`read_scan_frame`) exactly that
+    transform and those lights; otherwise :func:`load_external`'s world frame for the same arguments (the
+    defaults are a dataset spec's), which turns the mesh upright and shifts the chosen floor to z = 0. Any
+    mesh renders: one that is no plausible interior is only turned upright (``"auto"``: the format's axis,
+    :func:`format_axis`)."""
+    if frame is not None:
+        scene, _ = read_parts(sources)
+        return ScanView(_transformed(scene, frame.source_to_world), frame.up_axis, frame.lights,
+                        frame.source_to_world.copy(), "scene.json")
     try:
-        up_axis, walk, _ = choose_up_axis(tris, up_axis, files, analyse_walkable)
-        lights = ceiling_lights(walk, light_intensity, camera_height_m)
+        ext = load_external(sources, up_axis=up_axis, robot_radius_m=robot_radius_m, camera_height_m=camera_height_m,
+                            max_step_m=max_step_m, storey=storey, light_intensity=light_intensity)
     except ImplausibleFloor:
-        if up_axis == "auto":
-            up_axis = format_axis(files)
-    return ScanView(_transformed(scene, up_to_world(up_axis)), up_axis, lights)
+        scene, files = read_parts(sources)
+        axis = format_axis(files) if up_axis == "auto" else up_axis
+        return ScanView(_transformed(scene, up_to_world(axis)), axis, (), up_to_world(axis), "upright")
+    return ScanView(ext.mesh, ext.up_axis, ext.lights, ext.source_to_world, "floor")
+
+
+@dataclass(frozen=True, eq=False)
+class ScanFrame:
+    """The world frame a dataset gave a scan, as its scene.json records it: source_to_world (4, 4) float64,
+    up_axis, lights (world frame)."""
+
+    source_to_world: np.ndarray
+    up_axis: str
+    lights: tuple[Light, ...]
+
+
+def read_scan_frame(text: str, name: str = "scene.json") -> ScanFrame:
+    """The :class:`ScanFrame` of a scan's scene.json text (what :func:`scan_json` wrote). SpecError naming
+    ``name`` for anything else (a procedural scene's layout, a damaged file)."""
+    try:
+        doc = json.loads(text)
+    except ValueError:
+        raise SpecError(f"{name}: not JSON (expected a scan's scene.json)") from None
+    if not isinstance(doc, dict) or doc.get("kind") != "external":
+        raise SpecError(f"{name}: not a scan's scene.json (no \"kind\": \"external\"); a procedural scene's "
+                        "scene.glb is already in the world frame: render it without --scene-json")
+    try:
+        m = np.array(doc["source_to_world"], dtype=np.float64)
+        lights = tuple(Light(tuple(float(v) for v in lt["position_m"]), tuple(float(v) for v in lt["color"]),
+                             float(lt["intensity"]), -1) for lt in doc.get("lights", []))
+        axis = doc["up_axis"]
+    except (KeyError, TypeError, ValueError):
+        raise SpecError(f"{name}: source_to_world, up_axis or lights missing or malformed") from None
+    if m.shape != (4, 4) or not np.isfinite(m).all() or axis not in UP_AXES:
+        raise SpecError(f"{name}: source_to_world must be a finite 4 x 4 matrix and up_axis 'y' or 'z'")
+    return ScanFrame(m, axis, lights)
 
 
 def load_external(sources, up_axis: str = "auto", robot_radius_m: float = 0.25, resolution_m: float = 0.05,

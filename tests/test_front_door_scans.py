@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from scan_meshes import box, walls, write_obj
+from scan_meshes import box, two_level_hall, walls, write_obj
 
 from covpr_sim.cli import main
 from covpr_sim.config_loader import ConfigError
@@ -131,3 +131,56 @@ def test_identity_follows_the_up_axis_the_generator_may_use(tmp_path):
     # read with one axis for both files, the Y-up GLB and the Z-up OBJ are not the same upright building
     assert same_building(scan_identity(tmp_path / "hall.glb", "z"), scan_identity(tmp_path / "hall_parts", "z")) \
         < SAME_BUILDING_JACCARD
+
+
+# --- item 5: one frame everywhere --------------------------------------------------------------------------
+
+SHIFT_M = 15.15  # the source's floor height, as in the cathedral that showed the bug
+
+
+@pytest.fixture(scope="module")
+def raised_hall_ds(tmp_path_factory):
+    """A two-level hall (main floor and a 1 m platform up a flight of stairs) whose file has its floor at
+    z = 15.15 m, and a tiny dataset of it (the generator shifts that floor to z = 0)."""
+    from covpr_sim.generate import generate
+
+    d = tmp_path_factory.mktemp("raised")
+    mesh = two_level_hall(top=1.0)
+    mesh.apply_translation([0.0, 0.0, SHIFT_M])
+    mesh.export(d / "hall.obj")
+    spec = d / "s.toml"
+    spec.write_text('[scenes]\nfamily = "mesh"\ntrain = 0\ntest = 1\nmeshes = ["hall.obj"]\n'
+                    "[camera]\nwidth = 32\nheight = 24\nhfov_deg = 80.0\n[queries]\ntrain = 0\ntest = 2\n"
+                    "distance_m = [0.6, 2.0]\n[database]\nspacing_m = 1.5\nheadings = 2\n")
+    generate(load_spec(spec), d / "ds", mesh_base_dir=str(d), progress=False)
+    return d
+
+
+@pytest.mark.gl
+@pytest.mark.e2e
+def test_render_at_a_dataset_pose_gives_that_dataset_image(raised_hall_ds, tmp_path, capsys):
+    import math
+
+    from covpr_sim.imageio import read_rgb
+    from covpr_sim.records import read_split
+
+    d = raised_hall_ds
+    ds = d / "ds"
+    info = json.loads((ds / "scenes" / "test_000" / "scene.json").read_text())
+    assert info["source_to_world"][2][3] == pytest.approx(-SHIFT_M, abs=1e-3)  # the shift the render must apply
+    db, _ = read_split(ds, "test")
+    high = [f for f in db if f.pose.z_m > 1.5]  # cameras on the platform (floor +1 m) and on the main floor
+    low = [f for f in db if f.pose.z_m < 1.5]
+    assert high and low
+    for k, f in enumerate([low[0], high[0]]):
+        p = f.pose
+        pose = f"{p.x_m},{p.y_m},{p.z_m},{math.degrees(p.yaw_rad)},{math.degrees(p.pitch_rad)}"
+        stored = read_rgb(ds / f.rgb).astype(np.int16)
+        for extra in ([], ["--scene-json", str(ds / "scenes" / "test_000" / "scene.json")]):
+            out = tmp_path / f"v{k}_{len(extra)}.png"
+            assert main(["render", str(d / "hall.obj"), "--pose", pose, "--out", str(out), "--width", "32",
+                         "--height", "24", "--hfov-deg", "80", *extra]) == 0
+            line = capsys.readouterr().out
+            assert ("floor shift -15.15 m" if not extra else "frame of --scene-json") in line, line
+            diff = np.abs(read_rgb(out).astype(np.int16) - stored)
+            assert diff.mean() < 1.0 and np.percentile(diff, 99) <= 8, (f.frame_id, extra, diff.mean())
