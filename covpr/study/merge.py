@@ -5,16 +5,24 @@ machines) and ``covpr bench rebuild`` (a merged or committed folder, from its fi
 A single run's ``report`` stage, a merge and a rebuild all call :func:`finish_report`, so their numbers
 cannot disagree. What a merge accepts is checked before anything is written: the runs' presets (seeds
 aside), dataset specs, test groups and training recipes must agree, no seed may repeat, every per-query file
-must be complete and consistent (:meth:`~covpr.study.per_query.Study.load`), and ``--out`` may be none of
-the runs (nor inside one, nor hold one).
+must be complete and consistent (:meth:`~covpr.study.per_query.Study.load`) and be the file its run recorded
+(the sha256 table of its ``study.json``, :func:`~covpr.study.per_query.check_recorded`), and ``--out`` may be
+none of the runs (nor inside one, nor hold one). Only recorded files are copied, from the bytes that were
+checked; the retrieval grids only under the grids stage's own names, as plain files (never through a link).
+A rebuild checks the same (and the sha256 of every ``runs/study_<i>.json``, recorded by the merge in
+``runs/index.json``) before it computes anything. A run recorded before the hashes were is merged with a
+warning that its files cannot be checked.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import re
 import shutil
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,11 +44,12 @@ from .layout import (
     REPORT_MD,
     RESULTS_JSON,
     RUNS_DIR,
+    RUNS_INDEX,
     STUDY_JSON,
     VALUES_FILE,
     VERSION,
 )
-from .per_query import Study, sha256_file
+from .per_query import RECORD_KEY, Study, check_recorded, read_plain, sha256_file
 from .preset import DEFAULT_ENDPOINTS, BenchPreset, Endpoint
 
 
@@ -75,6 +84,8 @@ def assemble_results(metas: Sequence[Mapping[str, Any]], per_query_dir: Path) ->
     """results.json from the per-query files and the runs' study.json documents (one run or several)."""
     m0 = metas[0]
     study = Study.load(per_query_dir, m0["ks"])
+    check_groups(per_query_dir, metas)
+    check_recorded(per_query_dir, metas, "")  # nothing is computed from a file that is not what a run recorded
     want = sorted(s for m in metas for s in m["seeds"])
     if list(study.seeds) != want:
         raise UsageError(f"{per_query_dir}: hits for seeds {list(study.seeds)}, expected {want}")
@@ -145,7 +156,8 @@ def finish_report(out: Path, metas: Sequence[Mapping[str, Any]]) -> dict[str, An
     doc = assemble_results(metas, out / PER_QUERY_DIR)
     make_plots(out, doc)
     grids = _read_json(out / GRIDS_JSON) if (out / GRIDS_JSON).is_file() else {}
-    kept = {k: v for k, v in (grids.get("plots") or {}).items() if k in GRID_PLOTS and (out / v).is_file()}
+    kept = {k: v for k, v in (grids.get("plots") or {}).items() if k in GRID_PLOTS and v == _grid_name(k)
+            and (out / v).is_file()}
     if kept:
         doc["plots"].update(kept)
         doc["failures"] = grids.get("failures") or []
@@ -205,6 +217,10 @@ def _check_meta(meta: Mapping[str, Any], where: str) -> None:
     for key in ("single_epochs", "fine_tune_epochs"):
         if not _count(meta["training_schedule"].get(key), 0):
             raise UsageError(f"{where}: training_schedule.{key} must be an integer >= 0")
+    rec = meta.get(RECORD_KEY)
+    if rec is not None and (not isinstance(rec, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for k, v in rec.items())):
+        raise UsageError(f"{where}: {RECORD_KEY} must be a table of per_query/ file name -> sha256 (64 hex digits)")
     if meta.get("regime") is not None and not isinstance(meta["regime"], dict):
         raise UsageError(f"{where}: regime must be a table")
     if meta.get("descriptor_dim") is not None and not _count(meta["descriptor_dim"], 0):
@@ -230,28 +246,126 @@ def _report_of(where: str, out: Path, metas: Sequence[Mapping[str, Any]]) -> dic
                          f"{str(e)[:120]})") from None
 
 
+def _warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
+
+
+def _read_plain_json(path: Path, what: str) -> tuple[bytes, dict[str, Any]]:
+    """The bytes of a plain JSON file (no link at its name) and the object they hold."""
+    raw = read_plain(path) if path.exists() or path.is_symlink() else None
+    if raw is None:
+        raise UsageError(f"{what}{path}: no such file")
+    try:
+        doc = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise UsageError(f"{what}{path}: unreadable ({type(e).__name__})") from None
+    if not isinstance(doc, dict):
+        raise UsageError(f"{what}{path}: expected a JSON object, got a {type(doc).__name__}")
+    return raw, doc
+
+
+def check_groups(per_query_dir: Path, metas: Sequence[Mapping[str, Any]], what: str = "") -> None:
+    """Every test dataset's groups file is the one each run recorded (``groups_sha256``)."""
+    for m in metas:
+        for role, d in m["datasets"].items():
+            g = per_query_dir / GROUPS_FILE.format(role=role)
+            if d["test"] and (not g.is_file() or sha256_file(g) != d["groups_sha256"]):
+                raise UsageError(f"{what}{g}: not the groups file of its {STUDY_JSON} (groups_sha256 "
+                                 f"{str(d['groups_sha256'])[:12]}): edited, replaced or missing")
+
+
+def check_agree(names: Sequence[str | Path], metas: Sequence[Mapping[str, Any]], what: str) -> None:
+    """The runs are seeds of one study: one preset hash, the same datasets (spec and test groups hashes) and
+    training recipes (config hashes), and no seed twice. ``names`` name the runs in the messages."""
+    m0, n0 = metas[0], names[0]
+    seen: dict[int, str | Path] = {}
+    for r, m in zip(names, metas, strict=True):
+        if m["study_sha256"] != m0["study_sha256"]:
+            raise UsageError(f"{what}: {r}: preset hash {m['study_sha256'][:12]} differs from {n0}'s "
+                             f"{m0['study_sha256'][:12]} (another preset or other --set values)")
+        for role, d in m0["datasets"].items():
+            o = m["datasets"].get(role)
+            if o is None or o["spec_sha256"] != d["spec_sha256"] or o.get("groups_sha256") != d.get("groups_sha256"):
+                raise UsageError(f"{what}: {r}: dataset {role} differs from {n0}'s (spec or test groups hash)")
+        recipes0 = {v["label"]: v["recipe_sha256"] for v in m0["training"].values()}
+        for v in m["training"].values():
+            if recipes0.get(v["label"]) != v["recipe_sha256"]:
+                raise UsageError(f"{what}: {r}: training config of {v['label']} differs from {n0}'s "
+                                 f"(config hash {str(v['recipe_sha256'])[:12]})")
+        for s in m["seeds"]:
+            if s in seen:
+                raise UsageError(f"{what}: seed {s} is in both {seen[s]} and {r}")
+            seen[s] = r
+
+
+STUDY_NAME = re.compile(r"study_(\d+)\.json")
+
+
 def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
     """Recompute results.json, plots and report.md of a merged (or committed) folder from its per_query/
     files and the study.json of every run it merged (``folder/runs/study_<i>.json``); with ``readme``, also
-    rewrite that file's results block of this folder (:func:`~covpr.study.report.readme_summary`)."""
-    from .report import readme_summary, replace_readme_block
+    rewrite that file's results block of this folder (:func:`~covpr.study.report.readme_summary`), in the
+    file a link names (the link stays). Holds the folder's writer lock (and the README's) throughout; checks
+    what the merge recorded (module docstring) before computing anything."""
+    from covpr_sim.commands._common import file_lock, writer_lock
 
     if readme is not None and not readme.is_file():
         raise UsageError(f"--readme: {readme} is not a file")
-    metas = sorted((folder / RUNS_DIR).glob("study_*.json"), key=lambda p: int(p.stem.split("_")[1])) \
-        if (folder / RUNS_DIR).is_dir() else []
-    if not metas or not (folder / PER_QUERY_DIR).is_dir():
+    if not folder.is_dir():
+        raise UsageError(f"bench rebuild: {folder} is not a folder")
+    with writer_lock(folder, "bench rebuild"), file_lock(readme, "--readme") if readme else contextlib.nullcontext():
+        return _rebuild(folder, readme)
+
+
+def _rebuild(folder: Path, readme: Path | None) -> Path:
+    from .report import README_BEGIN, readme_summary, replace_readme_block
+
+    runs = folder / RUNS_DIR
+    found = sorted(runs.glob("study_*.json")) if runs.is_dir() else []
+    if not found or not (folder / PER_QUERY_DIR).is_dir():
         raise UsageError(f"bench rebuild: {folder} holds no runs/study_*.json and per_query/ (is it a merged folder?)")
-    docs = [_read_json(p, "bench rebuild: ") for p in metas]
-    for p, m in zip(metas, docs, strict=True):
+    odd = [p for p in found if not STUDY_NAME.fullmatch(p.name)]
+    if odd:
+        raise UsageError(f"bench rebuild: {odd[0]}: not a study file of a merge (expected study_<i>.json)")
+    paths = sorted(found, key=lambda p: int(STUDY_NAME.fullmatch(p.name).group(1)))
+    read = [_read_plain_json(p, "bench rebuild: ") for p in paths]
+    docs = [d for _, d in read]
+    for p, m in zip(paths, docs, strict=True):
         _check_meta(m, f"bench rebuild: {p}")
+    index = runs / RUNS_INDEX
+    if index.exists() or index.is_symlink():
+        _, idx = _read_plain_json(index, "bench rebuild: ")
+        want = idx.get("studies")
+        if not isinstance(want, dict) or set(want) != {p.name for p in paths}:
+            raise UsageError(f"bench rebuild: {index} lists other study files than {runs} holds "
+                             f"({sorted(want) if isinstance(want, dict) else want!r} against "
+                             f"{[p.name for p in paths]})")
+        for p, (raw, _) in zip(paths, read, strict=True):
+            if hashlib.sha256(raw).hexdigest() != want[p.name]:
+                raise UsageError(f"bench rebuild: {p} is not the file the merge wrote (its sha256 in {index} "
+                                 "differs): edited or replaced after the merge")
+    else:
+        _warn(f"{runs} has no {RUNS_INDEX} (merged before it was written): its study files are not checked")
+    check_agree([p.name for p in paths], docs, "bench rebuild")
+    check_groups(folder / PER_QUERY_DIR, docs, "bench rebuild: ")
+    for p, m in zip(paths, docs, strict=True):
+        if RECORD_KEY not in m:
+            _warn(f"{p} records no per-query hashes (a run from before they were): its per_query/ files are "
+                  "not checked")
+    check_recorded(folder / PER_QUERY_DIR, docs, "bench rebuild: ")
     doc = _report_of(f"bench rebuild: {folder}", folder, docs)
     if readme is not None:
+        target = Path(os.path.realpath(readme))  # a README reached through a link is rewritten where it lies
+        text = readme.read_text(encoding="utf-8")
+        begin = README_BEGIN.format(folder=folder.as_posix())
+        if text.count(begin) > 1:
+            raise UsageError(f"--readme: {readme} holds the results block of {folder.as_posix()} "
+                             f"{text.count(begin)} times; keep one")
         try:
-            text = replace_readme_block(readme.read_text(encoding="utf-8"), folder.as_posix(), readme_summary(doc))
+            text = replace_readme_block(text, folder.as_posix(), readme_summary(doc))
         except ValueError as e:
             raise UsageError(f"--readme: {readme}: {e}") from None
-        write_atomic(readme, text)
+        write_atomic(target, text)
     return folder / REPORT_MD
 
 
@@ -279,25 +393,8 @@ def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, fo
         m = _read_json(p, "bench merge: ")
         _check_meta(m, f"bench merge: {p}")
         metas.append(m)
-    m0 = metas[0]
-    seen: dict[int, Path] = {}
+    check_agree(runs, metas, "bench merge")
     for r, m in zip(runs, metas, strict=True):
-        if m["study_sha256"] != m0["study_sha256"]:
-            raise UsageError(f"bench merge: {r}: preset hash {m['study_sha256'][:12]} differs from {runs[0]}'s "
-                             f"{m0['study_sha256'][:12]} (another preset or other --set values)")
-        for role, d in m0["datasets"].items():
-            o = m["datasets"].get(role)
-            if o is None or o["spec_sha256"] != d["spec_sha256"] or o.get("groups_sha256") != d.get("groups_sha256"):
-                raise UsageError(f"bench merge: {r}: dataset {role} differs from {runs[0]}'s (spec or test groups hash)")
-        recipes0 = {v["label"]: v["recipe_sha256"] for v in m0["training"].values()}
-        for v in m["training"].values():
-            if recipes0.get(v["label"]) != v["recipe_sha256"]:
-                raise UsageError(f"bench merge: {r}: training config of {v['label']} differs from {runs[0]}'s "
-                                 f"(config hash {v['recipe_sha256'][:12]})")
-        for s in m["seeds"]:
-            if s in seen:
-                raise UsageError(f"bench merge: seed {s} is in both {seen[s]} and {r}")
-            seen[s] = r
         for role, d in m["datasets"].items():
             g = r / PER_QUERY_DIR / GROUPS_FILE.format(role=role)
             if d["test"] and (not g.is_file() or sha256_file(g) != d["groups_sha256"]):
@@ -306,61 +403,101 @@ def merge_runs(run_dirs: Sequence[str | os.PathLike], out: str | os.PathLike, fo
             if not (r / PER_QUERY_DIR / HITS_FILE.format(seed=s)).is_file():
                 raise UsageError(f"bench merge: {r}: missing {PER_QUERY_DIR}/{HITS_FILE.format(seed=s)}")
         Study.load(r / PER_QUERY_DIR, m["ks"], seeds=m["seeds"])   # complete and consistent, or refused
+        if not check_recorded(r / PER_QUERY_DIR, [m], "bench merge: "):  # and what the run recorded
+            _warn(f"{r / STUDY_JSON} records no per-query hashes (a run from before they were): its "
+                  f"{PER_QUERY_DIR}/ files are not checked")
     from covpr_sim.commands._common import writer_lock
 
     with writer_lock(out):
         return _write_merge(runs, metas, out, force)
 
 
+def _empty(folder: Path) -> None:
+    """Remove what ``folder`` holds (not the folder: its writer lock is held on it)."""
+    for p in list(folder.iterdir()):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+
+
 def _write_merge(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: Path, force: bool) -> Path:
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if any(out.iterdir()):  # the lock made the folder when it was missing
         if not force:
             raise UsageError(f"--out: {out} is not empty; pass --force to overwrite")
-        shutil.rmtree(out) if out.is_dir() else out.unlink()
-    existed = out.is_dir()  # empty here
+        _empty(out)
     try:
         return _merge_into(runs, metas, out)
     except BaseException:  # a merge refused while writing leaves nothing: the rerun needs no --force
-        if existed:
-            for p in list(out.iterdir()):
-                shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink()
-        else:
-            shutil.rmtree(out, ignore_errors=True)
+        _empty(out)
         raise
+
+
+def _copy_checked(src: Path, dst: Path, record: Mapping[str, Any]) -> None:
+    """Copy the bytes of the plain file ``src`` that were checked against the run's record to ``dst``."""
+    data = read_plain(src)
+    want = (record.get(RECORD_KEY) or {}).get(src.name)
+    if want is not None and hashlib.sha256(data).hexdigest() != want:
+        raise UsageError(f"bench merge: {src} is not the file its run recorded (changed during the merge?)")
+    write_atomic(dst, data)
 
 
 def _merge_into(runs: Sequence[Path], metas: Sequence[Mapping[str, Any]], out: Path) -> Path:
     pq = out / PER_QUERY_DIR
     pq.mkdir(parents=True, exist_ok=True)
     for f in sorted((runs[0] / PER_QUERY_DIR).glob(GROUPS_FILE.format(role="*"))):
-        shutil.copyfile(f, pq / f.name)
+        _copy_checked(f, pq / f.name, metas[0])
     for r, m in zip(runs, metas, strict=True):
         for s in m["seeds"]:
             for name in (HITS_FILE.format(seed=s), VALUES_FILE.format(seed=s)):
                 if (r / PER_QUERY_DIR / name).is_file():
-                    shutil.copyfile(r / PER_QUERY_DIR / name, pq / name)
+                    _copy_checked(r / PER_QUERY_DIR / name, pq / name, m)
     (out / RUNS_DIR).mkdir(exist_ok=True)
+    index = {}
     for i, m in enumerate(metas):
-        write_atomic(out / RUNS_DIR / f"study_{i}.json", json.dumps(m, indent=2, sort_keys=True) + "\n")
+        raw = (json.dumps(m, indent=2, sort_keys=True) + "\n").encode()
+        write_atomic(out / RUNS_DIR / f"study_{i}.json", raw)
+        index[f"study_{i}.json"] = hashlib.sha256(raw).hexdigest()
+    write_atomic(out / RUNS_DIR / RUNS_INDEX, json.dumps({"studies": index}, indent=2, sort_keys=True) + "\n")
     _copy_grids(runs, out)
     _report_of("bench merge", out, metas)
     return out / REPORT_MD
 
 
+def _grid_name(key: str) -> str:
+    """Where the grids stage writes the grid ``key``: the only name a grids.json may give it."""
+    return f"{PLOTS_DIR}/{key}.png"
+
+
 def _copy_grids(runs: Sequence[Path], out: Path) -> None:
+    """grids.json and its images from the first run whose grids.json names them where the grids stage writes
+    them (:func:`_grid_name`) and holds them as plain files (no link, at the file or its plots/ folder): a
+    grids.json cannot bring any other file of a run (nor one outside it) into the merge."""
     for r in runs:
         g = r / GRIDS_JSON
-        if not g.is_file():
+        if not g.exists() and not g.is_symlink():
             continue
-        doc = _read_json(g, "bench merge: ")
-        files = [v for k, v in (doc.get("plots") or {}).items() if k in GRID_PLOTS and isinstance(v, str)]
-        if not all((r / f).is_file() and not Path(f).is_absolute() and ".." not in Path(f).parts for f in files):
+        try:
+            raw, doc = _read_plain_json(g, "")
+        except UsageError as e:
+            _warn(f"the retrieval grids of {r} are not used: {e}")
+            continue
+        plots = doc.get("plots") if isinstance(doc.get("plots"), dict) else {}
+        keys = [k for k in GRID_PLOTS if k in plots]
+        bad = [k for k in keys if plots[k] != _grid_name(k)]
+        if not keys or bad or (r / PLOTS_DIR).is_symlink():
+            if bad or (r / PLOTS_DIR).is_symlink():
+                _warn(f"the retrieval grids of {r} are not used: {GRIDS_JSON} must name them "
+                      f"{', '.join(_grid_name(k) for k in GRID_PLOTS)} in a plain {PLOTS_DIR}/ folder")
+            continue
+        try:
+            images = {k: read_plain(r / _grid_name(k)) for k in keys}
+        except UsageError as e:
+            _warn(f"the retrieval grids of {r} are not used: {e}")
             continue
         (out / PLOTS_DIR).mkdir(exist_ok=True)
-        for f in files:
-            shutil.copyfile(r / f, out / f)
-        shutil.copyfile(g, out / GRIDS_JSON)
+        for k, data in images.items():
+            write_atomic(out / _grid_name(k), data)
+        write_atomic(out / GRIDS_JSON, raw)
         return
 
 
-__all__ = ["assemble_results", "finish_report", "merge_runs", "rebuild_report", "regime_of"]
+__all__ = ["assemble_results", "check_agree", "check_groups", "finish_report", "merge_runs", "rebuild_report",
+           "regime_of"]
