@@ -157,3 +157,37 @@ def test_a_pooled_test_over_bins_detects_what_no_single_bin_can():
     pooled = noninferiority(hits, base, rs, MARGIN)
     assert not any(p < ALPHA and c.ci95[1] < 0 for c, p in zip(cells, adjusted, strict=True))
     assert pooled.decided() != 1 and pooled.upper < 0 and noninferiority_verdict(pooled) != "reproduced"
+
+
+def test_study_claims_of_absence_are_declared_noninferiority_endpoints(tmp_path):
+    """On a synthetic study (SRF's gain a known step: +0.25 near, exactly 0 from 3 m on): "no loss from 3 m
+    on" is reproduced by its non-inferiority endpoint, a method losing 5 points far away is not, the distance
+    claim says which half it reproduces, and the control and sweep tables carry the query-time methods."""
+    from synthetic_study import write_study
+
+    from covpr.study.analysis import build_results
+    from covpr.study.per_query import Study
+    from covpr.study.preset import DEFAULT_ENDPOINTS, Endpoint
+
+    run = write_study(tmp_path / "run")
+    study = Study.load(run / "per_query", (1, 5, 10))
+    loses = Endpoint("reorder_no_loss_far", "re-ordering loses nothing far away", "noninferiority",
+                     dataset="sweep", method="none:reorder", baseline="none:single", threshold=MARGIN, far_m=3.0)
+    doc = build_results(study, ("single", "avg", "reorder", "srf"), 200, endpoints=(*DEFAULT_ENDPOINTS, loses))
+    claims = {c["name"]: c for c in doc["claims"]}
+    far = claims["srf_no_loss_far"]
+    assert far["verdict"] == "reproduced" and far["noninferiority"]["decided"] == 1
+    assert far["groups"] == 9 * 20 and far["noninferiority"]["margin"] == MARGIN  # bins 3, 5, 8, 12 m
+    assert claims["query_time_srf_no_loss_far"]["verdict"] == "reproduced"
+    bad = claims["reorder_no_loss_far"]
+    assert bad["verdict"] == "not reproduced at this budget" and bad["noninferiority"]["upper_one_sided"] < -MARGIN
+    assert "confidence_not_below_srf" not in claims  # the study did not evaluate srf-confidence
+    halves = claims["gain_shrinks_with_distance"]["halves"]
+    assert halves == {"shrinks": "reproduced", "stays_positive_far": "not decided at this size"}
+    assert "stays positive far away' is not decided" in claims["gain_shrinks_with_distance"]["measured"]
+    control = doc["positive_control"]["gain"]
+    assert {"srf", "avg", "reorder", "srf (query time)"} <= set(control)
+    assert doc["positive_control"]["trained"]["srf (query time)"] == "none"
+    assert "srf (query time)" in doc["distance_sweep"]["gain"]
+    ni = doc["statistics"]["noninferiority"]
+    assert "one-sided 95%" in ni and "Holm" in ni

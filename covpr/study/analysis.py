@@ -33,6 +33,8 @@ from ..evaluation.stats import (
     format_p,
     gain_estimate,
     linear_estimate,
+    noninferiority,
+    noninferiority_verdict,
     ratio_interval,
     recall_estimate,
     slope_estimate,
@@ -105,6 +107,29 @@ def headline_series(study: Study, dataset: str, methods: Sequence[str]) -> list[
     return out
 
 
+QUERY_TIME = ("collab", "avg", "reorder", "srf")
+"""The methods every control and sweep table shows on the table's own model (query time): the
+collaborator's descriptor alone, averaging, re-ordering and SRF, so a fusion rule is read against what the
+same descriptors give without it."""
+QUERY_TIME_LABEL = {"collab": "collaborator alone"}
+
+
+def with_query_time(study: Study, dataset: str, series: Sequence[Series], trained: str = "none",
+                    suffix: str = " (query time)") -> list[Series]:
+    """``series`` plus each of :data:`QUERY_TIME` evaluated on the ``trained`` model at query time, unless
+    that (model, method) is already shown; labelled ``<method> (query time)`` (the collaborator alone:
+    ``collaborator alone``)."""
+    out = list(series)
+    have = {(s.trained, s.method) for s in out}
+    for m in QUERY_TIME:
+        if (trained, m) in have or not study.has(dataset, trained, m):
+            continue
+        label = QUERY_TIME_LABEL.get(m, m)
+        label = label if m in QUERY_TIME_LABEL and trained == "none" else label + suffix
+        out.append(Series(label, trained, m))
+    return out
+
+
 def grouped(study: Study, rs: Resample, dataset: str, values: np.ndarray, series: Sequence[Series],
             baseline: Series, order: Sequence[Any] | None = None, ks: Sequence[int] | None = None,
             adjustment: str = "holm") -> dict[str, Any]:
@@ -171,8 +196,12 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
             adjustment],
         "decided": f"a cell is decided when its (adjusted) p-value is under {ALPHA} and its interval excludes 0 "
                    "on the same side",
-        "detectable": f"gain detectable with {POWER:.0%} power by a two-sided {ALPHA} test: "
-                      "(z_0.975 + z_0.8) x bootstrap SE",
+        "detectable": f"gain detectable with {POWER:.0%} power by the rule applied (the 95% expanded interval "
+                      "excludes 0): (c + z_0.8) x bootstrap SE, c = sqrt(J / (J - 1)) t_{J-1, 0.975} for J "
+                      "resampled buildings (2.30 for J = 12)",
+        "noninferiority": "a claim of absence is a non-inferiority test: the one-sided 95% building-level lower "
+                          "bound of the paired gain above -margin (margin 1 point unless declared otherwise), "
+                          "pooled over the bins it covers; Holm per bin stays for 'is there any loss'",
         "verdict": "reproduced when the endpoint's interval excludes 0 in the claimed direction; the other way, "
                    "contradicted for models trained to a plateau, not reproduced at this budget otherwise; "
                    "else not decided at this size"}}
@@ -197,7 +226,8 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
         if fused is not None:
             info["detectable_gain"] = {"method": fused.label, "power": POWER, **{
                 f"@{k}": _f(detectable_gain(gain_estimate(study.get(d, fused.trained, fused.method, k),
-                                                          study.get(d, "none", "single", k), rs))) for k in ks}}
+                                                          study.get(d, "none", "single", k), rs), rs.clusters_in()))
+                for k in ks}}
         doc["datasets"][d] = info
 
     main = "gibson_like"
@@ -255,9 +285,9 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
         doc["quality_curve"] = curve
     if "control" in doc["datasets"]:
         col = study.column("control", "ego_degraded")
-        doc["positive_control"] = grouped(study, rss["control"], "control", col, headline_series(study, "control",
-                                          methods), base, order=[v for v in (False, True) if v in set(col)],
-                                          ks=(k1,), adjustment=adjustment)
+        doc["positive_control"] = grouped(study, rss["control"], "control", col, with_query_time(
+            study, "control", headline_series(study, "control", methods)), base,
+            order=[v for v in (False, True) if v in set(col)], ks=(k1,), adjustment=adjustment)
     single_r1 = doc["datasets"].get(main, {}).get("single_recall", {}).get(f"@{k1}", {}).get("mean")
     doc["regime"] = None if regime is None else {
         "weights": regime.weights, "image_size": regime.image_size, "optimizer_steps": regime.steps,
@@ -310,6 +340,9 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
         rs = rss[d]
         hm, hb = study.get(d, *sm, ep.k), study.get(d, *sb, ep.k)
         secondary: dict[str, Any] = {}
+        extra: dict[str, Any] = {}
+        rule = "reproduced when the 95% interval excludes 0 in the claimed direction"
+        clusters = rs.clusters_in()
         if ep.statistic == "error_reduction":
             t = ep.threshold
             e = linear_estimate(hm - (1 - t) * hb - t, rs)
@@ -324,31 +357,59 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
             measured = f"R@{ep.k}: {sm[1]} - {sb[1]} {_fmt_gain(g)}"
             how = f"statistic: paired {sm[1]} - {sb[1]}" + (f" - {ep.threshold:g}" if ep.threshold else "")
             power_of = g
+        elif ep.statistic == "noninferiority":
+            x = _distance(study, d)
+            mask = None if ep.far_m <= 0 else x >= ep.far_m
+            ni = noninferiority(hm, hb, rs, ep.threshold, mask)
+            e = ni.estimate
+            pooled = "every group" if mask is None else f"the groups at >= {ep.far_m:g} m, pooled over their bins"
+            measured = (f"R@{ep.k}: {sm[1]} - {sb[1]} {_fmt_gain(e)} over {pooled}; one-sided 95% lower bound "
+                        f"{ni.lower:+.3f} against the margin -{ep.threshold:g}")
+            how = (f"statistic: paired {sm[1]} - {sb[1]} over {pooled}, non-inferiority with margin "
+                   f"{ep.threshold:g} ({100 * ep.threshold:g} points)")
+            rule = ("reproduced (non-inferior) when the one-sided 95% building-level lower bound of the gain lies "
+                    "above -margin; contradicted (or not reproduced at this budget) when the one-sided upper bound "
+                    "lies below -margin")
+            extra = {"noninferiority": ni.to_dict()}
+            power_of = None
         else:
             x = _distance(study, d)
             diff = hm - hb
             near, far = x <= ep.near_m, x >= ep.far_m
             e = contrast_estimate(diff, rs, near, far)
+            clusters = rs.clusters_in(near | far)
             ok = np.isfinite(x)
             lin = slope_estimate(hm, hb, x, rs, ok)
             logd = slope_estimate(hm, hb, np.log(np.where(ok, np.maximum(x, 1e-3), np.nan)), rs, ok)
-            secondary = {"linear_slope_per_m": est(lin), "slope_per_log_m": est(logd)}
+            far_gain = gain_estimate(hm, hb, rs, far)
+            secondary = {"linear_slope_per_m": est(lin), "slope_per_log_m": est(logd), "gain_far": est(far_gain)}
+            shrinks = verdict(e, ep.direction, plateau)
+            positive = verdict(far_gain, 1, plateau)
+            extra = {"halves": {"shrinks": shrinks, "stays_positive_far": positive}}
             measured = (f"R@{ep.k} gain ({sm[1]} - {sb[1]}) at <= {ep.near_m:g} m minus at >= {ep.far_m:g} m: "
                         f"{e.value:+.3f} [{e.ci95[0]:+.3f}, {e.ci95[1]:+.3f}] ({int(near.sum())} and "
                         f"{int(far.sum())} groups); secondary: linear slope {100 * lin.value:+.2f} points/m "
-                        f"[{100 * lin.ci95[0]:+.2f}, {100 * lin.ci95[1]:+.2f}]")
+                        f"[{100 * lin.ci95[0]:+.2f}, {100 * lin.ci95[1]:+.2f}]; the verdict is the half 'the gain "
+                        f"shrinks' ({shrinks}); the half 'it stays positive far away' is {positive} (gain at >= "
+                        f"{ep.far_m:g} m {_fmt_gain(far_gain)})")
             how = f"statistic: gain(<= {ep.near_m:g} m) - gain(>= {ep.far_m:g} m), > 0 when the gain shrinks"
             power_of = e
-        v = verdict(e, ep.direction, plateau)
+        v = noninferiority_verdict(ni, plateau) if ep.statistic == "noninferiority" else verdict(e, ep.direction,
+                                                                                                 plateau)
         rec = {"name": ep.name, "claim": ep.claim, "endpoint": {"dataset": d, "k": ep.k, "statistic": ep.statistic,
                                                                "method": "/".join(sm), "baseline": "/".join(sb),
                                                                "threshold": ep.threshold,
                                                                "direction": ep.direction},
                "measured": measured, "estimate": est(e), "direction": ep.direction, "verdict": v, "how": how,
-               "rule": "reproduced when the 95% interval excludes 0 in the claimed direction", "regime": where,
-               "groups": e.n, "buildings": e.buildings, "seeds": len(study.seeds)}
+               "rule": rule, "regime": where, "groups": e.n, "buildings": e.buildings, "seeds": len(study.seeds),
+               **extra}
         if v == "not decided at this size":
-            rec["detectable"] = _f(detectable_gain(power_of))
+            if power_of is None:
+                rec["detectable_margin"] = _f(ni.detectable_margin())
+                rec["measured"] += (f"; the smallest margin shown with {POWER:.0%} power at a true difference of 0: "
+                                    f"{100 * ni.detectable_margin():.1f} points")
+            else:
+                rec["detectable"] = _f(detectable_gain(power_of, clusters))
         if rs.scheme == "groups":
             rec["caveat"] = (f"{rs.buildings_in()} buildings: groups resampled as if independent, so the "
                              "between-building variance is not in the interval")
@@ -386,7 +447,9 @@ def _controls(study: Study, rss: Mapping[str, Resample], methods: Sequence[str],
             r[f"gain@{k}"] = {s.label: est(gain_estimate(study.get(d, s.trained, s.method, k), b, rs)) for s in hs}
         col = {"sweep": "distance_bin_m", "heading": "heading_bin_deg"}.get(d)
         if col and hs:
-            r["per_bin"] = grouped(study, rs, d, study.column(d, col), hs, eq, ks=(study.ks[0],), adjustment=adjustment)
+            r["per_bin"] = grouped(study, rs, d, study.column(d, col),
+                                   with_query_time(study, d, hs, EQUAL_TRAINING, " (query time, equal training)"),
+                                   eq, ks=(study.ks[0],), adjustment=adjustment)
         per[d] = r
     if per:
         out["equal_training"] = {"baseline": "single-agent model trained for as many epochs as the fusion models "
@@ -503,7 +566,7 @@ def _quality_curve(study: Study, rss: Mapping[str, Resample], adjustment: str) -
 
 def _sweep(study: Study, rs: Resample, methods: Sequence[str], base: Series, adjustment: str) -> dict[str, Any]:
     d = "sweep"
-    hs = headline_series(study, d, methods)
+    hs = with_query_time(study, d, headline_series(study, d, methods))
     if study.has(d, "srf-far", "srf"):
         hs.append(Series("srf-far", "srf-far", "srf"))
     out = grouped(study, rs, d, study.column(d, "distance_bin_m"), hs, base, adjustment=adjustment)

@@ -4,13 +4,21 @@ shared and lose nothing where it is not? (``results.json`` key ``gated``, built 
 
 For each gated method ``g``, at the first K (R@1 by default), with the study's intervals and tests:
 
+Every contrast with SRF compares the same model: ``g`` and SRF both at query time on :data:`GATE_MODEL`
+(a gate on the single-agent model against SRF on the SRF-trained model would mix the gate with the
+training). A claim of absence is a non-inferiority test (:func:`covpr.evaluation.stats.noninferiority`,
+margin :data:`MARGIN`, one-sided 5%, building level), never "no bin was decided":
+
 - ``losses``: per dataset (sweep distance bins, heading bins, team sizes), the bins where ``g`` minus single is
-  *decided* negative after the multiplicity correction over the bins (target: none);
-- ``far_gain``: ``g`` minus single over the sweep groups from :data:`FAR_M` on (target: within
-  :data:`MARGIN` of 0; ``far_equivalent`` when the whole interval is);
-- ``near_vs_srf`` / ``shared_vs_srf``: ``g`` minus the headline SRF over the sweep's nearest bin and over its
-  groups with view overlap above :data:`SHARED_OVERLAP` (target: the interval includes 0 or favours ``g``);
-- ``gibson_vs_srf``: ``g`` minus SRF on ``gibson_like`` (target: not decided worse);
+  *decided* negative after the multiplicity correction over the bins ("is there any loss"; target: none);
+- ``far_gain`` / ``far_noninferior``: ``g`` minus single over the sweep groups from :data:`FAR_M` on, pooled
+  over their bins (target ``far_within_margin``: non-inferior with margin :data:`MARGIN`;
+  ``far_equivalent`` when the whole two-sided interval lies within the margin);
+- ``near_vs_srf`` / ``near_noninferior_to_srf``: ``g`` minus SRF over the sweep's nearest bin (target
+  ``near_not_below_srf``: non-inferior); ``shared_vs_srf``: over its groups with view overlap above
+  :data:`SHARED_OVERLAP` (target: the interval includes 0 or favours ``g``);
+- ``gibson_vs_srf`` / ``gibson_noninferior_to_srf``: ``g`` minus SRF on ``gibson_like`` (target
+  ``gibson_not_below_srf``: non-inferior);
 - ``fused``: how often ``g`` fuses, per sweep distance bin and per overlap bin (from the ``fused:<g>``
   per-query values), with intervals; ``sent`` for ``srf-range`` (decided before a descriptor is sent).
 """
@@ -23,10 +31,10 @@ from typing import Any
 import numpy as np
 
 from ..config import GATED_METHODS
-from ..evaluation.stats import Resample, gain_estimate, recall_estimate
+from ..evaluation.stats import Resample, gain_estimate, noninferiority, recall_estimate
 from .estimates import clean, est, overlap_bin
 from .per_query import Study
-from .preset import GATE_MODEL, HEADLINE_MODEL
+from .preset import GATE_MODEL
 
 FAR_M = 3.0
 """Sweep bins from this distance on (metres) are where the collaborator rarely shares the ego's view."""
@@ -70,10 +78,8 @@ def gated_results(study: Study, rss: Mapping[str, Resample], methods: Sequence[s
         return None
     k = study.ks[0]
 
-    def srf(d: str) -> str:  # the headline SRF: the SRF-trained model, else query-time SRF on the single one
-        t = HEADLINE_MODEL.get("srf", "none")
-        return t if study.has(d, t, "srf") else "none"
-    out: dict[str, Any] = {"k": k, "model": GATE_MODEL, "far_m": FAR_M, "margin": MARGIN,
+    srf = GATE_MODEL  # SRF on the gates' own model: every gate-vs-SRF contrast compares the same model
+    out: dict[str, Any] = {"k": k, "model": GATE_MODEL, "srf_model": srf, "far_m": FAR_M, "margin": MARGIN,
                            "shared_overlap": SHARED_OVERLAP, "methods": {}}
     for g in gates:
         r: dict[str, Any] = {"losses": {}}
@@ -85,25 +91,27 @@ def gated_results(study: Study, rss: Mapping[str, Resample], methods: Sequence[s
             h = study.get("sweep", GATE_MODEL, g, k)
             dist = np.array([np.nan if b is None else float(b) for b in study.column("sweep", "distance_bin_m")])
             far = dist >= FAR_M
-            e = gain_estimate(h, single, rs, far)
+            ni = noninferiority(h, single, rs, MARGIN, far)
+            e = ni.estimate
             r["far_gain"] = est(e)
-            r["far_within_margin"] = bool(abs(e.value) <= MARGIN)
+            r["far_noninferior"] = ni.to_dict()
             r["far_equivalent"] = bool(-MARGIN <= e.ci95[0] and e.ci95[1] <= MARGIN)
             overlap = np.array([overlap_bin(v) for v in study.column("sweep", "overlap")], dtype=object)
             shared = np.array([v is not None and v > SHARED_OVERLAP for v in study.column("sweep", "overlap")])
-            if study.has("sweep", srf("sweep"), "srf") and np.isfinite(dist).any():
-                hs = study.get("sweep", srf("sweep"), "srf", k)
+            if study.has("sweep", srf, "srf") and np.isfinite(dist).any():
+                hs = study.get("sweep", srf, "srf", k)
                 near = dist == np.nanmin(dist)
                 r["near_bin_m"] = float(np.nanmin(dist))
                 r["near_vs_srf"] = est(gain_estimate(h, hs, rs, near))
+                r["near_noninferior_to_srf"] = noninferiority(h, hs, rs, MARGIN, near).to_dict()
                 r["shared_vs_srf"] = est(gain_estimate(h, hs, rs, shared)) if shared.any() else None
             r["fused_by_distance"] = _fused(study, "sweep", g, rs, study.column("sweep", "distance_bin_m"))
             r["fused_by_overlap"] = _fused(study, "sweep", g, rs, overlap)
-        if "gibson_like" in rss and study.has("gibson_like", GATE_MODEL, g) and study.has("gibson_like", srf(
-                "gibson_like"), "srf"):
+        if "gibson_like" in rss and study.has("gibson_like", GATE_MODEL, g) and study.has("gibson_like", srf, "srf"):
             rs = rss["gibson_like"]
-            r["gibson_vs_srf"] = est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
-                                                    study.get("gibson_like", srf("gibson_like"), "srf", k), rs))
+            hg, hs = study.get("gibson_like", GATE_MODEL, g, k), study.get("gibson_like", srf, "srf", k)
+            r["gibson_vs_srf"] = est(gain_estimate(hg, hs, rs))
+            r["gibson_noninferior_to_srf"] = noninferiority(hg, hs, rs, MARGIN).to_dict()
             r["gibson_gain"] = est(gain_estimate(study.get("gibson_like", GATE_MODEL, g, k),
                                                   study.get("gibson_like", "none", "single", k), rs))
         r["targets"] = _targets(r)
@@ -112,13 +120,19 @@ def gated_results(study: Study, rss: Mapping[str, Resample], methods: Sequence[s
 
 
 def _targets(r: Mapping[str, Any]) -> dict[str, bool | None]:
-    """Each target of the gated fusion met (True), missed (False) or not measured (None)."""
+    """Each target of the gated fusion met (True), missed (False) or not measured (None). A claim of absence
+    is met only when its non-inferiority test decides it, never merely because no loss was decided:
+    ``far_within_margin`` (far from :data:`FAR_M` on, against single), ``near_not_below_srf`` (the nearest bin)
+    and ``gibson_not_below_srf`` (``gibson_like``), both against SRF on the same model."""
     def not_worse(e):
         return None if not e or e.get("ci95") is None or e["ci95"][1] is None else bool(e["ci95"][1] >= 0)
 
+    def noninferior(t):
+        return None if not t or t.get("lower_one_sided") is None else bool(t["decided"] == 1)
+
     losses = [v for name, v in r.get("losses", {}).items() if name in ("distance_sweep", "heading")]
     return {"no_decided_loss": None if not losses else not any(v["decided_losses"] for v in losses),
-            "far_within_margin": r.get("far_within_margin"),
-            "near_not_below_srf": not_worse(r.get("near_vs_srf")),
+            "far_within_margin": noninferior(r.get("far_noninferior")),
+            "near_not_below_srf": noninferior(r.get("near_noninferior_to_srf")),
             "shared_not_below_srf": not_worse(r.get("shared_vs_srf")),
-            "gibson_not_below_srf": not_worse(r.get("gibson_vs_srf"))}
+            "gibson_not_below_srf": noninferior(r.get("gibson_noninferior_to_srf"))}

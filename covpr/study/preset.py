@@ -75,7 +75,7 @@ class BenchDatasets:
     gibson_far: DatasetEntry = field(default_factory=DatasetEntry)
 
 
-STATISTICS = ("error_reduction", "gain", "near_far_contrast")
+STATISTICS = ("error_reduction", "gain", "near_far_contrast", "noninferiority")
 HEADLINE_MODEL = {"single": "none", "reorder": "none", "avg": "avg", "srf": "srf", "srf-cluster": "srf",
                   "srf-learned": "srf-learned"}
 """The trained model that represents each method in the headline numbers (falls back to ``none``)."""
@@ -91,13 +91,18 @@ class Endpoint:
                           the method removes more than ``threshold`` of the baseline's errors at K;
       "gain"              the paired gain ``method - baseline`` at K (``threshold``: a margin it must exceed);
       "near_far_contrast" gain over the groups with distance <= ``near_m`` minus gain over those >= ``far_m``
-                          (the distance claim: a step fits the measured curve, a straight line does not).
+                          (the distance claim: a step fits the measured curve, a straight line does not);
+      "noninferiority"    a claim of absence ("no loss from 3 m on", "not below SRF"): the paired gain
+                          ``method - baseline`` at K pooled over the groups at >= ``far_m`` metres (``far_m =
+                          0``: every group), non-inferior when its one-sided 95% building-level lower bound lies
+                          above ``-threshold`` (the margin, a recall fraction: 0.01 = one point;
+                          :func:`covpr.evaluation.stats.noninferiority`). ``direction`` must be +1.
     direction: +1 the claim predicts a positive statistic, -1 a negative one.
     """
 
     name: str
     claim: str
-    statistic: Literal["error_reduction", "gain", "near_far_contrast"] = "gain"
+    statistic: Literal["error_reduction", "gain", "near_far_contrast", "noninferiority"] = "gain"
     dataset: str = "gibson_like"
     k: int = 1
     method: str = "srf"
@@ -114,6 +119,13 @@ class Endpoint:
             raise ConfigError(f"endpoints.{self.name}.threshold: expected a fraction in (0, 1), got {self.threshold}")
         if self.statistic == "near_far_contrast" and not 0 < self.near_m < self.far_m:
             raise ConfigError(f"endpoints.{self.name}: expected 0 < near_m < far_m, got {self.near_m}, {self.far_m}")
+        if self.statistic == "noninferiority":
+            if not 0 < self.threshold < 0.5:
+                raise ConfigError(f"endpoints.{self.name}.threshold: the non-inferiority margin, a recall fraction "
+                                  f"in (0, 0.5) (0.01 = one point), got {self.threshold}")
+            if self.direction != 1 or not self.far_m >= 0:
+                raise ConfigError(f"endpoints.{self.name}: a non-inferiority endpoint has direction = 1 and far_m "
+                                  f">= 0 (0 = every group), got {self.direction}, {self.far_m}")
 
     def series(self, which: str) -> tuple[str, str]:
         """(trained, method) of ``method`` or ``baseline``."""
@@ -135,9 +147,21 @@ DEFAULT_ENDPOINTS = (
              "near_far_contrast", dataset="sweep"),
     Endpoint("positive_control", "positive control: with the ego's view degraded and a collaborator seeing the "
              "same place, fusion helps (the pipeline can see a gain where one exists)", "gain", dataset="control"),
+    Endpoint("srf_no_loss_far", "SRF loses nothing from 3 m on (non-inferior to single-agent, margin 1 point)",
+             "noninferiority", dataset="sweep", threshold=0.01, far_m=3.0),
+    Endpoint("query_time_srf_no_loss_far", "query-time SRF (on the single-agent model) loses nothing from 3 m on "
+             "(margin 1 point)", "noninferiority", dataset="sweep", method="none:srf", baseline="none:single",
+             threshold=0.01, far_m=3.0),
+    Endpoint("confidence_no_loss_far", "srf-confidence loses nothing from 3 m on (margin 1 point)",
+             "noninferiority", dataset="sweep", method="none:srf-confidence", baseline="none:single",
+             threshold=0.01, far_m=3.0),
+    Endpoint("confidence_not_below_srf", "srf-confidence is not below SRF on the same model (margin 1 point)",
+             "noninferiority", method="none:srf-confidence", baseline="none:srf", threshold=0.01, far_m=0.0),
 )
-"""The paper's four indoor claims and the positive control, with their primary endpoints (R@1); a preset
-may declare its own. An endpoint whose dataset the study lacks is left out of the claims table."""
+"""The paper's four indoor claims, the positive control and the claims of absence (non-inferiority, margin
+1 point, pooled over the sweep's bins from 3 m on, or over every group), with their primary endpoints (R@1);
+a preset may declare its own. An endpoint whose dataset (or method) the study lacks is left out of the
+claims table."""
 
 
 @dataclass(frozen=True)
