@@ -41,7 +41,16 @@ from .records import (
 )
 from .scheduler import run_affine
 from .spec import DatasetSpec, spec_from_data
-from .writer import finish, folder_state, load_unit, prepare_output, save_unit, write_bytes
+from .writer import (
+    PARTIAL_DIR,
+    SPEC_STAMP,
+    finish,
+    folder_state,
+    load_unit,
+    prepare_output,
+    save_unit,
+    write_bytes,
+)
 
 DB_CHUNK = 64
 QUERY_CHUNK = 8
@@ -265,6 +274,24 @@ def _remove_new_output(out: Path, existed: bool) -> None:
             p.unlink(missing_ok=True)
 
 
+def _clear_killed_before_stamp(out: Path) -> None:
+    """Empty ``out`` when it holds nothing but what a run killed at its very first write leaves: ``.partial/``
+    with no spec stamp and at most the stamp's temporary file (a kill before the rename of
+    ``.partial/spec_sha256``). Nothing was built, and no state says so, so the rerun, with or without
+    ``--resume``, starts as on an empty folder."""
+    part = out / PARTIAL_DIR
+    if not out.is_dir() or [p.name for p in out.iterdir()] != [PARTIAL_DIR] or part.is_symlink() or not part.is_dir():
+        return
+    stamp = Path(SPEC_STAMP).name
+    left = list(part.iterdir())
+    if any(p.name == stamp or not p.name.lstrip(".").startswith(stamp) or "tmp" not in p.name or p.is_symlink()
+           or not p.is_file() for p in left):
+        return
+    for p in left:
+        p.unlink()
+    part.rmdir()
+
+
 def generate(
     spec: DatasetSpec,
     out: str | os.PathLike,
@@ -299,6 +326,7 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, resume: bool, mesh_bas
     sha = spec.sha256()
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a folder")
+    _clear_killed_before_stamp(out)
     existed, fresh = out.exists(), folder_state(out) == "empty"
     if prepare_output(out, sha, resume):
         from .records import read_manifest

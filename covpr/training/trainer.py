@@ -111,21 +111,30 @@ class TrainSummary:
 
 
 def killed_before_first_epoch(run_dir: Path) -> bool:
-    """``run_dir`` holds only what a run writes before its first ``last.pt``: ``config.toml`` and ``log.jsonl``,
-    perhaps ``checkpoints/`` with ``epoch_001.pt``, ``best.pt`` and temporary files, and the validation
-    results. That is a run killed during its first epoch (its checkpoint writes included): nothing to resume,
-    so a new run (``covpr train`` without ``--force``) takes the folder over."""
+    """``run_dir`` holds only what a run writes before its first ``last.pt``: ``config.toml`` (the first file
+    written), perhaps ``log.jsonl``, ``checkpoints/`` with ``epoch_001.pt``, ``best.pt`` and temporary files,
+    and the validation results, plus the temporary file of any of these that a kill left before its rename
+    (a regular file named after it and ending in ``.tmp``: ``config.toml.tmp``, ``metrics.json.tmp``). That
+    is a run killed during its first epoch (its checkpoint writes included): nothing to resume, so a new run
+    (``covpr train`` without ``--force``) takes the folder over."""
     from ..evaluation.evaluate import METRICS_JSON, METRICS_MD, PER_QUERY_JSONL
 
-    names = {p.name for p in run_dir.iterdir()}
-    if not {"config.toml", LOG_JSONL} <= names or not names <= {"config.toml", LOG_JSONL, SUMMARY_JSON, CKPT_DIR,
-                                                               METRICS_JSON, METRICS_MD, PER_QUERY_JSONL}:
+    ours = ("config.toml", LOG_JSONL, SUMMARY_JSON, METRICS_JSON, METRICS_MD, PER_QUERY_JSONL)
+
+    def leftover(p: Path, of: tuple[str, ...]) -> bool:  # the temporary file of one of ``of``, left by a kill
+        return (p.name.endswith(".tmp") and p.name.lstrip(".").startswith(of) and p.is_file()
+                and not p.is_symlink())
+
+    entries = list(run_dir.iterdir())
+    names = {p.name for p in entries if not leftover(p, ours)}
+    started = "config.toml" in names or any(leftover(p, ("config.toml",)) for p in entries)
+    if not started or not names <= {*ours, CKPT_DIR}:
         return False
     ck = run_dir / CKPT_DIR
     if ck.is_symlink() or (ck.exists() and not ck.is_dir()):
         return False
-    first = {EPOCH_CKPT.format(epoch=1), "best.pt"}
-    return not ck.exists() or all(p.is_file() and not p.is_symlink() and (p.name in first or p.name.endswith(".pt.tmp"))
+    first = (EPOCH_CKPT.format(epoch=1), "best.pt")
+    return not ck.exists() or all(p.is_file() and not p.is_symlink() and (p.name in first or leftover(p, (*first, "last.pt")))
                                   for p in ck.iterdir())
 
 
@@ -205,6 +214,11 @@ def init_centroids(model: PlaceNet, images: torch.Tensor, cfg: RunConfig, rng: n
             feats.append(row[torch.from_numpy(rng.choice(row.shape[0], size=per, replace=False))])
     model.train()
     x = torch.cat(feats).numpy().astype(np.float32)
+    finite = np.isfinite(x).all(axis=1)
+    if not finite.all():  # faiss's k-means would fail on them far from the cause, or train on NaN centroids
+        raise UsageError(f"model.weights = {cfg.model.weights!r}: the backbone gives NaN or infinite local features "
+                         f"({int((~finite).sum())} of {len(x)} sampled for k-means); the weights are unusable (too "
+                         "large, or broken): use other weights")
     k = model.num_clusters
     if len(x) < k:
         raise UsageError(f"train.kmeans_images: {len(x)} local features cannot make {k} clusters; sample more")
@@ -259,6 +273,7 @@ class Trainer:
         self.best_recall = -1.0
         self.best_epoch = -1
         self.history: list[dict[str, Any]] = []
+        self._steps = (0, 0)  # (epoch, step records logged in it): where a divergence is reported
         if resume_from is not None:
             self._resume(resume_from)
         else:
@@ -330,13 +345,18 @@ class Trainer:
         previous = 1
         if self.dist.is_main:
             keep = []
-            for rec, ln in read_log(log):
+            for n, (rec, ln) in enumerate(read_log(log), 1):
                 if rec.get("epoch", 0) <= self.epoch:
                     keep.append(ln)
                     if rec.get("event") == "start":
                         previous = 1
                     elif rec.get("event") in ("distributed", "resume"):
-                        previous = int(rec.get("world_size", previous))
+                        ws = rec.get("world_size", previous)
+                        if isinstance(ws, bool) or not isinstance(ws, int) or ws < 1:
+                            raise CheckpointError(f"{log}: record {n} ({rec.get('event')}): world_size must be an "
+                                                  f"integer >= 1, got {ws!r}; the log is damaged (start a new run or "
+                                                  "fix the line)")
+                        previous = ws
             write_atomic(log, "".join(ln + "\n" for ln in keep))  # drop the killed epoch's partial lines
             write_atomic(self.run_dir / "config.toml", dump_toml(self.cfg))
         rec: dict[str, Any] = {"event": "resume", "epoch": self.epoch, "world_size": self.dist.world_size}
@@ -350,11 +370,34 @@ class Trainer:
                 "hardest": torch.from_numpy(self.hardest.copy())}
 
     def _log(self, rec: dict[str, Any], epoch: int | None = None) -> None:
-        """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training)."""
+        """One JSON line; ``epoch`` is the 1-based epoch a step belongs to (0 = before training). A step record
+        whose loss is not finite stops the run on every rank (:meth:`_diverged`) instead of being logged."""
+        e = self.epoch if epoch is None else epoch
+        if rec.get("event") == "step":  # every recipe logs each step: one place to catch a divergence
+            self._steps = (e, self._steps[1] + 1 if self._steps[0] == e else 1)
+            loss = rec.get("loss")
+            if isinstance(loss, float) and not math.isfinite(loss):  # the reduced loss: the same on every rank
+                self._diverged(f"the loss is {loss}")
         if not self.dist.is_main:
             return
+        try:  # the log stays JSON: a bare NaN is not
+            line = json.dumps({"epoch": e, **rec}, allow_nan=False)
+        except ValueError:
+            raise UsageError(f"{self.run_dir / LOG_JSONL}: the {rec.get('event')!r} record of epoch {e} holds NaN or "
+                             "infinity; training stopped (lower train.lr or check model.weights)") from None
         with naming(self.run_dir / LOG_JSONL), open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
-            f.write(json.dumps({"epoch": self.epoch if epoch is None else epoch, **rec}) + "\n")
+            f.write(line + "\n")
+
+    def _diverged(self, what: str) -> None:
+        """Stop a diverged run: a log line saying where, then a UsageError (one ``error:`` line, exit 2) naming
+        the epoch and step. Nothing of the epoch is checkpointed, so ``last.pt`` stays the last finite state."""
+        e, step = self.epoch + 1, self._steps[1] if self._steps[0] == self.epoch + 1 else 0
+        if self.dist.is_main:
+            with naming(self.run_dir / LOG_JSONL), open(self.run_dir / LOG_JSONL, "a", encoding="utf-8") as f:
+                f.write(json.dumps({"epoch": e, "event": "diverged", "step": step, "reason": what}) + "\n")
+        last = f"checkpoints/last.pt holds epoch {self.epoch}" if self.epoch else "no epoch was completed"
+        raise UsageError(f"training diverged at epoch {e}, step {step}: {what}; nothing of epoch {e} was saved "
+                         f"({last}); lower train.lr or check model.weights")
 
     # --- one epoch ------------------------------------------------------------------------------------
     def refresh_cache(self) -> tuple[np.ndarray, np.ndarray]:
@@ -487,6 +530,10 @@ class Trainer:
             self._log(epoch=self.epoch + 1, rec={"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
             bar.set_postfix(loss=f"{st['loss']:.4f}", viol=f"{st['violating_frac']:.2f}")
         bar.close()
+        bad = [k for k, v in self.model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        if bad:  # a finite last loss, then an overflowing update: such weights are never checkpointed
+            self._diverged(f"after its last step the weights {bad[0]!r}"
+                           f"{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''} hold NaN or infinite values")
         self.scheduler.step()
         elapsed = time.perf_counter() - start
         self.epoch += 1
