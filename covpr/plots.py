@@ -41,13 +41,19 @@ def _plt():
 
 
 def _save(fig, path: str | os.PathLike) -> None:
-    """Write to a temporary name and rename, so a killed run never leaves a truncated PNG behind."""
+    """Render the PNG in memory and write it with ``write_atomic`` (a random temporary name created
+    exclusively, then a rename): a killed run never leaves a truncated PNG behind, a planted link is never
+    written through, and a full disk's error names ``path``."""
+    import io
+
+    from covpr_sim.records import write_atomic
+
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     _plt().close(fig)
+    write_atomic(path, buf.getvalue())
 
 
 def _label(v) -> str:
