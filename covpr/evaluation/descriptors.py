@@ -34,6 +34,36 @@ class Descriptors:
     def take_queries(self, index: np.ndarray) -> Descriptors:
         return Descriptors(self.database, self.agents[index], self.valid[index])
 
+    def without_nonfinite_collaborators(self) -> Descriptors:
+        """These descriptors with every collaborator whose descriptor holds NaN or infinity marked invalid
+        (and zeroed), as if it had sent nothing: one bad message must not turn the fused descriptor, and with
+        it every fused method and gate, into NaN. The egos and the database are left as they are (see
+        :meth:`nonfinite_problem`)."""
+        bad = self.valid & ~np.isfinite(self.agents).all(axis=2)  # (Q, N_max + 1)
+        bad[:, 0] = False
+        if not bad.any():
+            return self
+        agents = self.agents.copy()
+        agents[bad] = 0.0
+        return Descriptors(self.database, agents, self.valid & ~bad)
+
+    def nonfinite_problem(self, collaborators: bool = False) -> str | None:
+        """None when every database row and every ego descriptor (and, with ``collaborators``, every valid
+        collaborator's) is finite; else what is not, in words ("3 of 40 database descriptors hold NaN or
+        infinite values, ...")."""
+        parts = []
+        db = ~np.isfinite(self.database).all(axis=1)
+        if db.any():
+            parts.append(f"{int(db.sum())} of {len(db)} database descriptors")
+        ego = ~np.isfinite(self.agents[:, 0]).all(axis=1)
+        if ego.any():
+            parts.append(f"{int(ego.sum())} of {len(ego)} ego descriptors")
+        if collaborators:
+            co = self.valid[:, 1:] & ~np.isfinite(self.agents[:, 1:]).all(axis=2)
+            if co.any():
+                parts.append(f"{int(co.sum())} of {int(self.valid[:, 1:].sum())} collaborator descriptors")
+        return None if not parts else ", ".join(parts) + " hold NaN or infinite values"
+
 
 @torch.no_grad()
 def embed(model: torch.nn.Module, images: torch.Tensor, batch_size: int = 32, precision: str = "fp32",

@@ -23,6 +23,7 @@ from covpr_sim.records import dumps, write_atomic
 
 from ..data.reader import DatasetSplit
 from ..data.torch_data import SplitImages
+from ..errors import UsageError
 from ..models.fusion import GATED, GateParams
 from .descriptors import Descriptors, compute_descriptors
 from .gates import GateCalibration, check_calibration, fused_fraction, keep_mask
@@ -89,8 +90,16 @@ def evaluate_descriptors(desc: Descriptors, split: DatasetSplit, methods: Sequen
                          gate: GateParams | None = None, calibration: GateCalibration | None = None) -> EvalResult:
     """Rank, score and record every query of ``split`` under every method (descriptors already computed).
     num_clusters: NetVLAD's K (srf-cluster); gate: srf-learned's (``PlaceNet.gate_params()``); calibration:
-    the gated methods' parameters (:mod:`covpr.evaluation.gates`, required when one is evaluated)."""
+    the gated methods' parameters (:mod:`covpr.evaluation.gates`, required when one is evaluated).
+
+    A collaborator whose descriptor is not finite is dropped (treated as padding) for every method, so a gate
+    that never opens still equals ``single``; a non-finite database or ego descriptor is a UsageError (no
+    ranking of NaN is a result)."""
     check_calibration(calibration, methods)
+    desc = desc.without_nonfinite_collaborators()
+    problem = desc.nonfinite_problem()
+    if problem is not None:
+        raise UsageError(f"descriptors: {problem}; no recall can be computed from them (diverged or broken weights?)")
     ks = tuple(int(k) for k in ks)
     kmax = max(ks)
     recall: dict[str, dict[int, float]] = {}
@@ -235,7 +244,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     calibrate_on: the dataset whose val split (else train split) calibrates the gated methods (default
     ``data_root``; :mod:`covpr.evaluation.gates`), never the evaluated split."""
     from ..data.reader import open_split
-    from ..errors import UsageError
+    from ..errors import CheckpointError
     from ..models.checkpoint import load_checkpoint, load_model_state
     from ..models.placenet import model_from_config, resolve_device
     from .compression import compress_collaborators, fit_share_codec, parse_share
@@ -259,7 +268,12 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data_root: str | os.PathL
     bs = batch_size or e.batch_size
     codec = fit_share_codec(spec, model, data_root, cfg.data.image_size, bs) if spec is not None else None
     ego_only = all(m == "single" for m in methods) and not (codec is not None and codec.spec.ego)
-    desc = compress_collaborators(compute_descriptors(model, data, cfg.data.image_size, bs, ego_only=ego_only), codec)
+    raw = compute_descriptors(model, data, cfg.data.image_size, bs, ego_only=ego_only)
+    problem = raw.nonfinite_problem(collaborators=True)
+    if problem is not None:  # weights that overflow: every recall would be a silent 0
+        raise CheckpointError(f"{checkpoint}: its weights give non-finite descriptors on {split!r} ({problem}); "
+                              "evaluate an earlier epoch's checkpoint")
+    desc = compress_collaborators(raw, codec)
     cal = None
     if any(m in GATED for m in methods):
         from covpr_sim.records import read_manifest

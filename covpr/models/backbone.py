@@ -103,9 +103,10 @@ class ResNet18(nn.Module):
         self.load_state_dict(keep, strict=True)
 
 
-IMAGENET_SHA256_PREFIX = "f37072fd"
-"""The published hash of :data:`IMAGENET_URL`: torchvision names each weights file by the first 8 hex digits
-of its sha256, and ``torch.hub``'s ``check_hash`` checks exactly that prefix."""
+IMAGENET_SHA256 = "f37072fd47e89c5e827621c5baffa7500819f7896bbacec160b1a16c560e07ec"
+"""The full sha256 of :data:`IMAGENET_URL`. torchvision names each weights file by the first 8 hex digits
+of its sha256 (and ``torch.hub``'s ``check_hash`` checks only that prefix: 32 bits, which a forged file can
+match); the whole digest is compared here, on download and on every load from the cache."""
 
 
 def imagenet_weights_path() -> str:
@@ -123,38 +124,63 @@ def _sha256(path: str) -> str:
 
 def _imagenet_state() -> Mapping[str, torch.Tensor]:
     """The ImageNet ResNet18 weights, downloaded into the hub cache only when absent. The cached file is
-    trusted only after its sha256 matches the published prefix, and it is read with ``weights_only=True``,
+    trusted only after its whole sha256 matches :data:`IMAGENET_SHA256`, and it is read with ``weights_only=True``,
     so a file planted in the cache can neither run code nor be loaded in place of the real weights."""
     path = imagenet_weights_path()
     if not os.path.isfile(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        try:  # download_url_to_file writes a temporary file, checks the prefix, then renames: never half a file
-            torch.hub.download_url_to_file(IMAGENET_URL, path, hash_prefix=IMAGENET_SHA256_PREFIX, progress=True)
+        try:  # download_url_to_file writes a temporary file, checks the digest, then renames: never half a file
+            torch.hub.download_url_to_file(IMAGENET_URL, path, hash_prefix=IMAGENET_SHA256, progress=True)
         except Exception as e:  # URLError, socket and HTTP errors, a hash mismatch: all mean "not available here"
             raise UsageError(
                 f"model.weights = 'imagenet': could not download {IMAGENET_URL} ({type(e).__name__}: {e}); "
                 "use weights = 'none' or a local path to resnet18 weights"
             ) from None
     digest = _sha256(path)
-    if not digest.startswith(IMAGENET_SHA256_PREFIX):
-        raise UsageError(f"model.weights = 'imagenet': {path} has sha256 {digest[:16]}..., expected the published "
-                         f"{IMAGENET_SHA256_PREFIX}...; delete the file to download it again")
+    if digest != IMAGENET_SHA256:
+        raise UsageError(f"model.weights = 'imagenet': {path} has sha256 {digest}, expected the published "
+                         f"{IMAGENET_SHA256}; delete the file to download it again")
     return _load_state_file(path, "model.weights = 'imagenet'")
 
 
 def _load_state_file(path: str, what: str) -> Mapping[str, torch.Tensor]:
-    """A state dict from ``path``, unpickled with ``weights_only=True`` (tensors and containers only)."""
+    """A state dict from ``path``, unpickled with ``weights_only=True`` (tensors and containers only): the
+    file's top level, or the table under its ``"state_dict"`` (common training scripts) or ``"backbone"``
+    (the shipped indoor file) key. Anything else (a bare tensor, ``{"backbone": tensor}``, a table holding
+    non-tensors) is a UsageError naming ``what`` and the file."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise UsageError(f"{what}: cannot read {path!r} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
                          ) from None
-    if isinstance(state, Mapping) and "state_dict" in state:
-        state = state["state_dict"]
-    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in
-                                                 (state.get("backbone", state)).values()):
+    for key in ("state_dict", "backbone"):
+        if isinstance(state, Mapping) and key in state:
+            if not isinstance(state[key], Mapping):
+                raise UsageError(f"{what}: {path!r} holds {key!r} = {type(state[key]).__name__}, expected a state "
+                                 "dict (a table of named tensors)")
+            state = state[key]
+            break
+    if not isinstance(state, Mapping) or not state or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
         raise UsageError(f"{what}: {path!r} holds a {type(state).__name__}, expected a state dict of tensors")
     return state
+
+
+def check_weight_values(state: Mapping[str, torch.Tensor], own: Mapping[str, torch.Tensor], what: str) -> None:
+    """UsageError naming ``what`` and the first bad key unless every tensor of ``state`` that ``own`` holds
+    as floating point is stored as floating point (an int64 file would be cast silently and trained) and is
+    finite (a NaN or an infinite layer gives NaN features, and k-means or the loss fail far from the cause)."""
+    for k, v in state.items():
+        mine = own.get(k)
+        if mine is None or not mine.is_floating_point():
+            continue
+        if not v.is_floating_point():
+            raise UsageError(f"{what}: {k} is stored as {v.dtype}, expected floating-point weights "
+                             f"({mine.dtype}); a cast would train on rounded values")
+        if not bool(torch.isfinite(v).all()):
+            n = int((~torch.isfinite(v)).sum())
+            raise UsageError(f"{what}: {k} holds {n} NaN or infinite value(s) of {v.numel()}; every weight must be "
+                             "a finite number")
 
 
 INDOOR_WEIGHTS = "covpr-indoor"
@@ -177,8 +203,7 @@ def _indoor_state() -> Mapping[str, torch.Tensor]:
     if digest != INDOOR_SHA256:
         raise UsageError(f"{what}: {INDOOR_FILE} has sha256 {digest[:16]}..., expected {INDOOR_SHA256[:16]}... "
                          "(a corrupt or replaced file); restore it from the repository")
-    doc = _load_state_file(INDOOR_FILE, what)
-    state = doc.get("backbone", doc)
+    state = _load_state_file(INDOOR_FILE, what)
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
@@ -197,4 +222,5 @@ def load_backbone_weights(net: ResNet18, weights: str) -> None:
             raise UsageError(f"model.weights: expected 'none', 'imagenet', {INDOOR_WEIGHTS!r} or an existing file, "
                              f"got {weights!r}")
         state = _load_state_file(weights, "model.weights")
+    check_weight_values(state, net.state_dict(), f"model.weights = {weights!r}")
     net.load_torchvision_state_dict(state)

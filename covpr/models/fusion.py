@@ -104,7 +104,8 @@ def fuse(
     """Fuse ``ego`` (B, D) with ``collaborators`` (B, N, D), both L2-normalised, into (B, D) unit vectors.
 
     valid : optional (B, N) bool, False marks padding (groups of different team sizes in one batch).
-            A row with no valid collaborator returns its ego descriptor.
+            A row with no valid collaborator returns its ego descriptor. A collaborator whose descriptor
+            holds NaN or infinity counts as invalid too (dropped), so it cannot turn the fusion into NaN.
     gate  : srf-learned's gate (a :class:`LearnedGate` while training, :class:`GateParams` to evaluate);
             required for ``srf-learned``, ignored otherwise.
     keep  : (B, N) bool, the gated fusions' gate (True = fuse collaborator n); required for them, ignored
@@ -125,6 +126,10 @@ def fuse(
         return ego
     if valid is None:
         valid = torch.ones(b, n, dtype=torch.bool, device=ego.device)
+    finite = torch.isfinite(collaborators).all(2)  # (B, N)
+    if not bool(finite.all()):  # a NaN or infinite message: that collaborator sent nothing usable
+        valid = valid & finite
+        collaborators = torch.where(finite.unsqueeze(2), collaborators, collaborators.new_zeros(()))
     w = valid.to(ego.dtype)  # (B, N)
     count = w.sum(1, keepdim=True)  # (B, 1) number of valid collaborators
     has = count > 0

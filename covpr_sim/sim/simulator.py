@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenes.errors import SpecError
+
 from ..records import CameraIntrinsics, Pose, derive_seed
 from ..spec import AppearanceSpec
 from .errors import SimulatorError
@@ -99,6 +101,11 @@ class Robot:
         return f"Robot({self.index}, {self.pose})"
 
 
+class SceneLoadError(SimulatorError, SpecError):
+    """A scene ``Simulator(scene)`` cannot load (an unreadable or implausible scan, an unknown family): the
+    documented :class:`SimulatorError`, and still the ``scenes.SpecError`` that the loaders raise."""
+
+
 class Simulator:
     """Robots in one scene: move them, render what each sees, know who sees whom.
 
@@ -154,9 +161,12 @@ class Simulator:
         appearance = AppearanceSpec() if appearance is None else appearance
         if not isinstance(appearance, AppearanceSpec):
             raise SimulatorError(f"appearance: expected a covpr_sim.spec.AppearanceSpec, got {type(appearance).__name__}")
-        self.scene, spec = resolve_scene(scene, seed=seed, robot_radius_m=self.robot_radius_m,
-                                         camera_height_m=self.camera_height_m, up_axis=up_axis,
-                                         appearance=appearance)
+        try:
+            self.scene, spec = resolve_scene(scene, seed=seed, robot_radius_m=self.robot_radius_m,
+                                             camera_height_m=self.camera_height_m, up_axis=up_axis,
+                                             appearance=appearance)
+        except SpecError as e:  # an unreadable or implausible scan, an unknown family: the documented type
+            raise SceneLoadError(f"scene: {e}") from None
         # the moved variant is built by the generator's function, from the same spec with moves switched on
         self._move_spec = dataclasses.replace(spec, appearance=dataclasses.replace(spec.appearance, move_prob=1.0))
 
