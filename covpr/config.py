@@ -64,8 +64,11 @@ class ModelConfig:
 class DataConfig:
     """How images are read and which database frames count as positives / negatives for training."""
 
-    image_size: int = 200
-    """Images are resized to image_size x image_size pixels (the paper: 200)."""
+    image_size: int = 0
+    """Images are resized to image_size x image_size pixels. 0 (the default): the dataset's own size (its
+    manifest's camera width x height, the larger side if they differ; :func:`resolve_image_size`), decided
+    when training starts and written into RUN/config.toml. Another size is allowed (the paper: 200) and
+    ``covpr train`` says so in one line, e.g. "training at 128 px on a 64 px dataset"."""
     pos_radius_m: float = 1.5
     """Training positives: database frames of the same scene within this distance of the ego, metres."""
     neg_radius_m: float = 3.0
@@ -74,7 +77,10 @@ class DataConfig:
     """Without a ``val`` split, this fraction of the train scenes (at least one) is held out for validation."""
 
     def __post_init__(self) -> None:
-        _positive("data.image_size", self.image_size, MAX_IMAGE_SIZE)
+        if isinstance(self.image_size, bool) or not isinstance(self.image_size, int) \
+                or not 0 <= self.image_size <= MAX_IMAGE_SIZE:
+            raise ConfigError(f"data.image_size: expected pixels in 1..{MAX_IMAGE_SIZE}, or 0 for the dataset's "
+                              f"own size, got {self.image_size!r}")
         _positive("data.pos_radius_m", self.pos_radius_m)
         if self.neg_radius_m < self.pos_radius_m:
             raise ConfigError(f"data.neg_radius_m: must be >= data.pos_radius_m ({self.pos_radius_m}), "
@@ -219,6 +225,45 @@ TRAIN_BYTES_PER_PIXEL = 128
 (ResNet18's first stage alone stores 64 channels at 1/4 of the pixels, float32, before and after BN)."""
 EVAL_BYTES_PER_PIXEL = 64
 """Lower bound of one image's forward pass without gradients (the first stage's output), bytes per pixel."""
+
+
+def dataset_image_size(root: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) in pixels of the images of the dataset in ``root``: its manifest's camera, or, when its
+    spec records none (a dataset written by another tool), its first training database image's."""
+    from covpr_sim.records import DATABASE_RGB, read_manifest
+
+    manifest = read_manifest(root)
+    cam = manifest.spec.get("camera") if isinstance(manifest.spec, Mapping) else None
+    if isinstance(cam, Mapping) and all(isinstance(cam.get(k), int) and cam[k] > 0 for k in ("width", "height")):
+        return int(cam["width"]), int(cam["height"])
+    prefix = DATABASE_RGB.split("{scene_id}")[0]
+    for split in manifest.splits:
+        first = sorted(p for p in manifest.files if p.startswith(prefix.format(split=split))
+                       and p.endswith(".png") and not p.endswith(".depth.png"))
+        if first:
+            from PIL import Image
+
+            with Image.open(Path(root) / first[0]) as im:
+                return im.size
+    raise ConfigError(f"data.image_size: {root} records no camera size and has no database image; set "
+                      "data.image_size")
+
+
+def resolve_image_size(cfg: RunConfig, root: str | os.PathLike) -> tuple[RunConfig, str | None]:
+    """(``cfg`` with ``data.image_size`` decided for the dataset in ``root``, the one line that says when it
+    differs from the dataset's own size, else None). 0 becomes the dataset's size (the larger side of a
+    non-square camera: images are resized to squares)."""
+    w, h = dataset_image_size(root)
+    own = max(w, h)
+    size = cfg.data.image_size or own
+    if size != cfg.data.image_size:
+        from dataclasses import replace
+
+        cfg = replace(cfg, data=replace(cfg.data, image_size=size))
+    shown = f"{w} px" if w == h else f"{w} x {h} px"
+    if size != own or w != h:
+        return cfg, f"training at {size} px on a {shown} dataset (data.image_size; 0 = the dataset's size)"
+    return cfg, None
 
 
 def memory_bytes() -> int:

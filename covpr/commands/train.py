@@ -34,7 +34,7 @@ def _check_resume(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from ..config import load_config
+    from ..config import load_config, resolve_image_size
     from ..models.placenet import resolve_device
     from ..training.distributed import init_from_env
     from ..training.trainer import CKPT_DIR, killed_before_first_epoch, train
@@ -48,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.resume:
             dist.on_main(_check_resume, args)  # only rank 0 touches the run folder
+        cfg, size_note = resolve_image_size(cfg, args.data)  # data.image_size = 0: the dataset's own size
+        if size_note and dist.is_main:
+            print(size_note, flush=True)
+        if args.resume:
             with writer_lock(args.out) if dist.is_main else contextlib.nullcontext():
                 s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
         else:

@@ -232,6 +232,10 @@ class Trainer:
 
     def __init__(self, cfg: RunConfig, data_root: str | os.PathLike, run_dir: str | os.PathLike,
                  resume: bool = False, progress: bool | None = None, dist: DistContext = SINGLE) -> None:
+        if cfg.data.image_size == 0:  # the dataset's own size (``covpr train`` resolves it before, and says so)
+            from ..config import resolve_image_size
+
+            cfg = resolve_image_size(cfg, data_root)[0]
         self.cfg = cfg
         self.dist = dist  # data-parallel hooks (training/distributed.py); identities in one process
         self.root = Path(data_root)
