@@ -168,7 +168,7 @@ def test_the_plot_has_distinct_non_overlapping_ticks(singles, tmp_path):
             texts = [t.get_text() for t in labels]
             assert len(texts) >= 3 and len(set(texts)) == len(texts), texts
             assert not _overlaps([t.get_window_extent(r) for t in labels]), texts
-        assert len(ax.containers) == 2  # one errorbar series per method: points with intervals, no band
+        assert len(ax.containers) == 4  # per method: y error bars with its points, x error bars; no band
         assert not ax.collections or all(type(c).__name__ == "LineCollection" for c in ax.collections)
     blocks = [ax.title.get_window_extent(r) for ax in axes] + [ax.xaxis.label.get_window_extent(r) for ax in axes]
     assert not _overlaps(blocks)

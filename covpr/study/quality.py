@@ -804,9 +804,9 @@ PLOT_POOL_ORDER = ("all", f"near <= {NEAR_M:g} m", f"far >= {FAR_M:g} m", "ego d
 def quality_figure(result: QualityResult, pools: Sequence[tuple[str, str]] | None = None):
     """The figure of :func:`plot_quality_curve` (a matplotlib Figure, not saved): one panel per pool (default:
     every dataset's all / near / far / ego-degraded pools, no single bins), each method's gain against single
-    R@K as points with their 95% intervals; the methods of one checkpoint are spread sideways by 1.5% of the
-    panel's x range so their bars do not hide each other, and each checkpoint's single R@K interval (the same
-    for every method) is one grey bar along the bottom of the panel."""
+    R@K as points with 95% error bars on both axes (x: the checkpoint's single R@K interval, drawn thin and
+    light); the methods of one checkpoint are spread sideways by 1.5% of the panel's x range so their bars do
+    not hide each other."""
     from matplotlib.ticker import FormatStrFormatter, MaxNLocator
 
     from ..plots import _plt
@@ -830,22 +830,20 @@ def quality_figure(result: QualityResult, pools: Sequence[tuple[str, str]] | Non
         span = float(np.ptp(xs)) if xs.size > 1 and np.ptp(xs) > 0 else 0.05
         step = 0.015 * span
         ms = [m for m in methods if m in p.methods]
+        xlo = np.array([c.single.ci95[0] for c in p.points])
+        xhi = np.array([c.single.ci95[1] for c in p.points])
+        xerr = np.clip(np.nan_to_num(np.vstack([xs - xlo, xhi - xs])), 0, None)
         for j, m in enumerate(ms):
             off = (j - (len(ms) - 1) / 2) * step
             y = np.array([c.gains[m].value for c in p.points])
             ylo = np.array([c.gains[m].ci95[0] for c in p.points])
             yhi = np.array([c.gains[m].ci95[1] for c in p.points])
             yerr = np.clip(np.nan_to_num(np.vstack([y - ylo, yhi - y])), 0, None)
-            ax.errorbar(xs + off, y, yerr=yerr, fmt=markers[j % len(markers)], color=colours(methods.index(m) % 10),
-                        ms=5, capsize=2, elinewidth=0.9, linestyle="none", label=m)
-        # the x intervals are the same for every method of a checkpoint: drawn once, as a strip at the bottom
-        strip = ax.get_xaxis_transform()
-        for c, x in zip(p.points, xs, strict=True):
-            lo, hi = c.single.ci95
-            if math.isfinite(lo) and math.isfinite(hi):
-                ax.plot([lo, hi], [0.03, 0.03], transform=strip, color="0.35", lw=2.2, solid_capstyle="butt",
-                        label=f"single R@{k} 95% interval" if c is p.points[0] else None)
-            ax.plot([x], [0.03], transform=strip, marker="|", color="black", ms=7, linestyle="none")
+            colour = colours(methods.index(m) % 10)
+            # x: the checkpoint's single R@K interval, thin and light (the same for every method of a checkpoint)
+            ax.errorbar(xs + off, y, xerr=xerr, fmt="none", ecolor=colour, alpha=0.35, elinewidth=0.7, capsize=0)
+            ax.errorbar(xs + off, y, yerr=yerr, fmt=markers[j % len(markers)], color=colour, ms=5, capsize=2,
+                        elinewidth=1.0, linestyle="none", label=m)
         ax.axhline(0.0, color="0.4", lw=0.8, zorder=0)
         ax.xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
         ax.yaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10]))
