@@ -9,6 +9,8 @@ fractions in [0, 1].
 - :func:`gain_heatmap`        gain of each fused method over single-agent, distance bin x K (the paper's
                               distance figure).
 - :func:`recall_vs_distance`  recall@K against inter-robot distance, one line per method.
+- :func:`gain_vs_quality`     gain against the single-agent recall of each checkpoint (points with intervals,
+                              joined in epoch order: the points need not be ordered along x).
 - :func:`recall_vs_team`      recall@K against the number of collaborators.
 - :func:`conditions_bars`     recall with and without each query-time condition.
 - :func:`recall_vs_bytes`     recall against bytes per shared message (descriptor compression).
@@ -29,6 +31,22 @@ Series = Mapping[str, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
 GREEN = (0.10, 0.70, 0.20)
 RED = (0.85, 0.10, 0.10)
 GREY = (0.55, 0.55, 0.55)
+METHOD_ORDER = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", "srf-tau", "srf-range",
+                "srf-consistent", "srf-learned-gate", "srf-far", "none-ft", "collaborator alone")
+"""Methods in the order of their colours: a method has the same colour in every plot and panel, whatever
+the other series drawn beside it (``reorder`` once took ``single``'s blue in a panel without ``single``)."""
+PALETTE = ("#1f77b4", "#ff7f0e", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
+           "#17becf", "#393b79", "#637939", "#843c39", "#7b4173", "#3182bd", "#e6550d")
+
+
+def colour(name: str, others: Sequence[str] = ()) -> str:
+    """The colour of series ``name``: fixed for the methods of :data:`METHOD_ORDER`; any other name takes
+    the palette entries after them, by its place among the unknown names in ``others``."""
+    if name in METHOD_ORDER:
+        return PALETTE[METHOD_ORDER.index(name)]
+    unknown = [o for o in dict.fromkeys(others) if o not in METHOD_ORDER]
+    i = unknown.index(name) if name in unknown else 0
+    return PALETTE[(len(METHOD_ORDER) + i) % len(PALETTE)]
 
 
 def _plt():
@@ -83,7 +101,9 @@ def error_bars(series: Series, ks: Sequence[int], path: str | os.PathLike, title
                       label=f"error@{k}")
         for b, e in zip(bars, err, strict=True):
             ax.text(b.get_x() + b.get_width() / 2, e + 0.01, f"{e:.2f}", ha="center", va="bottom", fontsize=7)
-    ax.set_xticks(x, names)
+    # long method names side by side ran into each other ("srf-consistent", "srf-learned-gate"): upright
+    # names need no more room than one line of text each
+    ax.set_xticks(x, names, rotation=90 if len(names) > 4 else 0)
     ax.set_ylabel("error rate (1 - recall@K), 95% interval")
     ax.set_ylim(0, min(1.05, max(0.1, ax.get_ylim()[1] * 1.1)))
     ax.legend(fontsize=8)
@@ -98,7 +118,8 @@ def gain_heatmap(gains: Series, values: Sequence, ks: Sequence[int], path: str |
     whose 95% interval excludes 0 is outlined and starred."""
     plt = _plt()
     names = list(gains)
-    fig, axes = plt.subplots(len(names), 1, squeeze=False,
+    # constrained layout reserves the suptitle's own row (tight_layout printed it over the first panel's title)
+    fig, axes = plt.subplots(len(names), 1, squeeze=False, layout="constrained",
                              figsize=(max(5.0, 0.55 * len(values) + 2), len(names) * (0.45 * len(ks) + 1.1) + 0.4))
     lim = max([float(np.nanmax(np.abs(np.asarray(gains[m][0], float)))) for m in names
                if np.isfinite(np.asarray(gains[m][0], float)).any()] + [0.05])
@@ -123,7 +144,6 @@ def gain_heatmap(gains: Series, values: Sequence, ks: Sequence[int], path: str |
     axes[-1, 0].set_xlabel(xlabel)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     _save(fig, path)
 
 
@@ -132,9 +152,10 @@ def _lines(ax, series: Series, values: Sequence, j: int, ylim: tuple[float, floa
         else np.asarray(values, float)
     for m, (mean, lo, hi) in series.items():
         y = np.asarray(mean, float)[:, j]
-        ax.plot(x, y, marker="o", ms=3.5, label=m)
+        c = colour(m, list(series))
+        ax.plot(x, y, marker="o", ms=3.5, label=m, color=c)
         if lo is not None and hi is not None:
-            ax.fill_between(x, np.asarray(lo, float)[:, j], np.asarray(hi, float)[:, j], alpha=0.15)
+            ax.fill_between(x, np.asarray(lo, float)[:, j], np.asarray(hi, float)[:, j], alpha=0.15, color=c)
     if any(isinstance(v, str) or isinstance(v, bool) for v in values):
         ax.set_xticks(x, [_label(v) for v in values])
     elif len(values) and all(isinstance(v, int) for v in values):
@@ -162,6 +183,44 @@ def recall_vs_distance(series: Series, values: Sequence, ks: Sequence[int], path
     _save(fig, path)
 
 
+def gain_vs_quality(series: Series, quality: Sequence[float], epochs: Sequence[int], path: str | os.PathLike,
+                    k: int = 1, title: str = "", xlabel: str = "single-agent recall@1 of the checkpoint") -> None:
+    """series: method -> (gain (E,), lo, hi) on E checkpoints whose single-agent recall is ``quality`` (E,)
+    and whose epochs are ``epochs``. The checkpoints' recalls need not rise with the epoch, so each point
+    carries its own interval (no band is filled between points that are not neighbours along x), a thin
+    line joins a method's points in epoch order, and each point column is labelled with its epoch."""
+    from matplotlib.ticker import FormatStrFormatter, MaxNLocator
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.6, 3.6), layout="constrained")
+    x = np.asarray(quality, float)
+    names = list(series)
+    span = float(np.nanmax(x) - np.nanmin(x)) if np.isfinite(x).any() and len(x) > 1 else 0.0
+    dodge = (span or 0.01) * 0.015  # methods side by side at one checkpoint, so their bars do not hide each other
+    for i, m in enumerate(names):
+        mean, lo, hi = series[m]
+        y = np.asarray(mean, float).reshape(-1)
+        xs = x + (i - (len(names) - 1) / 2) * dodge
+        yerr = None if lo is None else _yerr(y, np.asarray(lo, float).reshape(-1), np.asarray(hi, float).reshape(-1))
+        c = colour(m, names)
+        ax.errorbar(xs, y, yerr=yerr, fmt="o", ms=3.5, capsize=2, color=c, label=m)
+        ax.plot(xs, y, lw=0.7, alpha=0.5, color=c)
+    for xe, e in zip(x, epochs, strict=True):
+        ax.annotate(f"e{e}", (xe, 0), xycoords=("data", "axes fraction"), xytext=(0, 3),
+                    textcoords="offset points", ha="center", va="bottom", fontsize=7, color=GREY)
+    ax.axhline(0, color="black", lw=0.8)
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
+    ax.xaxis.set_major_formatter(FormatStrFormatter("%.3f"))
+    if span == 0.0 and len(x):
+        ax.set_xlim(float(np.nanmin(x)) - 0.01, float(np.nanmax(x)) + 0.01)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"gain@{k}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    ax.set_title(title or "gain of query-time fusion against descriptor quality (95% intervals)", fontsize=9)
+    _save(fig, path)
+
+
 def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: str | os.PathLike,
                    nested: Series | None = None, nested_values: Sequence | None = None, title: str = "") -> None:
     """Recall@K against collaborators (team size - 1). ``nested``: the same queries with only the first n
@@ -179,6 +238,8 @@ def recall_vs_team(series: Series, values: Sequence, ks: Sequence[int], path: st
         axes[0, 1].set_xlabel("collaborators used (same queries)")
         axes[0, 1].set_ylabel(f"recall@{ks[0]}")
         axes[0, 1].set_title("largest teams, first n collaborators", fontsize=9)
+        if list(nested) != list(series):
+            axes[0, 1].legend(fontsize=7)
     fig.suptitle(title or "recall against team size (bands: 95% intervals)", fontsize=10)
     _save(fig, path)
 
@@ -198,7 +259,8 @@ def conditions_bars(conditions: Mapping[str, Series], ks: Sequence[int], path: s
             mean, lo, hi = series[m]
             y = np.asarray(mean, float)[:, 0]
             e = None if lo is None else _yerr(y, np.asarray(lo, float)[:, 0], np.asarray(hi, float)[:, 0])
-            ax.bar(np.arange(len(y)) + (i - (len(methods) - 1) / 2) * width, y, width, yerr=e, capsize=2, label=m)
+            ax.bar(np.arange(len(y)) + (i - (len(methods) - 1) / 2) * width, y, width, yerr=e, capsize=2, label=m,
+                   color=colour(m, methods))
         ax.set_xticks(range(2), [f"no {c}", c])
         ax.set_ylim(0, 1.05)
         ax.set_ylabel(f"recall@{ks[0]}")
@@ -218,7 +280,7 @@ def recall_vs_bytes(series: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarra
     for m, (b, y, lo, hi) in series.items():
         order = np.argsort(b)
         b, y, lo, hi = (np.asarray(a, float)[order] for a in (b, y, lo, hi))
-        ax.errorbar(b, y, yerr=_yerr(y, lo, hi), marker="o", ms=3.5, capsize=2, label=m)
+        ax.errorbar(b, y, yerr=_yerr(y, lo, hi), marker="o", ms=3.5, capsize=2, label=m, color=colour(m, list(series)))
     if baseline is not None:
         ax.axhline(baseline[0], color="black", lw=0.9, label="single (no message)")
         ax.axhspan(baseline[1], baseline[2], color="black", alpha=0.08)
