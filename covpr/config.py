@@ -24,8 +24,9 @@ from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
-GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate")
-"""Gated SRF (covpr.models.fusion, covpr.evaluation.gates): query-time methods, calibrated on a val split."""
+GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate", "srf-confidence")
+"""Gated SRF and srf-confidence (covpr.models.fusion, covpr.evaluation.gates): query-time methods whose gate
+(a weight for srf-confidence) is calibrated on val splits."""
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED_METHODS)
 DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]
 """What ``covpr eval`` and ``eval.methods`` run by default: the gated SRFs (the last three) also embed a

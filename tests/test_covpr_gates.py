@@ -27,7 +27,7 @@ from covpr.evaluation.gates import (
     measured_range,
     similarities,
 )
-from covpr.models.fusion import GATED, fuse
+from covpr.models.fusion import GATED, WEIGHTED, fuse
 
 
 def rand_unit(*shape, seed=0):
@@ -42,7 +42,7 @@ def random_keep(b, n, seed=0):
 # --- the fusion, for any gate -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", GATED)
+@pytest.mark.parametrize("method", [m for m in GATED if m not in WEIGHTED])  # srf-confidence: test_fusion_rule.py
 def test_open_gate_on_one_collaborator_is_srf_and_closed_is_single(method):
     ego, coll = rand_unit(5, 16), rand_unit(5, 1, 16, seed=1)
     coll = F.normalize(coll + 0.9 * ego.unsqueeze(1), dim=-1)  # positive similarity: srf fuses

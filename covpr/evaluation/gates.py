@@ -20,6 +20,19 @@ Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collabor
   Newton steps, deterministic) to predict a shared view (``overlap_n >= SHARED_OVERLAP``) on the calibration
   splits, a mix of near and far collaborators; ``p_min`` is then chosen like ``tau``. Needs collaborator n's
   descriptor (no bytes saved).
+- ``srf-confidence`` (not a 0/1 gate: a weight, :func:`confidence_weights`; the fusion is
+  :func:`covpr.models.fusion.fuse`, ``Y = s(Y0 + w_1 Y1)`` for one collaborator, average pooling at ``w =
+  1``): ``w_n = min(1, s * p_n)`` when ``p_n > p_min``, else 0, with ``p_n = sigmoid(w . z_n + b)`` a logistic
+  score of :data:`CONFIDENCE_FEATURES`, what the robots can know without comparing their descriptors: the
+  measured range (with its noise, as ``srf-range``), each robot's own retrieval confidence (top-1 similarity
+  and top-1 minus top-2 margin against the database) and how far apart their top-5 database images lie.
+  Never the similarity ``c_n`` to the ego: srf weights by it and so discounts a good view exactly when the
+  ego's view is the degraded one. ``w, b`` are fit to predict that the collaborator's own top-1 database
+  image lies within ``eval.threshold_m`` of the ego (the collaborator alone would localise it) on the
+  calibration splits; ``p_min`` (the percentiles of the calibration scores, and -1) and ``s`` (1, 2 or 4) are
+  then chosen together by R@1 like ``tau`` (ties: the least total weight). Before its descriptor the
+  collaborator sends its two similarities and its 5 database indices (about 30 bytes; the range the robots
+  measure themselves), and its descriptor is needed only when ``w_n > 0``.
 
 Calibration (:func:`calibrate`): on calibration splits (the study: the val splits of ``gibson_like``,
 collaborators within 1 m, and ``gibson_far``, 0.5 to 8 m, both in held-out buildings, so the gates see
@@ -55,6 +68,13 @@ SHARED_OVERLAP = 0.3
 AGREE_K = 5
 AGREE_CAP_M = 20.0
 RIDGE = 1e-2
+CONFIDENCE_FEATURES = ("log_range_m", "ego_top1", "collaborator_top1", "ego_margin", "collaborator_margin",
+                       "log_top5_gap_m")
+"""srf-confidence's inputs per collaborator n: log(1 + measured range in metres); each robot's own top-1
+database similarity and its top-1 minus top-2 margin; log(1 + metres between the two robots' closest top-5
+database images, capped at AGREE_CAP_M). No similarity between the two robots' descriptors."""
+CONFIDENCE_SCALES = (1.0, 2.0, 4.0)
+"""The grid of srf-confidence's scale s: ``w = min(1, s p)`` above the threshold."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +89,7 @@ class GateCalibration:
                    ``bias``, ``threshold`` (p_min), ``positives`` / ``collaborators`` it was fit on.
     source       : what they were calibrated on (dataset, split, groups).
     objective    : method -> {"grid": [...], "recall@1": [...], "fused": [...]} on the calibration split.
+    confidence   : srf-confidence's model: as ``learned`` (of :data:`CONFIDENCE_FEATURES`), plus ``scale``.
     """
 
     tau: float
@@ -78,6 +99,7 @@ class GateCalibration:
     learned: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
     objective: Mapping[str, Mapping[str, list]] = field(default_factory=dict, repr=False)
+    confidence: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -85,7 +107,8 @@ class GateCalibration:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> GateCalibration:
         return cls(float(d["tau"]), float(d["range_max_m"]), int(d["consistent_k"]), float(d["range_noise_m"]),
-                   dict(d.get("learned", {})), str(d.get("source", "")), dict(d.get("objective", {})))
+                   dict(d.get("learned", {})), str(d.get("source", "")), dict(d.get("objective", {})),
+                   dict(d.get("confidence", {})))
 
 
 def similarities(desc: Descriptors) -> np.ndarray:
@@ -141,6 +164,20 @@ def learned_features(desc: Descriptors, split) -> np.ndarray:
     db = desc.database.astype(np.float64)
     ego, coll = desc.agents[:, 0].astype(np.float64), desc.agents[:, 1:].astype(np.float64)
     top1 = db[np.maximum(idx[:, :, 0], 0)]  # (Q, A, D) each agent's best database image
+    gap = _top_gap(desc, split, idx)
+    f = np.stack([similarities(desc),
+                  np.repeat(sims[:, :1, 0].astype(np.float64), a - 1, axis=1),
+                  sims[:, 1:, 0].astype(np.float64),
+                  np.einsum("qnd,qd->qn", coll, top1[:, 0]),
+                  np.einsum("qd,qnd->qn", ego, top1[:, 1:]),
+                  np.log1p(gap)], axis=2)
+    return np.where(desc.valid[:, 1:, None], np.nan_to_num(f, neginf=-1.0), 0.0)
+
+
+def _top_gap(desc: Descriptors, split, idx: np.ndarray) -> np.ndarray:
+    """(Q, N) metres between the closest pair of the ego's and collaborator n's own top-k database images
+    (idx (Q, A, k), -1 = none), :data:`AGREE_CAP_M` across scenes, without a list or without a collaborator."""
+    q, a = idx.shape[:2]
     pos, scene = split.db_position, split.db_scene
     gap = np.full((q, a - 1), AGREE_CAP_M)
     for i in range(q):
@@ -151,13 +188,49 @@ def learned_features(desc: Descriptors, split) -> np.ndarray:
                 dist = np.linalg.norm(pos[e][:, None] - pos[c][None], axis=2)
                 dist = np.where(scene[e][:, None] == scene[c][None], dist, AGREE_CAP_M)
                 gap[i, j - 1] = min(float(dist.min()), AGREE_CAP_M)
-    f = np.stack([similarities(desc),
-                  np.repeat(sims[:, :1, 0].astype(np.float64), a - 1, axis=1),
-                  sims[:, 1:, 0].astype(np.float64),
-                  np.einsum("qnd,qd->qn", coll, top1[:, 0]),
-                  np.einsum("qd,qnd->qn", ego, top1[:, 1:]),
-                  np.log1p(gap)], axis=2)
-    return np.where(desc.valid[:, 1:, None], np.nan_to_num(f, neginf=-1.0), 0.0)
+    return gap
+
+
+def _own_retrieval(desc: Descriptors) -> tuple[np.ndarray, np.ndarray]:
+    """Each agent's own top :data:`AGREE_K` database similarities and indices, (Q, A, k) each."""
+    from .retrieval import retrieve
+
+    q, a, d = desc.agents.shape
+    sims, idx = retrieve(desc.database, desc.agents.reshape(q * a, d), AGREE_K)
+    return sims.reshape(q, a, AGREE_K), idx.reshape(q, a, AGREE_K)
+
+
+def confidence_features(desc: Descriptors, split, range_noise_m: float) -> np.ndarray:
+    """(Q, N, F) srf-confidence's :data:`CONFIDENCE_FEATURES` of each collaborator (0 where there is none)."""
+    q, a, _ = desc.agents.shape
+    sims, idx = _own_retrieval(desc)
+    top = np.nan_to_num(sims.astype(np.float64), neginf=-1.0)                # (Q, A, k)
+    margin = top[:, :, 0] - (top[:, :, 1] if top.shape[2] > 1 else -1.0)  # (Q, A)
+    rng = measured_range(split, range_noise_m)[:, : a - 1]
+    f = np.stack([np.log1p(np.minimum(rng, 1e6)),
+                  np.repeat(top[:, :1, 0], a - 1, axis=1), top[:, 1:, 0],
+                  np.repeat(margin[:, :1], a - 1, axis=1), margin[:, 1:],
+                  np.log1p(_top_gap(desc, split, idx))], axis=2)
+    return np.where(desc.valid[:, 1:, None], f, 0.0)
+
+
+def collaborator_hits(desc: Descriptors, split, threshold_m: float) -> np.ndarray:
+    """(Q, N) bool: collaborator n's own top-1 database image lies within ``threshold_m`` of the *ego*'s
+    position, same scene (the collaborator alone would localise the ego): srf-confidence's training label."""
+    _, idx = _own_retrieval(desc)
+    top = idx[:, 1:, 0]                                                      # (Q, N)
+    ok = (top >= 0) & desc.valid[:, 1:]
+    t = np.maximum(top, 0)
+    dist = np.linalg.norm(split.db_position[t] - split.query_position[:, None], axis=2)
+    same = split.db_scene[t] == np.asarray(split.query_scene)[:, None]
+    return ok & same & (dist <= threshold_m)
+
+
+def confidence_weights(features: np.ndarray, model: Mapping[str, Any]) -> np.ndarray:
+    """(...) srf-confidence's weights of features (..., F): ``min(1, scale p)`` where ``p > threshold``, else 0
+    (``p`` the logistic score, :func:`learned_scores`)."""
+    p = learned_scores(features, model)
+    return np.where(p > float(model["threshold"]), np.minimum(1.0, float(model["scale"]) * p), 0.0)
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, ridge: float = RIDGE, steps: int = 100) -> dict[str, Any]:
@@ -202,8 +275,14 @@ def shared_view(split, n: int) -> np.ndarray:
 
 
 def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radius_m: float) -> np.ndarray:
-    """(Q, N) bool gate of ``method`` (one of :data:`~covpr.models.fusion.GATED`) under ``cal``."""
+    """(Q, N) bool gate of ``method`` (one of :data:`~covpr.models.fusion.GATED`) under ``cal``; for
+    srf-confidence (Q, N) float weights in [0, 1] (0 where there is no collaborator)."""
     valid = desc.valid[:, 1:]
+    if method == "srf-confidence":
+        if not cal.confidence:
+            raise ValueError("srf-confidence: the calibration holds no confidence model (recalibrate)")
+        w = confidence_weights(confidence_features(desc, split, cal.range_noise_m), cal.confidence)
+        return np.where(valid, w, 0.0)
     if method == "srf-tau":
         keep = similarities(desc) > cal.tau
     elif method == "srf-range":
@@ -220,40 +299,41 @@ def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radiu
 
 
 def fused_fraction(keep: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(Q,) share of each group's collaborators the gate fused (nan for a group without collaborators)."""
+    """(Q,) share of each group's collaborators the gate fused (for srf-confidence's weights: their mean
+    weight), nan for a group without collaborators."""
     n = valid.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, (keep & valid).sum(1) / np.maximum(n, 1), np.nan)
+        return np.where(n > 0, np.where(valid, keep, 0).sum(1) / np.maximum(n, 1), np.nan)
 
 
-def _hits1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float) -> int:
+def _hits1(desc: Descriptors, split, keep: np.ndarray, threshold_m: float, method: str = "srf-tau") -> int:
     import torch
 
     from ..models.fusion import fuse
     from .retrieval import retrieve
 
     agents = torch.from_numpy(desc.agents)
-    fused = fuse(agents[:, 0], agents[:, 1:], "srf-tau", valid=torch.from_numpy(desc.valid[:, 1:]),
-                 keep=torch.from_numpy(keep)).numpy()
+    fused = fuse(agents[:, 0], agents[:, 1:], method, valid=torch.from_numpy(desc.valid[:, 1:]),
+                 keep=torch.from_numpy(np.asarray(keep))).numpy()
     ranked = retrieve(desc.database, fused, 1)[1]
     hits = hits_at_k(ranked, split.query_position, split.db_position, (1,), threshold_m, split.query_scene,
                      split.db_scene)
     return int(hits[:, 0].sum())
 
 
-def _choose(grid: Sequence[Any], masks: Sequence[Sequence[np.ndarray]], parts, threshold_m: float
-            ) -> tuple[Any, dict[str, list]]:
-    """The grid value whose masks (one per calibration part) give the most R@1 hits over all parts (ties:
-    the value that fuses least), and the objective."""
+def _choose(grid: Sequence[Any], masks: Sequence[Sequence[np.ndarray]], parts, threshold_m: float,
+            method: str = "srf-tau") -> tuple[Any, dict[str, list]]:
+    """The grid value whose masks (one per calibration part; weights for srf-confidence) give the most R@1
+    hits over all parts (ties: the value that fuses least), and the objective."""
     total = sum(len(split.queries) for _, split in parts)
     n_coll = sum(int(d.valid[:, 1:].sum()) for d, _ in parts)
-    r1 = [sum(_hits1(d, s, m, threshold_m) for (d, s), m in zip(parts, ms, strict=True)) / max(total, 1)
+    r1 = [sum(_hits1(d, s, m, threshold_m, method) for (d, s), m in zip(parts, ms, strict=True)) / max(total, 1)
           for ms in masks]
-    fused = [sum(int((m & d.valid[:, 1:]).sum()) for (d, _), m in zip(parts, ms, strict=True)) / max(n_coll, 1)
-             for ms in masks]
-    best = max(range(len(grid)), key=lambda i: (round(r1[i], 12), -fused[i]))
-    return grid[best], {"grid": [float(g) for g in grid], "recall@1": [round(v, 6) for v in r1],
-                        "fused": [round(v, 6) for v in fused]}
+    fused = [sum(float(np.where(d.valid[:, 1:], m, 0).sum()) for (d, _), m in zip(parts, ms, strict=True))
+             / max(n_coll, 1) for ms in masks]
+    best = max(range(len(grid)), key=lambda i: (round(r1[i], 12), -round(fused[i], 12)))
+    return grid[best], {"grid": [float(g) if np.ndim(g) == 0 else [float(x) for x in g] for g in grid],
+                        "recall@1": [round(v, 6) for v in r1], "fused": [round(v, 6) for v in fused]}
 
 
 def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NOISE_M,
@@ -275,11 +355,33 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
     k, obj_k = _choose(list(K_GRID), [[agreement(d, s, k, threshold_m) for d, s in parts] for k in K_GRID], parts,
                        threshold_m)
     learned, obj_learned = _calibrate_learned(parts, threshold_m)
+    confidence, obj_confidence = _calibrate_confidence(parts, threshold_m, range_noise_m)
     where = ", ".join(f"{s.manifest.name}:{s.split}" for _, s in parts)
     return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m), learned,
                            source or f"{where}, {sum(len(s.queries) for _, s in parts)} groups",
                            {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k,
-                            "srf-learned-gate": obj_learned})
+                            "srf-learned-gate": obj_learned, "srf-confidence": obj_confidence}, confidence)
+
+
+def _calibrate_confidence(parts, threshold_m: float, range_noise_m: float) -> tuple[dict[str, Any], dict[str, list]]:
+    """Fit srf-confidence's logistic score to "the collaborator's own top-1 localises the ego" on every
+    calibration collaborator, then choose its threshold and scale together by R@1 (module docstring)."""
+    feats = [confidence_features(d, s, range_noise_m) for d, s in parts]
+    labels = [collaborator_hits(d, s, threshold_m) for d, s in parts]
+    valid = [d.valid[:, 1:] for d, _ in parts]
+    f = len(CONFIDENCE_FEATURES)
+    x = np.concatenate([a[v] for a, v in zip(feats, valid, strict=True)]) if parts else np.zeros((0, f))
+    y = np.concatenate([b[v] for b, v in zip(labels, valid, strict=True)]) if parts else np.zeros(0, bool)
+    model = fit_logistic(x, y)
+    scores = [learned_scores(a, model) for a in feats]
+    known = np.concatenate([p[v] for p, v in zip(scores, valid, strict=True)]) if parts else np.zeros(0)
+    cuts = sorted({-1.0, *(float(np.percentile(known, q)) for q in TAU_PERCENTILES)} if known.size else {-1.0})
+    grid = [(t, sc) for t in cuts[::-1] for sc in CONFIDENCE_SCALES]  # from the least weight to the most
+    weights = [[confidence_weights(a, {**model, "threshold": t, "scale": sc}) for a in feats] for t, sc in grid]
+    (p_min, scale), objective = _choose(grid, weights, parts, threshold_m, "srf-confidence")
+    return {"features": list(CONFIDENCE_FEATURES), **model, "threshold": float(p_min), "scale": float(scale),
+            "label": f"the collaborator's own top-1 within {threshold_m:g} m of the ego",
+            "positives": int(y.sum()), "collaborators": int(len(y))}, objective
 
 
 def _calibrate_learned(parts, threshold_m: float) -> tuple[dict[str, Any], dict[str, list]]:
@@ -330,6 +432,8 @@ def check_calibration(cal: GateCalibration | None, methods: Sequence[str]) -> No
 def describe(cal: GateCalibration) -> str:
     """One line for logs and reports."""
     learned = f", learned gate p > {cal.learned['threshold']:.3f}" if cal.learned else ""
+    conf = (f", confidence weight min(1, {cal.confidence['scale']:g} p) above p > {cal.confidence['threshold']:.3f}"
+            if cal.confidence else "")
     return (f"tau = {cal.tau:.4f}, r_max = {cal.range_max_m:g} m (range noise sigma {cal.range_noise_m:g} m), "
-            f"k = {cal.consistent_k}{learned}; calibrated on {cal.source}")
+            f"k = {cal.consistent_k}{learned}{conf}; calibrated on {cal.source}")
 

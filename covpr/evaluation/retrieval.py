@@ -190,13 +190,14 @@ def retrieve(db: np.ndarray, queries: np.ndarray, k: int, engine: str = "auto",
 
 def fused_queries(desc: Descriptors, method: str, num_clusters: int | None = None,
                   gate: GateParams | None = None, keep: np.ndarray | None = None) -> np.ndarray:
-    """(Q, D) query descriptors of a fusion method (or ``single``); ``keep`` (Q, N) bool: a gated method's gate."""
+    """(Q, D) query descriptors of a fusion method (or ``single``); ``keep`` (Q, N): a gated method's gate
+    (bool; srf-confidence's weights, float)."""
     if method == "single":
         return desc.agents[:, 0]
     agents = torch.from_numpy(desc.agents)
     valid = torch.from_numpy(desc.valid)
     return fuse(agents[:, 0], agents[:, 1:], method, num_clusters, valid[:, 1:], gate,
-                None if keep is None else torch.from_numpy(np.asarray(keep, bool))).numpy()
+                None if keep is None else torch.from_numpy(np.asarray(keep))).numpy()
 
 
 def reorder(desc: Descriptors, k: int, depth: int) -> np.ndarray:

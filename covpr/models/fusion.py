@@ -26,10 +26,23 @@ With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators
   For one collaborator, an open gate gives exactly srf and a closed one exactly Y0; a closed gate for every
   collaborator gives the single-agent descriptor, whatever they sent. ``keep_n`` depends on collaborator n
   alone (its similarity, its range, its own retrieval, their learned score), so the fusion stays permutation invariant.
+- ``srf-confidence`` (beyond the paper; :func:`covpr.evaluation.gates.confidence_weights` computes ``w_n``):
+  each collaborator is weighted by what the robots can know about it, ``w_n`` in [0, 1] from the measured
+  range, both robots' own retrieval confidence and the agreement of their top-k lists, *not* by its
+  similarity to the ego (srf's ``g_n = c_n`` discounts a good view exactly when the ego's is the degraded
+  one)::
+
+      Y = s(Y0 + sum_n h_n (Yn - c_n Y0)),   h_n = w_n / (1 + w_n c_n)
+
+  For one collaborator this is exactly ``s(Y0 + w_1 Y1)``: ``w = 1`` is average pooling, ``w = 0`` the ego
+  alone. A collaborator identical to the ego adds ``Yn - c_n Y0 = 0`` (changes nothing, for any weight),
+  ``w_n`` depends on collaborator n alone (permutation invariance), and zero weights give the single-agent
+  descriptor.
 
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
 collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;
-for ``srf-learned`` and the gated fusions also: adding a collaborator identical to the ego changes nothing.
+for ``srf-learned``, the gated fusions and ``srf-confidence`` also: adding a collaborator identical to the
+ego changes nothing.
 """
 
 from __future__ import annotations
@@ -44,7 +57,10 @@ from torch import nn
 from ..config import GATED_METHODS
 
 GATED = GATED_METHODS
-"""Gated SRF: the gate (``keep``) is computed outside the fusion, see :mod:`covpr.evaluation.gates`."""
+"""Gated SRF and ``srf-confidence``: the gate (``keep``, a weight for srf-confidence) is computed outside the
+fusion, see :mod:`covpr.evaluation.gates`."""
+WEIGHTED = ("srf-confidence",)
+"""The methods of :data:`GATED` whose ``keep`` is a weight in [0, 1] instead of a 0/1 gate."""
 METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned", *GATED)
 _EPS = 1e-12
 
@@ -108,8 +124,8 @@ def fuse(
             holds NaN or infinity counts as invalid too (dropped), so it cannot turn the fusion into NaN.
     gate  : srf-learned's gate (a :class:`LearnedGate` while training, :class:`GateParams` to evaluate);
             required for ``srf-learned``, ignored otherwise.
-    keep  : (B, N) bool, the gated fusions' gate (True = fuse collaborator n); required for them, ignored
-            otherwise.
+    keep  : (B, N) bool, the gated fusions' gate (True = fuse collaborator n); for ``srf-confidence`` (B, N)
+            float weights in [0, 1]; required for them, ignored otherwise.
     """
     if method not in METHODS:
         raise ValueError(f"fusion method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -140,6 +156,12 @@ def fuse(
         g = torch.clamp((collaborators * ego.unsqueeze(1)).sum(2), min=0.0) * w  # (B, N)
         agg = (g.unsqueeze(2) * collaborators).sum(1) / count.clamp(min=1.0)  # (B, D)
         out = F.normalize(ego + agg, p=2, dim=1, eps=_EPS)
+    elif method in WEIGHTED:
+        c = (collaborators * ego.unsqueeze(1)).sum(2)  # (B, N) cosine to the ego
+        wt = keep.to(ego.dtype).clamp(0.0, 1.0) * w  # (B, N) the collaborators' weights
+        h = wt / (1.0 + wt * c).clamp(min=_EPS)  # (B, N): Y0 + h (Yn - c Y0) is parallel to Y0 + wt Yn
+        tangent = collaborators - c.unsqueeze(2) * ego.unsqueeze(1)  # (B, N, D), orthogonal to the ego
+        out = F.normalize(ego + (h.unsqueeze(2) * tangent).sum(1), p=2, dim=1, eps=_EPS)
     elif method == "srf-learned" or method in GATED:
         c = (collaborators * ego.unsqueeze(1)).sum(2)  # (B, N) cosine to the ego
         if method == "srf-learned":

@@ -353,19 +353,21 @@ def _rebuild(folder: Path, readme: Path | None) -> Path:
             _warn(f"{p} records no per-query hashes (a run from before they were): its per_query/ files are "
                   "not checked")
     check_recorded(folder / PER_QUERY_DIR, docs, "bench rebuild: ")
-    doc = _report_of(f"bench rebuild: {folder}", folder, docs)
-    if readme is not None:
-        target = Path(os.path.realpath(readme))  # a README reached through a link is rewritten where it lies
+    text = None
+    if readme is not None:  # checked before anything is computed or written
         text = readme.read_text(encoding="utf-8")
         begin = README_BEGIN.format(folder=folder.as_posix())
         if text.count(begin) > 1:
             raise UsageError(f"--readme: {readme} holds the results block of {folder.as_posix()} "
                              f"{text.count(begin)} times; keep one")
         try:
-            text = replace_readme_block(text, folder.as_posix(), readme_summary(doc))
+            replace_readme_block(text, folder.as_posix(), "")
         except ValueError as e:
             raise UsageError(f"--readme: {readme}: {e}") from None
-        write_atomic(target, text)
+    doc = _report_of(f"bench rebuild: {folder}", folder, docs)
+    if readme is not None and text is not None:
+        # a README reached through a link is rewritten where it lies: the link stays
+        write_atomic(Path(os.path.realpath(readme)), replace_readme_block(text, folder.as_posix(), readme_summary(doc)))
     return folder / REPORT_MD
 
 

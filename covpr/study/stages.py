@@ -670,7 +670,7 @@ def _subset_hits(desc, split, methods, e, model, role, seed, label, keeps=None) 
         for m in methods:
             if m == "single":
                 continue
-            keep = None if m not in (keeps or {}) else keeps[m][full] & valid[:, 1:]
+            keep = None if m not in (keeps or {}) else keeps[m][full] * valid[:, 1:]  # bool gate or weight
             ranked = rank_method(d, m, max(e.ks), model.num_clusters, e.reorder_depth, gate=model.gate_params(),
                                  keep=keep)
             hits = hits_at_k(ranked, split.query_position[full], split.db_position, e.ks, e.threshold_m,
