@@ -33,7 +33,11 @@ DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]
 calibration split, so they are asked for by name."""
 AGGREGATORS = ("netvlad", "gem")
 DEVICES = ("cpu", "cuda", "auto")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "auto")
+"""``auto`` is decided when a run starts, never stored as a choice: bf16 where the device computes it natively,
+fp32 elsewhere (:func:`covpr.models.precision.resolve_precision`); the trainer logs what it chose."""
+RECIPES = ("triplet", "multisimilarity")
+AUGMENTS = ("none", "light")
 
 
 @dataclass(frozen=True)
@@ -144,9 +148,39 @@ class TrainConfig:
     """Learning rate of the single-number parameters (srf-learned's gate a and b, GeM's p): Adam moves each
     parameter by about lr per step, so at train.lr they would barely change. Follows the same schedule."""
     precision: str = "fp32"
-    """Training forward/backward (and descriptor-cache) arithmetic: "fp32", or "bf16" (autocast to bfloat16
-    with channels_last tensors; several times faster on CPUs with AMX / AVX-512 BF16). Weights, optimiser
-    state and evaluation stay fp32."""
+    """Training forward/backward (and descriptor-cache) arithmetic: "fp32", "bf16" (autocast to bfloat16
+    with channels_last tensors; several times faster on CPUs with AMX / AVX-512 BF16), or "auto" (bf16 where
+    the device computes it natively, else fp32; decided at run time and logged). Weights, optimiser state and
+    evaluation stay fp32."""
+    min_delta: float = 0.0
+    """Early stopping's threshold: an epoch resets the patience count only when its val recall@1 exceeds the
+    best so far by more than this (0.01 = "has not improved by a point"); best.pt still follows the best."""
+    recipe: str = "triplet"
+    """"triplet": the NetVLAD protocol (cache, hard negatives, margin; the paper's). "multisimilarity": batches
+    of places_per_batch places x views_per_place real views each (covpr.training.places), labelled by place,
+    pytorch-metric-learning's multi-similarity miner and loss in the batch, no cache (GSV-Cities / MixVPR).
+    Single-agent only (train.fusion = "none")."""
+    places_per_batch: int = 32
+    """multisimilarity: places P per step."""
+    views_per_place: int = 4
+    """multisimilarity: images K per place (the anchor and K-1 database views; fewer where a place has fewer)."""
+    max_view_yaw_deg: float = 45.0
+    """multisimilarity: a database frame is a view of a place within data.pos_radius_m and this heading gap."""
+    place_anchors: str = "queries"
+    """multisimilarity: what a place is built around: "queries" (a training query's ego view, rendered with
+    the query-time appearance change, plus nearby database views) or "database" (a database frame plus its
+    neighbours: database-time appearance only)."""
+    steps_per_epoch: int = 0
+    """multisimilarity: optimiser steps per epoch (one validation each); 0 = one pass over the places."""
+    ms_alpha: float = 1.0
+    """Multi-similarity loss: weight of positive pairs (alpha), negative pairs (beta), similarity offset
+    (base) and the miner's epsilon; the defaults are GSV-Cities' and MixVPR's."""
+    ms_beta: float = 50.0
+    ms_base: float = 0.0
+    ms_epsilon: float = 0.1
+    augment: str = "none"
+    """Photometric augmentation of training images: "none" or "light" (covpr.training.augment: brightness,
+    contrast, tint and gamma, the image-space counterpart of the generator's light change)."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)
@@ -159,9 +193,30 @@ class TrainConfig:
         _positive("train.margin", self.margin)
         _choice("train.device", self.device, DEVICES)
         _choice("train.precision", self.precision, PRECISIONS)
+        _choice("train.recipe", self.recipe, RECIPES)
+        _choice("train.augment", self.augment, AUGMENTS)
+        _choice("train.place_anchors", self.place_anchors, ("queries", "database"))
+        for f in ("places_per_batch", "views_per_place"):
+            _positive(f"train.{f}", getattr(self, f), 4096)
+        if self.recipe == "multisimilarity" and self.views_per_place < 2:
+            raise ConfigError(f"train.views_per_place: the multi-similarity recipe needs at least 2 views of a "
+                              f"place, got {self.views_per_place}")
+        if self.recipe == "multisimilarity" and self.fusion != "none":
+            raise ConfigError(f"train.recipe: 'multisimilarity' trains single-agent descriptors (train.fusion = "
+                              f"'none'), got train.fusion = {self.fusion!r}; use the triplet recipe for fusion training")
+        if not (math.isfinite(self.max_view_yaw_deg) and 0 <= self.max_view_yaw_deg <= 180):
+            raise ConfigError(f"train.max_view_yaw_deg: expected degrees in 0..180, got {self.max_view_yaw_deg}")
+        if not (math.isfinite(self.min_delta) and 0 <= self.min_delta < 1):
+            raise ConfigError(f"train.min_delta: expected a recall difference in [0, 1), got {self.min_delta}")
+        _positive("train.ms_beta", self.ms_beta)
+        _positive("train.ms_alpha", self.ms_alpha)
+        if not (math.isfinite(self.ms_base) and -1 <= self.ms_base <= 1):
+            raise ConfigError(f"train.ms_base: expected a similarity in [-1, 1], got {self.ms_base}")
+        if not (math.isfinite(self.ms_epsilon) and 0 <= self.ms_epsilon <= 2):
+            raise ConfigError(f"train.ms_epsilon: expected a value in [0, 2], got {self.ms_epsilon}")
         if self.num_threads > 1024:
             raise ConfigError(f"train.num_threads: must be at most 1024, got {self.num_threads}")
-        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed", "patience"):
+        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed", "patience", "steps_per_epoch"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
 

@@ -34,6 +34,14 @@ def check_precision(precision: str, device: torch.device) -> None:
         raise ConfigError("train.precision: 'bf16' was asked for but this GPU has no bfloat16 support; use 'fp32'")
 
 
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """The precision a run computes in: ``precision`` itself, or for "auto" bf16 where ``device`` computes
+    it natively (:func:`native_bf16`) and fp32 elsewhere (on AVX2-only CPUs bf16 is about 10x slower)."""
+    if precision != "auto":
+        return precision
+    return "bf16" if native_bf16(device) else "fp32"
+
+
 def native_bf16(device: torch.device | str = "cpu") -> bool:
     """True when ``device`` computes bfloat16 convolutions and matrix products natively (CPU: oneDNN's
     bf16 support, i.e. AVX-512 BF16 / AMX; CUDA: the GPU's bf16 support)."""

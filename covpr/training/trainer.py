@@ -78,11 +78,20 @@ from ..models.checkpoint import (
     load_model_state,
 )
 from ..models.placenet import PlaceNet, model_from_config, resolve_device
-from ..models.precision import autocast, check_precision, native_bf16, prepare_images, prepare_model
+from ..models.precision import (
+    autocast,
+    check_precision,
+    native_bf16,
+    prepare_images,
+    prepare_model,
+    resolve_precision,
+)
+from .augment import LightJitter
 from .checkpoint import save_checkpoint
 from .distributed import SINGLE, DistContext
-from .loss import triplet_loss
+from .loss import multisimilarity, triplet_loss
 from .mining import MinedQuery, mine_query
+from .places import PlaceSet, build_places, sample_batch
 
 LOG_JSONL = "log.jsonl"
 SUMMARY_JSON = "summary.json"
@@ -246,7 +255,7 @@ class Trainer:
         self.threads = pin_threads(t.num_threads or torch.get_num_threads())
         self.rng = np.random.default_rng(t.seed)
 
-        self.train_split, self.val_split = split_train_val(self.root, cfg, self.rng)
+        self.train_split, self.val_split = self.select_splits()
         self.dataset = DatasetStamp(self.train_split.manifest.name, self.train_split.manifest_sha256)
         self.ckpt_dir = self.run_dir / CKPT_DIR
         resume_from = self._check_resumable() if resume else None  # before the (slow) image loading
@@ -259,10 +268,20 @@ class Trainer:
         self.val_images = load_split_images(self.val_split, size) if self.val_split else None
         self.multi = t.fusion != "none"
         self.device = dist.device_for(resolve_device(t.device))
-        check_precision(t.precision, self.device)
-        self.precision = t.precision
+        self.precision = resolve_precision(t.precision, self.device)  # "auto" is decided here, on this machine
+        check_precision(self.precision, self.device)
+        self.places: PlaceSet | None = None
+        if t.recipe == "multisimilarity":
+            self.places = build_places(self.train_split, self.images.agent_index.numpy(), cfg.data.pos_radius_m,
+                                       t.max_view_yaw_deg, t.place_anchors)
+            if len(self.places) < 2:
+                raise UsageError(f"{self.root}: {len(self.places)} training places have another view within "
+                                 f"data.pos_radius_m = {cfg.data.pos_radius_m} m and train.max_view_yaw_deg = "
+                                 f"{t.max_view_yaw_deg}; the multi-similarity recipe needs at least 2")
+            self.ms_loss = multisimilarity(t.ms_alpha, t.ms_beta, t.ms_base, t.ms_epsilon)
+        self.jitter = LightJitter() if t.augment == "light" else None
         self.model = model_from_config(cfg, "none" if (resume or t.init_from) else cfg.model.weights).to(self.device)
-        if t.precision == "bf16" and not native_bf16(self.device):
+        if self.precision == "bf16" and not native_bf16(self.device):
             warnings.warn(f"train.precision = 'bf16' on a {self.device.type} without native bfloat16 (no AVX-512 BF16 / "
                           "AMX): its convolutions fall back to reference kernels, about 10x slower than fp32",
                           stacklevel=2)
@@ -286,7 +305,7 @@ class Trainer:
                 write_atomic(self.run_dir / "config.toml", dump_toml(cfg))
                 write_atomic(self.run_dir / LOG_JSONL, "")
             self._log({"event": "start", "threads": self.threads, "torch": torch.__version__,
-                       "bf16_native": native_bf16(self.device)})
+                       "bf16_native": native_bf16(self.device), "precision": self.precision})
             if t.init_from:
                 ck = dist.on_main(load_checkpoint, t.init_from)
                 check_model_matches(ck, cfg)
@@ -297,10 +316,14 @@ class Trainer:
                 self._log({"event": "kmeans", "alpha": alpha, "clusters": cfg.model.num_clusters})
         # after the initialisation: the k-means features are then computed in the default memory format for
         # every precision, so an fp32 and a bf16 run of one seed start from identical weights (a paired test)
-        prepare_model(self.model, t.precision)
+        prepare_model(self.model, self.precision)
         if dist.active:
             dist.broadcast_model(self.model)
             self._log(dist.describe(t.batch_size, t.lr))
+
+    def select_splits(self) -> tuple[DatasetSplit, DatasetSplit | None]:
+        """(train, val) splits of the dataset (a subclass may narrow them, e.g. an ablation's buildings)."""
+        return split_train_val(self.root, self.cfg, self.rng)
 
     # --- state ----------------------------------------------------------------------------------------
     def _check_resumable(self) -> Checkpoint:
@@ -500,8 +523,60 @@ class Trainer:
         self.last_val = res
         return res.recall[method][1]
 
+    def places_step(self, order: np.ndarray, pos: int) -> tuple[int, dict[str, Any]]:
+        """``train.recipe = "multisimilarity"``: one step on a batch of places taken from ``order[pos:]``
+        (covpr.training.places), mined and weighted in the batch; returns (new position, step record)."""
+        t = self.cfg.train
+        batch, pos = sample_batch(self.places, order, pos, t.places_per_batch, t.views_per_place,
+                                  self.cfg.data.neg_radius_m, self.rng)
+        if len(np.unique(batch.labels)) < 2:  # the epoch's tail: nothing to contrast
+            return pos, {"loss": 0.0, "images": 0, "places": int(len(batch.anchor_rows)), "pairs": 0}
+        anchors, db = torch.from_numpy(batch.anchor_rows), torch.from_numpy(batch.db_rows)
+        if self.places.anchor_kind == "database":  # every image of the batch is a database frame
+            anchors, db = anchors[:0], torch.cat([anchors, db])
+        imgs = self.gather_images(anchors, db)
+        if self.jitter is not None:  # seeded from the run's generator, so a resumed epoch draws the same
+            gen = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
+            imgs = prepare_images(self.jitter(imgs, gen), self.precision)
+        with autocast(self.precision, self.device):
+            desc = self.model(imgs).float()  # (n, D) unit descriptors
+        labels = torch.from_numpy(batch.labels).to(desc.device)
+        loss, pairs = self.ms_loss(desc, labels)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return pos, {"loss": float(loss.detach()), "images": len(imgs), "places": int(len(batch.anchor_rows)),
+                     "pairs": pairs}
+
+    def run_places_epoch(self) -> tuple[float, list[float], int, float]:
+        """One epoch of the multi-similarity recipe: (0 cache seconds, step losses, images, step seconds)."""
+        t = self.cfg.train
+        steps = t.steps_per_epoch or max(1, len(self.places) // t.places_per_batch)
+        order, pos = self.rng.permutation(len(self.places)), 0
+        losses, n_img, train_time = [], 0, 0.0
+        bar = tqdm(total=steps, desc=f"epoch {self.epoch + 1}/{t.epochs}", unit="step",
+                   disable=self.progress is False if self.progress is not None else None, leave=False)
+        for _ in range(steps):
+            if pos >= len(order) - 1:  # a new pass over the places
+                order, pos = self.rng.permutation(len(self.places)), 0
+            t0 = time.perf_counter()
+            pos, st = self.places_step(order, pos)
+            train_time += time.perf_counter() - t0
+            n_img += st["images"]
+            losses.append(st["loss"])
+            self._log(epoch=self.epoch + 1, rec={"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
+            bar.update(1)
+            bar.set_postfix(loss=f"{st['loss']:.4f}")
+        bar.close()
+        return 0.0, losses, n_img, train_time
+
     def run_epoch(self) -> dict[str, Any]:
         t = self.cfg.train
+        if self.places is not None:
+            start = time.perf_counter()
+            cache_time, losses, n_img, train_time = self.run_places_epoch()
+            viol: list[float] = []
+            return self.end_epoch(start, losses, viol, n_img, cache_time, train_time)
         order = self.rng.permutation(len(self.targets))
         if t.max_queries_per_epoch:
             order = order[: t.max_queries_per_epoch]
@@ -509,7 +584,6 @@ class Trainer:
         db_cache, q_cache = self.refresh_cache()
         cache_time = time.perf_counter() - start
         since, n_img, losses, viol, train_time, pos = 0, 0, [], [], 0.0, 0
-        lr = self.optimizer.param_groups[0]["lr"]  # this epoch's (the scheduler steps at its end)
         bar = tqdm(total=len(order), desc=f"epoch {self.epoch + 1}/{t.epochs}", unit="query",
                    disable=self.progress is False if self.progress is not None else None, leave=False)
         while pos < len(order):
@@ -534,6 +608,12 @@ class Trainer:
             self._log(epoch=self.epoch + 1, rec={"event": "step", "lr": self.optimizer.param_groups[0]["lr"], **st})
             bar.set_postfix(loss=f"{st['loss']:.4f}", viol=f"{st['violating_frac']:.2f}")
         bar.close()
+        return self.end_epoch(start, losses, viol, n_img, cache_time, train_time)
+
+    def end_epoch(self, start: float, losses: list[float], viol: list[float], n_img: int, cache_time: float,
+                  train_time: float) -> dict[str, Any]:
+        """Schedule, validation, the epoch's record and its checkpoints (both recipes)."""
+        lr = self.optimizer.param_groups[0]["lr"]  # this epoch's (the scheduler steps at its end)
         bad = [k for k, v in self.model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
         if bad:  # a finite last loss, then an overflowing update: such weights are never checkpointed
             self._diverged(f"after its last step the weights {bad[0]!r}"
@@ -585,9 +665,21 @@ class Trainer:
         epoch, "max_epochs" at train.epochs, else None (train on)."""
         t = self.cfg.train
         if t.patience and self.val_split is not None and self.best_epoch > 0 and self.best_recall >= 0 \
-                and self.epoch - self.best_epoch >= t.patience:
+                and self.epoch - self.reference_epoch() >= t.patience:
             return "plateau"
         return "max_epochs" if self.epoch >= t.epochs else None
+
+    def reference_epoch(self) -> int:
+        """The last epoch whose val recall@1 beat every earlier one by more than ``train.min_delta`` (with
+        0, the best epoch): patience counts the epochs since. Read from the history, so a resumed run agrees."""
+        delta, ref, best = self.cfg.train.min_delta, self.best_epoch, -1.0
+        if delta == 0:
+            return ref
+        for e, h in enumerate(self.history, 1):
+            r = h.get("val_recall@1")
+            if r is not None and r > best + delta:
+                ref, best = e, r
+        return ref
 
     def write_summary(self) -> None:
         """RUN/summary.json (module docstring) from the checkpointed state: the same after a resume."""
