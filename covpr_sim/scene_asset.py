@@ -98,10 +98,17 @@ def moved_variant(asset: SceneAsset, spec: DatasetSpec) -> tuple[object, object]
         mesh, n_moved = move_objects(asset.mesh, asset.objects, asset.free, ext.walkable.walkable_cells, rng,
                                      a.move_fraction, a.move_shift_m, np.radians(a.move_rotate_deg))
         if n_moved == 0:  # never a silent no-op: groups marked "moved" must see something moved
+            # the hint names the setting in a spec and in the Simulator (which has no move_prob: moved=True)
+            if not asset.objects:
+                raise scenes.SpecError(
+                    f"appearance.move_prob: scan {asset.source!r} has no separable object standing on the floor "
+                    f"(at most appearance.move_max_size_m = {a.move_max_size_m:g} m across) to move; set "
+                    "appearance.move_prob = 0 for this scan (Simulator: set_appearance(moved=False))")
             raise scenes.SpecError(
                 f"appearance.move_prob: none of the {len(asset.objects)} separable objects of scan "
                 f"{asset.source!r} can move by up to appearance.move_shift_m = {a.move_shift_m:g} m without "
-                "leaving the floor; raise move_shift_m or set move_prob = 0")
+                "leaving the floor; raise appearance.move_shift_m or set appearance.move_prob = 0 (Simulator: "
+                "AppearanceSpec(move_shift_m=...) or set_appearance(moved=False))")
         walk = analyse_walkable(world_triangles(mesh), spec.robots.radius_m, asset.free.resolution_m,
                                 spec.camera.height_m, spec.scenes.max_step_m, ext.walkable.storey, asset.source)
         return mesh, walk.free

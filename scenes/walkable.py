@@ -84,7 +84,8 @@ analysis holds a few arrays of this size (about 320 MB each at float64)."""
 
 SUMMARY_DROPPED = 4
 """The one-line summary (``covpr-sim scene``) lists at most this many dropped items; beyond that it gives
-their count and area and the largest few (scene.json's ``dropped`` keeps every one)."""
+their count and area and the largest few (scene.json's ``dropped`` keeps every entry: each other storey,
+region above most geometry and the unreachable part, and the small regions as one entry with their count)."""
 
 
 UP_AXIS_HINTS = {"python": 'up_axis="{axis}"', "cli": "--up-axis {axis}", "spec": 'scenes.up_axis = "{axis}"'}
@@ -203,8 +204,8 @@ class Walkable:
                 n = sum(d.count for d in self.dropped)
                 total = sum(d.area_m2 for d in self.dropped)
                 largest = sorted(self.dropped, key=lambda d: -d.area_m2)[:SUMMARY_DROPPED - 1]
-                text += (f"; dropped {n} regions ({total:.1f} m^2; scene.json lists each), the largest: "
-                         + ", ".join(item(d) for d in largest))
+                text += (f"; dropped {n} regions ({total:.1f} m^2) as {len(self.dropped)} entries of scene.json's "
+                         "dropped (small regions counted in one), the largest: " + ", ".join(item(d) for d in largest))
         return text
 
 

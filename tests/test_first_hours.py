@@ -86,7 +86,7 @@ def test_scene_summary_is_one_line_and_a_long_dropped_list_is_summarised(tmp_pat
     walk = load_external(tmp_path / "hall.glb").walkable
     many = tuple(Dropped("above most geometry", 3.0 + 0.01 * k, 0.5 + k, 1) for k in range(25))
     text = replace(walk, dropped=many).summary()
-    assert "dropped 25 regions (" in text and "scene.json lists each" in text
+    assert "dropped 25 regions (" in text and "as 25 entries of scene.json's dropped" in text
     assert text.count("above most geometry at") == SUMMARY_DROPPED - 1 and "(24.5 m^2)" in text  # the largest
     few = replace(walk, dropped=many[:2]).summary()
     assert few.count("above most geometry at") == 2 and "regions (" not in few

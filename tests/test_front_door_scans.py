@@ -1,12 +1,14 @@
 """The front door for scans (issue 33): a building is identified by its content, not its bytes (the leak
 check refuses one building in two splits however it is spelled), ``covpr-sim render --pose`` takes poses in
-the frame of datasets and the Simulator, and the scene line's hints and counts say what exists.
+the frame of datasets and the Simulator, the scene line's hints and counts say what exists, and
+docs/speed.md writes no count that could go stale.
 
 Meshes are built here (tests/scan_meshes.py); nothing is downloaded."""
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +58,8 @@ def spec_file(root: Path, train: list, test: list, up_axis: str = "auto") -> Pat
     path = root / "spec.toml"
     meshes = json.dumps(train + test)
     path.write_text(f'[scenes]\nfamily = "mesh"\ntrain = {len(train)}\ntest = {len(test)}\nmeshes = {meshes}\n'
-                    f'up_axis = "{up_axis}"\n[camera]\nwidth = 32\nheight = 32\n')
+                    f'up_axis = "{up_axis}"\n[camera]\nwidth = 32\nheight = 32\n'
+                    + ("" if train else "[queries]\ntrain = 0\n"))
     return path
 
 
@@ -184,3 +187,60 @@ def test_render_at_a_dataset_pose_gives_that_dataset_image(raised_hall_ds, tmp_p
             assert ("floor shift -15.15 m" if not extra else "frame of --scene-json") in line, line
             diff = np.abs(read_rgb(out).astype(np.int16) - stored)
             assert diff.mean() < 1.0 and np.percentile(diff, 99) <= 8, (f.frame_id, extra, diff.mean())
+
+
+# --- item 7: hints name settings that exist; the scene line says what scene.json holds -----------------------
+
+
+def test_the_moved_variant_hint_names_settings_a_spec_and_the_simulator_have(tmp_path):
+    import dataclasses
+    import inspect
+
+    from scan_meshes import vertex_coloured_room
+
+    from covpr_sim.scene_asset import build_scene_asset, moved_variant
+    from covpr_sim.sim.simulator import Simulator
+    from covpr_sim.spec import AppearanceSpec
+    from scenes import SpecError
+
+    vertex_coloured_room().export(tmp_path / "room.ply")  # walls and floor fused: nothing separable
+    spec = load_spec(spec_file(tmp_path, [], ["room.ply"]))
+    asset = build_scene_asset(spec, "test_000", 0, str(tmp_path))
+    moving = dataclasses.replace(spec, appearance=dataclasses.replace(spec.appearance, move_prob=1.0))
+    with pytest.raises(SpecError) as e:
+        moved_variant(asset, moving)  # what the generator and Simulator.set_appearance(moved=True) call
+    msg = str(e.value)
+    fields = {f.name for f in dataclasses.fields(AppearanceSpec)}
+    named = re.findall(r"appearance\.(\w+)", msg)
+    assert named and set(named) <= fields, msg
+    assert re.search(r"(?<![.\w])move_(prob|shift_m)\b", msg) is None, msg  # no bare key that exists nowhere
+    assert "set_appearance(moved=False)" in msg
+    assert "moved" in inspect.signature(Simulator.set_appearance).parameters
+
+
+def test_the_scene_line_counts_what_scene_json_lists(tmp_path, capsys):
+    storeys, h = 6, 3.0  # a tower: five other storeys, table tops (small regions), a roof
+    parts = []
+    for k in range(storeys + 1):
+        parts.append(box([8.0, 6.0, 0.1], [0, 0, k * h - 0.05]))
+    parts += walls(8.0, 6.0, storeys * h)
+    parts += [box([1.2, 0.8, 0.75], [1.0 + 0.4 * k, 1.0, k * h + 0.375]) for k in range(storeys)]
+    trimesh.util.concatenate(parts).export(tmp_path / "tower.ply")
+    assert main(["scene", "--mesh", str(tmp_path / "tower.ply"), "--up-axis", "z", "--views", "0",
+                 "--out", str(tmp_path / "out")]) == 0
+    line = capsys.readouterr().out
+    dropped = json.loads((tmp_path / "out" / "scene.json").read_text())["dropped"]
+    m = re.search(r"dropped (\d+) regions \(([\d.]+) m\^2\) as (\d+) entries of scene\.json's dropped", line)
+    assert m, line
+    assert int(m[1]) == sum(d["count"] for d in dropped)
+    assert float(m[2]) == pytest.approx(sum(d["area_m2"] for d in dropped), abs=0.06)
+    assert int(m[3]) == len(dropped) > 4
+
+
+def test_docs_speed_states_no_count_of_tests_or_stages_that_could_go_stale():
+    """docs/speed.md gives times with their machine; counts of tests and stages change with every checkout,
+    so the page says how to count them (pytest --collect-only, a bench run's stage stamps) instead."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "speed.md").read_text(encoding="utf-8")
+    stale = re.findall(r"\b\d[\d,]*\s+(?:tests|stages?|evaluations|trainings)\b|\b\d+ of them training\b", text)
+    assert not stale, stale
+    assert "pytest --collect-only" in text

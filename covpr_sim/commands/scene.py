@@ -207,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
             what += " (auto: " + "; ".join(f"{a}: {o}" for a, o in ext.tried) + ")"
     line = f"wrote {out} ({what}, {tris} triangles, {int(grid.free.sum())} free cells, {n_views} views)"
     if ext is not None:  # one line, as for procedural scenes: what was found and what was left out
-        line += f"; floor: {ext.walkable.summary()}; {len(ext.lights)} default lights; {n_objects} separable objects"
+        nl = len(ext.lights)
+        line += (f"; floor: {ext.walkable.summary()}; {nl} default light{'' if nl == 1 else 's'}; "
+                 f"{n_objects} separable object{'' if n_objects == 1 else 's'}")
     print(line)
     return 0
