@@ -304,7 +304,7 @@ STUDY_NAME = re.compile(r"study_(\d+)\.json")
 def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
     """Recompute results.json, plots and report.md of a merged (or committed) folder from its per_query/
     files and the study.json of every run it merged (``folder/runs/study_<i>.json``); with ``readme``, also
-    rewrite that file's results block of this folder (:func:`~covpr.study.report.readme_summary`), in the
+    rewrite that file's results blocks of this folder (:func:`~covpr.study.report.replace_results_blocks`), in the
     file a link names (the link stays). Holds the folder's writer lock (and the README's) throughout; checks
     what the merge recorded (module docstring) before computing anything."""
     from covpr_sim.commands._common import file_lock, writer_lock
@@ -318,7 +318,7 @@ def rebuild_report(folder: Path, readme: Path | None = None) -> Path:
 
 
 def _rebuild(folder: Path, readme: Path | None) -> Path:
-    from .report import README_BEGIN, readme_summary, replace_readme_block
+    from .report import README_BEGIN, check_results_blocks, replace_results_blocks
 
     runs = folder / RUNS_DIR
     found = sorted(runs.glob("study_*.json")) if runs.is_dir() else []
@@ -361,13 +361,13 @@ def _rebuild(folder: Path, readme: Path | None) -> Path:
             raise UsageError(f"--readme: {readme} holds the results block of {folder.as_posix()} "
                              f"{text.count(begin)} times; keep one")
         try:
-            replace_readme_block(text, folder.as_posix(), "")
+            check_results_blocks(text, folder.as_posix())
         except ValueError as e:
             raise UsageError(f"--readme: {readme}: {e}") from None
     doc = _report_of(f"bench rebuild: {folder}", folder, docs)
     if readme is not None and text is not None:
         # a README reached through a link is rewritten where it lies: the link stays
-        write_atomic(Path(os.path.realpath(readme)), replace_readme_block(text, folder.as_posix(), readme_summary(doc)))
+        write_atomic(Path(os.path.realpath(readme)), replace_results_blocks(text, folder.as_posix(), doc))
     return folder / REPORT_MD
 
 

@@ -213,6 +213,9 @@ class BenchSettings:
     """Generation worker processes (``--workers`` overrides)."""
     expected_minutes: float = 0.0
     """Documented run time of the preset on its intended machine (informational)."""
+    smoke: bool = False
+    """A smoke run (the smoke preset, ``make demo``): every stage runs at toy size to show that it works, so
+    the claims table says so and gives no verdicts (presentation only: not part of :meth:`study_sha256`)."""
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -271,7 +274,7 @@ class BenchPreset:
         """sha256 of the preset without its seeds, workers and informational fields: runs of different seeds
         of the same study share it (``bench merge`` checks it)."""
         d = to_mapping(self)
-        for k in ("seeds", "workers", "expected_minutes"):
+        for k in ("seeds", "workers", "expected_minutes", "smoke"):
             d["bench"].pop(k, None)
         return hashlib.sha256(dumps(d).encode()).hexdigest()
 

@@ -69,6 +69,40 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{100 * v:.0f}%"
 
 
+def plural(n: Any, word: str) -> str:
+    """``"1 building"``, ``"12 buildings"`` (``n`` as given when it is not a count, e.g. "?")."""
+    return f"{n} {word}" if n == 1 or n == "1" else f"{n} {word}s"
+
+
+def detectable_text(v: float | None) -> str:
+    """The gain a test detects with 80% power, in points; 0 means no group differs between the two methods
+    (the bootstrap spread is 0), where no size can be given, so it says that instead of "0.0 points"."""
+    if v is None or not math.isfinite(v):
+        return "n/a"
+    if v <= 0:
+        return "none estimable (no group differs)"
+    return f"{100 * v:.1f} points"
+
+
+MAX_LINE = 118
+"""Prose lines of report.md are wrapped to this width (Markdown joins them into one paragraph again)."""
+
+
+def _wrap(lines: Sequence[str]) -> list[str]:
+    """Prose lines wrapped to :data:`MAX_LINE`; tables, images and headings kept whole."""
+    import textwrap
+
+    out: list[str] = []
+    for line in (part for text in lines for part in text.split("\n")):
+        if len(line) <= MAX_LINE or line.startswith(("|", "![", "#")):
+            out.append(line)
+            continue
+        indent = "  " if line.startswith("- ") else ""
+        out += textwrap.wrap(line, MAX_LINE, subsequent_indent=indent, break_long_words=False,
+                             break_on_hyphens=False)
+    return out
+
+
 def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
 
@@ -79,17 +113,23 @@ def _img(results: Mapping[str, Any], key: str, alt: str) -> list[str]:
 
 
 def grouped_table(g: Mapping[str, Any], key: str, k: int, label=str, scope: str = "") -> list[str]:
-    """Rows per group value: groups, buildings, recall of every series, gain of every non-baseline series
-    (with its adjusted p-value), then a line with the scope and the family it was adjusted in."""
+    """Long form, six columns whatever the number of series: a row per group value and series with the
+    value's groups and buildings, the series' recall and its gain over the baseline (with its adjusted
+    p-value; "baseline" on the baseline's own row), then a line with the scope and the family it was
+    adjusted in."""
     series = list(g["recall"])
     fused = list(g.get("gain", {}))
     base = g.get("baseline", "single")
-    head = [key, "groups", "buildings"] + [f"{m} R@{k}" for m in series] + [f"gain {m} vs {base}" for m in fused]
+    series += [m for m in fused if m not in series]
+    head = [key, "groups", "buildings", "method", f"R@{k}", f"R@{k} gain vs {base}"]
     rows = []
     for i, v in enumerate(g["values"]):
-        rows.append([label(v), str(g["n"][i]), str((g.get("buildings") or ["?"] * len(g["n"]))[i])]
-                    + [fmt(g["recall"][m][f"@{k}"][i]) for m in series]
-                    + [fmt(g["gain"][m][f"@{k}"][i], signed=True, p=True) for m in fused])
+        where = [label(v), str(g["n"][i]), str((g.get("buildings") or ["?"] * len(g["n"]))[i])]
+        for m in series:
+            rec = fmt(g["recall"][m][f"@{k}"][i]) if m in g["recall"] else "-"
+            gain = fmt(g["gain"][m][f"@{k}"][i], signed=True, p=True) if m in fused else \
+                ("baseline" if m == base else "-")
+            rows.append(where + [f"`{m}`", rec, gain])
     fam = g.get("family")
     note = [scope] if scope else []
     if fam and fused:
@@ -106,28 +146,101 @@ def scope(results: Mapping[str, Any], role: str) -> str:
     how = "buildings resampled" if d.get("scheme") == "buildings" else \
         "groups resampled as independent (too few buildings to resample them)"
     label = f"`{role}`" if d.get("name", role) == role else f"`{d['name']}` (role `{role}`)"
-    seeds = d.get("seeds", "?")
-    return f"{label}: {d['n']} groups from {d.get('buildings', '?')} buildings, {seeds} seed{'' if seeds == 1 else 's'}, {how}"
+    return (f"{label}: {plural(d['n'], 'group')} from {plural(d.get('buildings', '?'), 'building')}, "
+            f"{plural(d.get('seeds', '?'), 'seed')}, {how}")
+
+
+SMOKE_VERDICT = "none: a smoke run (toy size, it only shows that every stage works)"
+"""The verdict column of a smoke run's claims table (``bench.smoke``): its numbers are not a result."""
+
+
+def is_smoke(results: Mapping[str, Any]) -> bool:
+    """The study is a smoke run (``bench.smoke`` of its preset)."""
+    return bool(((results.get("preset_resolved") or {}).get("bench") or {}).get("smoke"))
 
 
 def claims_table(results: Mapping[str, Any]) -> str:
-    """The claims table of the report and of the README (one function, so they cannot disagree)."""
+    """The claims table of the report and of the README (one function, so they cannot disagree). A smoke
+    run's table gives no verdicts (:data:`SMOKE_VERDICT`)."""
     claims = results.get("claims") or []
+    smoke = is_smoke(results)
+
+    def verdict(c: Mapping[str, Any]) -> str:
+        if smoke:
+            return SMOKE_VERDICT
+        v = c["verdict"] or "n/a"
+        if c.get("detectable") is not None:
+            v += f" (gain detectable with 80% power: {detectable_text(c['detectable'])})"
+        return v + (f"; caveat: {c['caveat']}" if c.get("caveat") else "")
+
     rows = [[c["claim"], f"`{c['endpoint']['dataset']}` R@{c['endpoint']['k']}, {c['endpoint']['statistic']}",
-             c["measured"] + f" ({c['groups']} groups, {c['buildings']} buildings, {c['seeds']} seeds)",
-             (c["verdict"] or "n/a") + (f" (detectable with 80% power: {100 * c['detectable']:.1f} points)"
-                                        if c.get("detectable") is not None else "")
-             + (f"; caveat: {c['caveat']}" if c.get("caveat") else "")] for c in claims]
+             c["measured"] + f" ({plural(c['groups'], 'group')}, {plural(c['buildings'], 'building')}, "
+                             f"{plural(c['seeds'], 'seed')})", verdict(c)] for c in claims]
     return "\n".join(_table(["claim (Li et al.)", "declared endpoint", "measured", "verdict"], rows)) + "\n"
 
 
 README_BEGIN = "<!-- results:begin {folder} (generated by covpr bench rebuild {folder} --readme FILE) -->"
+"""The compact block of a study (:func:`readme_summary`), for the README."""
+FULL_BEGIN = "<!-- results-full:begin {folder} (generated by covpr bench rebuild {folder} --readme FILE) -->"
+"""The full block of a study (:func:`study_summary`), for docs/results.md."""
 README_END = "<!-- results:end -->"
+HEADLINE_METHODS = ("single", "srf", "avg", "reorder")
+"""The methods of the compact block's main-dataset rows (those the study evaluated)."""
 
 
 def readme_summary(results: Mapping[str, Any]) -> str:
-    """The README's results block: regime, datasets, methods and claims of a study, from the same records
-    as the report (``covpr bench rebuild DIR --readme README.md`` writes it; a test checks it)."""
+    """The README's compact results block: the regime in one line, then one small table (six columns, a
+    handful of rows, each with its interval and counts): the headline methods on the main dataset, SRF in
+    the sweep's nearest and farthest bins and on the positive control, and a line counting the claims'
+    verdicts. The same records as the report (``covpr bench rebuild DIR --readme README.md`` writes it; a
+    test checks it); the full block is :func:`study_summary`."""
+    k = results["ks"][0]
+    reg = (results.get("regime") or {}).get("text", "regime not recorded")
+    seeds = len(results["seeds"])
+    L = [f"Regime: {reg}; {plural(seeds, 'seed')}; 95% intervals resample buildings and seeds.", ""]
+    rows = []
+    ds = results.get("datasets") or {}
+    for m in HEADLINE_METHODS:
+        r = (results.get("methods") or {}).get(m)
+        if r is None:
+            continue
+        e = r[f"recall@{k}"]
+        rows.append(["`gibson_like`", f"`{m}`", fmt(e), "baseline" if m == "single" else
+                     fmt(r.get(f"gain@{k}"), signed=True, p=True), str(e.get("n", "?")),
+                     str(e.get("buildings", ds.get("gibson_like", {}).get("buildings", "?")))])
+    sw = results.get("distance_sweep") or {}
+    if sw.get("values") and "srf" in (sw.get("gain") or {}):
+        for i in sorted({0, len(sw["values"]) - 1}):
+            rows.append([f"`sweep` {_label(sw['values'][i])} m", "`srf`", fmt(sw["recall"]["srf"][f"@{k}"][i]),
+                         fmt(sw["gain"]["srf"][f"@{k}"][i], signed=True, p=True), str(sw["n"][i]),
+                         str((sw.get("buildings") or ["?"] * len(sw["n"]))[i])])
+    pc = results.get("positive_control") or {}
+    if pc.get("values") and "srf" in (pc.get("gain") or {}):
+        i = pc["values"].index(True) if True in pc["values"] else 0
+        rows.append(["`control`", "`srf`", fmt(pc["recall"]["srf"][f"@{k}"][i]),
+                     fmt(pc["gain"]["srf"][f"@{k}"][i], signed=True, p=True), str(pc["n"][i]),
+                     str((pc.get("buildings") or ["?"] * len(pc["n"]))[i])])
+    if rows:
+        L += _table(["dataset", "method", f"R@{k}", f"R@{k} gain vs single", "groups", "buildings"], rows) + [""]
+    claims = results.get("claims") or []
+    if claims:
+        if is_smoke(results):
+            L += [f"Claims: {len(claims)} declared, no verdicts (a smoke run).", ""]
+        else:
+            counts = dict.fromkeys(c["verdict"] or "n/a" for c in claims)
+            L += ["Claims (declared endpoints): " + "; ".join(
+                f"{v} {sum(1 for c in claims if (c['verdict'] or 'n/a') == v)}" for v in counts) + ".", ""]
+    return "\n".join(_wrap(L)).rstrip("\n") + "\n"
+
+
+def _label(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+def study_summary(results: Mapping[str, Any]) -> str:
+    """The full results block of a study (docs/results.md): regime, datasets, methods, claims, positive
+    control and gates, from the same records as the report (``covpr bench rebuild DIR --readme FILE``
+    writes it where FILE holds its markers; a test checks it)."""
     k = results["ks"][0]
     reg = (results.get("regime") or {}).get("text", "regime not recorded")
     L = [f"Regime of every table below: {reg}; {len(results['seeds'])} seeds; {results['statistics']['interval']}.",
@@ -137,7 +250,7 @@ def readme_summary(results: Mapping[str, Any]) -> str:
         mdg = (d.get("detectable_gain") or {}).get(f"@{k}")
         rows.append([f"`{role}`", str(d["n"]), str(d.get("buildings", "?")),
                      "buildings" if d.get("scheme") == "buildings" else "groups (too few buildings)",
-                     fmt(d["single_recall"][f"@{k}"]), "n/a" if mdg is None else f"{100 * mdg:.1f} points"])
+                     fmt(d["single_recall"][f"@{k}"]), detectable_text(mdg)])
     L += _table(["dataset", "test groups", "buildings", "resampled", f"single R@{k}",
                  f"R@{k} gain detectable (80% power)"], rows) + [""]
     if results.get("methods"):
@@ -160,17 +273,43 @@ def readme_summary(results: Mapping[str, Any]) -> str:
               f"bin, gain from {g['far_m']:g} m on within +-{100 * g['margin']:g} point, not below SRF where the "
               "view is shared nor on `gibson_like`):", ""]
         L += gate_tables(results)
-    return "\n".join(L).rstrip("\n") + "\n"
+    return "\n".join(_wrap(L)).rstrip("\n") + "\n"
 
 
-def replace_readme_block(text: str, folder: str, block: str) -> str:
-    """``text`` with the results block of ``folder`` replaced by ``block`` (the markers must be there)."""
-    begin = README_BEGIN.format(folder=folder)
+def replace_readme_block(text: str, folder: str, block: str, marker: str = README_BEGIN) -> str:
+    """``text`` with the results block of ``folder`` replaced by ``block`` (the markers must be there;
+    ``marker``: :data:`README_BEGIN` for the compact block, :data:`FULL_BEGIN` for the full one)."""
+    begin = marker.format(folder=folder)
     i = text.find(begin)
     j = text.find(README_END, max(i, 0))
     if i < 0 or j < i:
         raise ValueError(f"no results block for {folder}: add the lines {begin!r} and {README_END!r}")
     return text[: i + len(begin)] + "\n" + block + text[j:]
+
+
+def check_results_blocks(text: str, folder: str) -> None:
+    """ValueError unless ``text`` holds a results block of ``folder`` (compact or full), each whole, once."""
+    found = False
+    for marker in (README_BEGIN, FULL_BEGIN):
+        begin = marker.format(folder=folder)
+        if text.count(begin) > 1:
+            raise ValueError(f"the block {begin!r} is there {text.count(begin)} times; keep one")
+        if begin in text:
+            replace_readme_block(text, folder, "", marker)
+            found = True
+    if not found:
+        raise ValueError(f"no results block for {folder}: add the lines {README_BEGIN.format(folder=folder)!r} "
+                         f"(or the full block's {FULL_BEGIN.format(folder=folder)!r}) and {README_END!r}")
+
+
+def replace_results_blocks(text: str, folder: str, results: Mapping[str, Any]) -> str:
+    """``text`` with every generated block of ``folder`` rewritten: the compact one (:func:`readme_summary`)
+    and the full one (:func:`study_summary`), whichever it holds (at least one)."""
+    check_results_blocks(text, folder)
+    for marker, make in ((README_BEGIN, readme_summary), (FULL_BEGIN, study_summary)):
+        if marker.format(folder=folder) in text:
+            text = replace_readme_block(text, folder, make(results), marker)
+    return text
 
 
 def render_report(results: Mapping[str, Any]) -> str:
@@ -200,7 +339,7 @@ def render_report(results: Mapping[str, Any]) -> str:
           "(paired, at the observed discordance of SRF and single). Buildings are the unit the intervals "
           "resample; with fewer than 5 the groups are resampled as if independent and the between-building "
           "variance is not in the interval.", ""]
-    rows = []
+    rows, mix = [], []
     for role, d in results["datasets"].items():
         sr = d["single_recall"][f"@{k}"]
         mdg = d.get("detectable_gain", {})
@@ -208,15 +347,16 @@ def render_report(results: Mapping[str, Any]) -> str:
                      "buildings" if d.get("scheme") == "buildings" else "groups",
                      str(d["counts"].get("test", {}).get("database", "?")),
                      fmt(sr), f"{d['chance_recall@1']:.3f}" if d.get("chance_recall@1") is not None else "n/a",
-                     f"{mdg.get(f'@{k}', math.nan) * 100:.1f} pts" if mdg.get(f"@{k}") is not None else "n/a",
-                     _pct(d.get("near_wall_frac")), _pct(d.get("occluder_frac")), _pct(d.get("light_changed_frac")),
-                     _pct(d.get("moved_frac")), f"{d['mean_overlap']:.2f}" if d.get("mean_overlap") is not None else "n/a",
-                     hardness_label(sr["mean"])])
+                     detectable_text(mdg.get(f"@{k}")), hardness_label(sr["mean"])])
+        mix.append([f"`{role}`", _pct(d.get("near_wall_frac")), _pct(d.get("occluder_frac")),
+                    _pct(d.get("light_changed_frac")), _pct(d.get("moved_frac")),
+                    f"{d['mean_overlap']:.2f}" if d.get("mean_overlap") is not None else "n/a"])
     L += _table(["dataset", "test groups", "buildings", "resampled", "database", f"single R@{k}", "chance R@1",
-                 f"R@{k} gain detectable (80% power)", "ego faces near wall", "occluded", "light changed", "moved",
-                 "overlap", "difficulty"], rows)
-    L += ["", "chance R@1: expected recall@1 of a random database image; ego faces near wall: the ego view's median "
-              "depth is under 1 m; overlap: mean fraction of the ego's view a collaborator also sees.", ""]
+                 f"R@{k} gain detectable (80% power)", "difficulty"], rows)
+    L += ["", "chance R@1: expected recall@1 of a random database image. What the test groups hold:", ""]
+    L += _table(["dataset", "ego faces near wall", "occluded", "light changed", "moved", "overlap"], mix)
+    L += ["", "ego faces near wall: the ego view's median depth is under 1 m; overlap: mean fraction of the ego's "
+              "view a collaborator also sees.", ""]
     td = results.get("training_data") or {}
     if td:
         L += ["Training-only datasets: " + "; ".join(
@@ -274,12 +414,13 @@ def render_report(results: Mapping[str, Any]) -> str:
     cx = results.get("cross_evaluation") or {}
     if cx:
         L += [f"## Cross-evaluation (trained model x evaluation method, R@{k}, main dataset)", "",
-              "Rows: the model; columns: how it is evaluated. `none` with `srf` is the single-agent model used "
-              "with fusion; `srf` with `single` is the fusion model used alone.", ""]
+              "Columns: the trained model; rows: how it is evaluated. `none` with `srf` is the single-agent model "
+              "used with fusion; `srf` with `single` is the fusion model used alone.", ""]
         methods = list(dict.fromkeys(m for row in cx.values() for m in row))
-        L += _table(["trained"] + methods,
-                    [[f"`{t}`"] + [fmt(cx[t][m][f"recall@{k}"]) if m in cx[t] else "-" for m in methods]
-                     for t in cx]) + [""]
+        for part in _chunks(list(cx), 6):  # at most 7 columns: a row per method, a column per model
+            L += _table(["evaluated as"] + [f"trained `{t}`" for t in part],
+                        [[f"`{m}`"] + [fmt(cx[t][m][f"recall@{k}"]) if m in cx[t] else "-" for t in part]
+                         for m in methods]) + [""]
 
     d = results.get("distance_sweep")
     if d and d.get("values"):
@@ -334,9 +475,9 @@ def render_report(results: Mapping[str, Any]) -> str:
             n_full = first["recall"][f"@{k}"][0]["n"]
             L += [f"The {n_full} largest groups with only their first n collaborators used (the same groups for "
                   "every n; n = 0 is the model alone):", ""]
-            L += _table(["collaborators used"] + [f"{m} R@{k}" for m in nest],
-                        [[str(v)] + [fmt(nest[m]["recall"][f"@{k}"][i]) for m in nest]
-                         for i, v in enumerate(first["values"])]) + [""]
+            for part in _chunks(list(enumerate(first["values"])), 6):
+                L += _table(["method"] + [f"{v} used, R@{k}" for _, v in part],
+                            [[f"`{m}`"] + [fmt(nest[m]["recall"][f"@{k}"][i]) for i, _ in part] for m in nest]) + [""]
         L += _img(results, "team_size", "recall against team size")
 
     L += _gated_section(results, k)
@@ -365,9 +506,9 @@ def render_report(results: Mapping[str, Any]) -> str:
               "Query-time fusion on every epoch checkpoint of the single-agent model: its single-agent recall and "
               "each method's gain over it on the same checkpoint (one training run per seed).", ""]
         for role, c in qc.items():
-            rows = [[str(e), fmt(c["single_recall"][i])] + [fmt(c["gain"][m][i], signed=True, p=True) for m in c["gain"]]
-                    for i, e in enumerate(c["epochs"])]
-            L += _table(["epoch", f"single R@{c['k']}"] + [f"gain {m}" for m in c["gain"]], rows)
+            rows = [[str(e), fmt(c["single_recall"][i]), f"`{m}`", fmt(c["gain"][m][i], signed=True, p=True)]
+                    for i, e in enumerate(c["epochs"]) for m in c["gain"]]
+            L += _table(["epoch", f"single R@{c['k']}", "method", f"R@{c['k']} gain vs single"], rows)
             L += ["", f"{scope(results, role)}; p_adj: adjusted over the {c['family']['size']} epochs of each method.",
                   ""]
             L += _img(results, f"quality_curve_{role}", f"gain against single-agent recall, {role}")
@@ -396,9 +537,10 @@ def render_report(results: Mapping[str, Any]) -> str:
               "full descriptor; fusion runs on the decompressed descriptors; PCA with whitening is fit on the "
               "training database of the main dataset).", ""]
         codes = comp["codes"]
-        L += _table(["code", "bytes"] + [f"{m} R@{k}" for m in comp["recall"]] + [f"{m} gain" for m in comp["gain"]],
-                    [[f"`{c_}`", str(comp["bytes"][c_])] + [fmt(comp["recall"][m].get(c_)) for m in comp["recall"]]
-                     + [fmt(comp["gain"][m].get(c_), signed=True, p=True) for m in comp["gain"]] for c_ in codes]) + [""]
+        ms = list(dict.fromkeys([*comp["recall"], *comp["gain"]]))
+        L += _table(["code", "bytes", "method", f"R@{k}", f"R@{k} gain vs single"],
+                    [[f"`{c_}`", str(comp["bytes"][c_]), f"`{m}`", fmt((comp["recall"].get(m) or {}).get(c_)),
+                      fmt((comp["gain"].get(m) or {}).get(c_), signed=True, p=True)] for c_ in codes for m in ms]) + [""]
         for code, why in (comp.get("not_evaluated") or {}).items():
             L += [f"`{code}` was not evaluated: {why}.", ""]
         lk = comp.get("link")
@@ -425,8 +567,14 @@ def render_report(results: Mapping[str, Any]) -> str:
                     results.get("endpoints_declared") else
                     "This study ran before endpoints were declared in presets: its endpoints are the code's defaults "
                     "(covpr.study.preset.DEFAULT_ENDPOINTS), fixed before this rebuild but not before the run")
-        L += ["## The paper's claims on our data", "",
-              f"Regime: {claims[0]['regime']}. {declared}; the verdict applies one rule: {st['verdict']}.", ""]
+        L += ["## The paper's claims on our data", ""]
+        if is_smoke(results):
+            L += ["**A smoke run**: every stage ran at toy size (a few groups from one or two buildings) to show "
+                  "that it works, so no claim is decided here and the table gives no verdicts; the measured numbers "
+                  "are printed only to show that the endpoints are computed. A study that decides them: the `cpu` "
+                  "or `indoor` preset (docs/bench.md).", ""]
+        else:
+            L += [f"Regime: {claims[0]['regime']}. {declared}; the verdict applies one rule: {st['verdict']}.", ""]
         L += [claims_table(results)]
 
     if results.get("plots", {}).get("qualitative"):
@@ -456,7 +604,7 @@ def render_report(results: Mapping[str, Any]) -> str:
                  for n, s_ in results["stages"].items()]) + [""]
     L += ["Dataset spec sha256: " + ", ".join(f"`{r}` {d['spec_sha256'][:12]}" for r, d in results["datasets"].items()),
           ""]
-    return "\n".join(L) + "\n"
+    return "\n".join(_wrap(L)) + "\n"
 
 
 GATE_TARGETS = (("no_decided_loss", "no decided loss (sweep, heading)"),
@@ -507,9 +655,11 @@ def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
     by = next((r["fused_by_distance"] for r in g["methods"].values() if r.get("fused_by_distance")), None)
     if by:
         L += ["How often each gate fuses, per sweep distance bin (share of groups, 95% intervals):", ""]
-        L += _table(["gate"] + [f"{v} m" for v in by["values"]],
-                    [[f"`{m}`"] + [fmt(x) for x in r["fused_by_distance"]["rate"]]
-                     for m, r in g["methods"].items() if r.get("fused_by_distance")]) + [""]
+        fusing = [m for m, r in g["methods"].items() if r.get("fused_by_distance")]
+        for part in _chunks(fusing, 6):
+            L += _table(["distance"] + [f"`{m}`" for m in part],
+                        [[f"{v} m"] + [fmt(g["methods"][m]["fused_by_distance"]["rate"][i]) for m in part]
+                         for i, v in enumerate(by["values"])]) + [""]
         L += _img(results, "gate_fusion_rate", "how often each gate fuses, against distance")
     sent = results.get("gate_messages")
     if sent:
@@ -517,6 +667,11 @@ def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
               f"sweep's groups, {v['mean_bytes']:.0f} of {v['full_bytes']} bytes per collaborator and query on "
               "average." for m, v in sent.items()] + [""]
     return L
+
+
+def _chunks(items: Sequence[Any], n: int) -> list[Sequence[Any]]:
+    """``items`` in runs of at most ``n`` (tables wider than that are split into several)."""
+    return [items[i: i + n] for i in range(0, len(items), n)] or [items]
 
 
 def _slope(e: Mapping[str, Any] | None) -> str:
@@ -597,11 +752,11 @@ def make_plots(out: Path, doc: dict[str, Any]) -> None:
                                  title="how often each gate fuses, sweep (95% intervals)")
         P["gate_fusion_rate"] = f"{PLOTS_DIR}/gate_fusion_rate.png"
     for role, qc in (doc.get("quality_curve") or {}).items():
-        x = [r["mean"] for r in qc["single_recall"]]
-        series = {m: tuple(a[:, None] for a in trio(v)) for m, v in qc["gain"].items()}
-        plots.recall_vs_distance(series, x, ks[:1], pdir / f"quality_curve_{role}.png",
-                                 xlabel="single-agent recall@1 of the checkpoint", ylabel="gain",
-                                 title=f"{role}: gain of query-time fusion against descriptor quality (95% intervals)")
+        x = [np.nan if r["mean"] is None else r["mean"] for r in qc["single_recall"]]
+        plots.gain_vs_quality({m: trio(v) for m, v in qc["gain"].items()}, x, qc["epochs"],
+                              pdir / f"quality_curve_{role}.png", k=qc.get("k", ks[0]),
+                              xlabel=f"single-agent recall@{qc.get('k', ks[0])} of the checkpoint",
+                              title=f"{role}: gain of query-time fusion against descriptor quality (95% intervals)")
         P[f"quality_curve_{role}"] = f"{PLOTS_DIR}/quality_curve_{role}.png"
     c = doc.get("compression")
     if c and c.get("recall"):
