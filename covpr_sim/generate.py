@@ -345,7 +345,9 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, resume: bool, mesh_bas
     results: dict[str, dict] = {}
     db_of: dict[str, list[dict]] = {}
     per_scene: dict[str, list[Unit]] = {}
-    bar = tqdm(total=len(scenes), desc="units", disable=not progress, unit="unit", leave=False)
+    # The render units of a scene are known only once its scene unit has run, so the bar shows a count and
+    # no total (no percentage) until every scene's units are known: a growing total made the percentage fall.
+    bar = tqdm(total=None, desc="units", disable=not progress, unit="unit", leave=False)
 
     def follow_ups(u: Unit, r: dict) -> list[Unit]:
         """A finished (or resumed) scene unit yields its render units; render units yield nothing."""
@@ -353,8 +355,9 @@ def _generate(spec: DatasetSpec, out: Path, workers: int, resume: bool, mesh_bas
             return []
         db_of[u.scene_id] = r["database"]
         per_scene[u.scene_id] = render_units(spec, u, len(r["database"]))
-        bar.total += len(per_scene[u.scene_id])
-        bar.refresh()
+        if len(per_scene) == len(scenes):
+            bar.total = len(scenes) + sum(len(v) for v in per_scene.values())
+            bar.refresh()
         return per_scene[u.scene_id]
 
     def cached(u: Unit) -> dict | None:
