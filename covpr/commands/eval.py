@@ -10,7 +10,7 @@ from ._common import check_device, output_folder, parse_methods
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="recall@K of every method on one split -> metrics.json")
-    p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train")
+    p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train, or covpr-indoor (the shipped model, docs/covpr_indoor.md)")
     p.add_argument("--data", required=True, help="dataset folder (with manifest.json)")
     p.add_argument("--methods", default=",".join(DEFAULT_EVAL_METHODS), help=f"comma-separated: {', '.join(EVAL_METHODS)}")
     p.add_argument("--out", required=True, help="folder for metrics.json, metrics.md, per_query.jsonl")

@@ -11,7 +11,7 @@ from ._common import check_device, output_folder, parse_methods
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep", help="recall and gain per inter-robot distance bin -> sweep.json + heatmap")
-    p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train")
+    p.add_argument("--checkpoint", required=True, help="a .pt file written by covpr train, or covpr-indoor (the shipped model, docs/covpr_indoor.md)")
     p.add_argument("--data", required=True, help="dataset folder whose groups carry condition.distance_bin_m "
                    "(e.g. generated from datasets/sweep.toml); else bins are the rounded distances")
     p.add_argument("--out", required=True, help="folder for sweep.json, sweep.md, gain_heatmap.png, metrics.json")

@@ -153,6 +153,9 @@ def _load_state_file(path: str, what: str) -> Mapping[str, torch.Tensor]:
     except Exception as e:
         raise UsageError(f"{what}: cannot read {path!r} ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
                          ) from None
+    if isinstance(state, Mapping) and state.get("kind") == "covpr-checkpoint" and isinstance(state.get("model"), Mapping):
+        # a whole covpr model (the shipped covpr-indoor v2, or any run's checkpoint): its backbone
+        state = {k[len("backbone."):]: v for k, v in state["model"].items() if k.startswith("backbone.")}
     for key in ("state_dict", "backbone"):
         if isinstance(state, Mapping) and key in state:
             if not isinstance(state[key], Mapping):
@@ -205,6 +208,20 @@ def _indoor_state() -> Mapping[str, torch.Tensor]:
                          "(a corrupt or replaced file); restore it from the repository")
     state = _load_state_file(INDOOR_FILE, what)
     return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+
+def indoor_checkpoint_path() -> str:
+    """The shipped whole model's file (``covpr eval --checkpoint covpr-indoor``), after its sha256 matched
+    :data:`INDOOR_SHA256`; a UsageError otherwise."""
+    what = f"--checkpoint {INDOOR_WEIGHTS}"
+    if INDOOR_SHA256 is None or not os.path.isfile(INDOOR_FILE):
+        raise UsageError(f"{what}: the shipped model is not in this checkout ({INDOOR_FILE}); build it with "
+                         "scripts/pretrain_indoor.py")
+    digest = _sha256(INDOOR_FILE)
+    if digest != INDOOR_SHA256:
+        raise UsageError(f"{what}: {INDOOR_FILE} has sha256 {digest[:16]}..., expected {INDOOR_SHA256[:16]}... "
+                         "(a corrupt or replaced file); restore it from the repository")
+    return INDOOR_FILE
 
 
 def load_backbone_weights(net: ResNet18, weights: str) -> None:

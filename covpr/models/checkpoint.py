@@ -89,7 +89,12 @@ def _check_train_state(path: Path, st: Any) -> dict[str, Any]:
 
 
 def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
-    """Read and check a checkpoint; any problem is a CheckpointError naming the file and the field."""
+    """Read and check a checkpoint; any problem is a CheckpointError naming the file and the field.
+    ``"covpr-indoor"`` names the shipped whole model (hash-checked, docs/covpr_indoor.md)."""
+    from .backbone import INDOOR_WEIGHTS, indoor_checkpoint_path
+
+    if str(path) == INDOOR_WEIGHTS and not Path(path).exists():
+        path = indoor_checkpoint_path()
     path = Path(path)
     if not path.is_file():
         from covpr_sim.errors import why_missing

@@ -293,6 +293,7 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, t.lr_step_epochs, t.lr_gamma)
         self.hardest = np.full((len(self.targets), t.num_negatives), -1, np.int64)
         self.epoch = 0
+        self.cpu_mark = time.process_time()  # an epoch's record carries the CPU seconds (all threads) since
         self.best_recall = -1.0
         self.best_epoch = -1
         self.history: list[dict[str, Any]] = []
@@ -631,7 +632,9 @@ class Trainer:
         rec = {"event": "epoch", "loss": float(np.mean(losses)) if losses else 0.0,
                "violating_frac": float(np.mean(viol)) if viol else 0.0, "lr": lr, **self._val_recalls(r1),
                "images": n_img, "seconds": elapsed, "images_per_s": n_img / max(elapsed, 1e-9),
-               "cache_seconds": cache_time, "step_seconds": train_time}
+               "cache_seconds": cache_time, "step_seconds": train_time,
+               "cpu_seconds": time.process_time() - self.cpu_mark}
+        self.cpu_mark = time.process_time()
         self.history.append(rec)
         self._log(rec)
         if not self.dist.is_main:
