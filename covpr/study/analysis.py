@@ -41,7 +41,7 @@ from ..evaluation.stats import (
     verdict,
 )
 from .estimates import clean, est, overlap_bin
-from .gates import gated_results
+from .gates import fusion_targets, gated_results
 from .layout import CURVE_TRAINED
 from .per_query import Study
 from .preset import DEFAULT_ENDPOINTS, HEADLINE_MODEL, Endpoint
@@ -276,6 +276,9 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
                                                                                      "team_size")})
     if gated:
         doc["gated"] = gated
+    targets = fusion_targets(study, rss)
+    if targets:
+        doc["fusion_targets"] = targets
     why = {d: _why(study, rss[d], d, adjustment) for d in ("gibson_like", "sweep") if d in doc["datasets"]}
     why = {d: w for d, w in why.items() if w}
     if why:

@@ -31,11 +31,20 @@ from typing import Any
 import numpy as np
 
 from ..config import GATED_METHODS
-from ..evaluation.stats import Resample, gain_estimate, noninferiority, recall_estimate
+from ..evaluation.stats import Resample, gain_estimate, noninferiority, ratio_interval, recall_estimate
 from .estimates import clean, est, overlap_bin
 from .per_query import Study
 from .preset import GATE_MODEL
 
+RULE = "srf-confidence"
+"""The fusion rule beyond the paper (:mod:`covpr.evaluation.gates`): its targets are :func:`fusion_targets`."""
+CONTROL_SHARE = 0.8
+"""Target: the rule keeps at least this share of average pooling's positive-control gain."""
+NEAR_MARGIN = 0.02
+"""Target: in the sweep's nearest bin the rule is within this much (recall fraction) of SRF's recall."""
+TRADE_OFF = ("avg", "reorder", "srf", "srf-cluster", "srf-tau", "srf-range", "srf-consistent", "srf-learned-gate",
+             RULE)
+"""The query-time methods whose trade-offs :func:`fusion_targets` tabulates, each on :data:`GATE_MODEL`."""
 FAR_M = 3.0
 """Sweep bins from this distance on (metres) are where the collaborator rarely shares the ego's view."""
 MARGIN = 0.01
@@ -136,3 +145,62 @@ def _targets(r: Mapping[str, Any]) -> dict[str, bool | None]:
             "near_not_below_srf": noninferior(r.get("near_noninferior_to_srf")),
             "shared_not_below_srf": not_worse(r.get("shared_vs_srf")),
             "gibson_not_below_srf": noninferior(r.get("gibson_noninferior_to_srf"))}
+
+
+def fusion_targets(study: Study, rss: Mapping[str, Resample]) -> dict[str, Any] | None:
+    """The fusion rule's targets, and the same four numbers for every query-time method of
+    :data:`TRADE_OFF` on :data:`GATE_MODEL` (``results.json`` key ``fusion_targets``), at the first K:
+
+    - ``control_share``: the method's positive-control gain (ego degraded) over average pooling's, with its
+      bootstrap interval (target: at least :data:`CONTROL_SHARE`; ``decided`` when the interval's lower end is);
+    - ``far``: non-inferior to single-agent from :data:`FAR_M` on, pooled over the bins (margin :data:`MARGIN`);
+    - ``gibson_vs_srf``: non-inferior to SRF on ``gibson_like`` (margin :data:`MARGIN`);
+    - ``near_vs_srf``: non-inferior to SRF in the sweep's nearest bin (margin :data:`NEAR_MARGIN`).
+
+    SRF is SRF at query time on the same model. A target is met (True) only when decided, missed (False)
+    otherwise, None when not measured. None when the study evaluated no method of :data:`TRADE_OFF`."""
+    k = study.ks[0]
+    m0 = GATE_MODEL
+    out: dict[str, Any] = {"k": k, "model": m0, "rule": RULE, "control_share": CONTROL_SHARE, "margin": MARGIN,
+                           "near_margin": NEAR_MARGIN, "far_m": FAR_M, "methods": {}}
+    for m in TRADE_OFF:
+        if not any(study.has(d, m0, m) for d in ("control", "sweep", "gibson_like")):
+            continue
+        r: dict[str, Any] = {}
+        if "control" in rss and study.has("control", m0, m) and study.has("control", m0, "avg"):
+            rs = rss["control"]
+            deg = np.array([bool(v) for v in study.column("control", "ego_degraded")])
+            if deg.any():
+                s0 = study.get("control", m0, "single", k)[:, deg]
+                hm, ha = study.get("control", m0, m, k)[:, deg], study.get("control", m0, "avg", k)[:, deg]
+                sub = Resample.draw(len(study.seeds), np.asarray(study.buildings("control"))[deg],
+                                    rs.num_resamples, rng=rs.seed)
+                share, ci = ratio_interval(hm - s0, ha - s0, sub)
+                r["control_gain"] = est(gain_estimate(hm, s0, sub))
+                r["control_avg_gain"] = est(gain_estimate(ha, s0, sub))
+                r["control_share"] = {"mean": _r(share), "ci95": [_r(ci[0]), _r(ci[1])],
+                                      "decided": bool(np.isfinite(ci[0]) and ci[0] >= CONTROL_SHARE)}
+        if "sweep" in rss and study.has("sweep", m0, m) and study.has("sweep", m0, "srf"):
+            rs = rss["sweep"]
+            dist = np.array([np.nan if b is None else float(b) for b in study.column("sweep", "distance_bin_m")])
+            single, h = study.get("sweep", m0, "single", k), study.get("sweep", m0, m, k)
+            if np.isfinite(dist).any():
+                r["far"] = noninferiority(h, single, rs, MARGIN, dist >= FAR_M).to_dict()
+                near = dist == np.nanmin(dist)
+                r["near_bin_m"] = float(np.nanmin(dist))
+                r["near_vs_srf"] = noninferiority(h, study.get("sweep", m0, "srf", k), rs, NEAR_MARGIN, near).to_dict()
+        if "gibson_like" in rss and study.has("gibson_like", m0, m) and study.has("gibson_like", m0, "srf"):
+            r["gibson_vs_srf"] = noninferiority(study.get("gibson_like", m0, m, k),
+                                                study.get("gibson_like", m0, "srf", k), rss["gibson_like"],
+                                                MARGIN).to_dict()
+        share = r.get("control_share")
+        r["targets"] = {"control_share": None if share is None or share["mean"] is None else
+                        bool(share["mean"] >= CONTROL_SHARE and share["decided"]),
+                        **{key: None if key not in r else r[key]["decided"] == 1
+                           for key in ("far", "gibson_vs_srf", "near_vs_srf")}}
+        out["methods"][m] = r
+    return out if out["methods"] else None
+
+
+def _r(v: float) -> float | None:
+    return None if v is None or not np.isfinite(v) else round(float(v), 6)
