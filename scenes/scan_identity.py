@@ -104,10 +104,10 @@ def scan_identity(sources, up_axis: str = "auto") -> ScanIdentity:
 
 def jaccard(a: UprightSketch, b: UprightSketch) -> float:
     """Bottom-k estimate of the Jaccard similarity of the two cell sets (exact when both are small)."""
-    k = min(SKETCH_SIZE, len(np.union1d(a.sketch, b.sketch)))
+    union = np.union1d(a.sketch, b.sketch)[:SKETCH_SIZE]  # the k smallest hashes of the union of the two sets
+    k = len(union)
     if k == 0:
         return 0.0
-    union = np.union1d(a.sketch, b.sketch)[:k]
     both = np.isin(union, a.sketch, assume_unique=True) & np.isin(union, b.sketch, assume_unique=True)
     return float(both.sum()) / k
 
@@ -132,12 +132,12 @@ def first_same_building(ids: list[ScanIdentity], groups: list[str]) -> tuple[int
     if len(owner) == 0:
         return None
     ext = np.stack([u.extent_m for s in ids for u in s.uprights])  # (U, 3)
-    near = np.all(np.abs(ext[:, None, :] - ext[None, :, :]) <= EXTENT_TOLERANCE_M, axis=2)  # (U, U)
     label = np.array([groups[i] for i in owner])
-    near &= (owner[:, None] < owner[None, :]) & (label[:, None] != label[None, :])
-    pairs = sorted({(int(owner[a]), int(owner[b])) for a, b in zip(*np.nonzero(near), strict=True)},
-                   key=lambda p: (p[1], p[0]))
-    for i, j in pairs:
+    pairs: set[tuple[int, int]] = set()
+    for a in range(len(owner)):  # one row at a time: U x 3 memory, not U x U x 3
+        near = np.all(np.abs(ext - ext[a]) <= EXTENT_TOLERANCE_M, axis=1) & (owner > owner[a]) & (label != label[a])
+        pairs.update((int(owner[a]), int(owner[b])) for b in np.flatnonzero(near))
+    for i, j in sorted(pairs, key=lambda p: (p[1], p[0])):
         share = same_building(ids[i], ids[j])
         if share >= SAME_BUILDING_JACCARD:
             return i, j, share

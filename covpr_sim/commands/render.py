@@ -50,8 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "default: the rule in docs/scenes.md)")
     p.add_argument("--max-step", type=float, default=None,
                    help="scans: largest step joining floor regions, metres (scenes.max_step_m; default 0.25)")
-    p.add_argument("--light-intensity", type=float, default=4.0,
-                   help="intensity of the default ceiling lights added to interiors (0 = ambient and fill light)")
+    p.add_argument("--light-intensity", type=float, default=None,
+                   help="intensity of the default ceiling lights added to interiors (default 4, as in dataset specs; "
+                   "0 = ambient and fill light)")
     p.add_argument("--single-sided", action="store_true", help="cull back faces (datasets draw scans double-sided)")
     p.add_argument("--double-sided", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for scripts
     p.set_defaults(run=run)
@@ -71,16 +72,21 @@ def run(args: argparse.Namespace) -> int:
     max_step = MAX_STEP_M if args.max_step is None else args.max_step
     if not 0 <= max_step <= 1:
         raise UsageError(f"--max-step: expected metres in 0..1, got {args.max_step}")
+    intensity = 4.0 if args.light_intensity is None else args.light_intensity
+    if not 0 <= intensity <= 100:
+        raise UsageError(f"--light-intensity: expected 0..100, got {args.light_intensity}")
     frame = None
     if args.scene_json is not None:
-        if args.storey is not None or args.max_step is not None or args.up_axis != "auto":
-            raise UsageError("--scene-json: gives the frame itself; drop --storey, --max-step and --up-axis")
+        if args.storey is not None or args.max_step is not None or args.up_axis != "auto" \
+                or args.light_intensity is not None:
+            raise UsageError("--scene-json: gives the frame and the lights itself; drop --storey, --max-step, "
+                             "--up-axis and --light-intensity")
         try:
             text = Path(args.scene_json).read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:
             raise UsageError(f"--scene-json: cannot read {args.scene_json!r} ({e.strerror or e})") from None
         frame = read_scan_frame(text, f"--scene-json {args.scene_json!r}")
-    view = read_scene(args.mesh, up_axis=args.up_axis, light_intensity=args.light_intensity, max_step_m=max_step,
+    view = read_scene(args.mesh, up_axis=args.up_axis, light_intensity=intensity, max_step_m=max_step,
                       storey=args.storey, frame=frame)
 
     from ..render.renderer import Renderer, point_lights
