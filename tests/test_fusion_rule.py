@@ -224,3 +224,57 @@ def test_calibration_weights_near_collaborators_zeroes_far_ones_and_never_uses_t
     frac = [r.fused for r in res.per_query if r.method == RULE]
     assert all(0 <= f <= 1 for f in frac)
     np.testing.assert_allclose(frac, fused_fraction(res.keep[RULE], test.valid[:, 1:]), atol=1e-6)  # 6 decimals
+
+
+# --- the targets, from per-query files ----------------------------------------------------------------------
+
+
+def _targets_study(folder):
+    """Per-query files of a study (2 seeds) where, on the single-agent model, averaging gains +0.6 on the
+    positive control and loses 30% of the far sweep hits, SRF gains +0.2 on the control and +0.25 near,
+    and srf-confidence is averaging near (and on the control) and single far."""
+    from covpr.study.per_query import GroupInfo, write_jsonl_gz
+
+    rng = np.random.default_rng(12)
+    bins = (1, 2, 3, 5, 8)
+    groups = {"control": [GroupInfo(f"c_{b}_{i}", f"test_{b}", 2, 0.8, ego_degraded=True)
+                          for b in range(12) for i in range(12)],
+              "sweep": [GroupInfo(f"s_{b}_{i}", f"test_{b}", 2, float(bins[i % 5]), float(bins[i % 5]))
+                        for b in range(10) for i in range(30)],
+              "gibson_like": [GroupInfo(f"g_{b}_{i}", f"test_{b}", 2, 0.8) for b in range(12) for i in range(20)]}
+    folder.mkdir(parents=True)
+    for d, gs in groups.items():
+        write_jsonl_gz(folder / f"groups_{d}.jsonl.gz", [g.__dict__ for g in gs])
+    for s in (0, 1):
+        rows = []
+        for d, gs in groups.items():
+            q = len(gs)
+            single = rng.random(q) < (0.2 if d == "control" else 0.6)
+            near = np.array([(g.distance_bin_m or 0.8) <= 1.5 for g in gs])
+            far = np.array([(g.distance_bin_m or 0.8) >= 3 for g in gs])
+            win = rng.random(q) < np.where(d == "control", 0.75, np.where(near, 0.5, 0.0))
+            avg = (single | win) & ~(far & (rng.random(q) < 0.3))
+            srf = single | (win & (rng.random(q) < 0.4 if d == "control" else win))
+            rule = np.where(far, single, single | win)
+            for m, h in (("single", single), ("avg", avg), ("srf", srf), (RULE, rule)):
+                rows += [{"dataset": d, "seed": s, "trained": "none", "method": m, "group": g.group,
+                          **{f"hit@{k}": int(x) for k in (1, 5, 10)}} for g, x in zip(gs, h, strict=True)]
+        rows.sort(key=lambda r: (r["dataset"], r["trained"], r["method"], r["group"]))
+        write_jsonl_gz(folder / f"hits_s{s}.jsonl.gz", rows)
+    return folder
+
+
+def test_fusion_targets_from_per_query_files(tmp_path):
+    from covpr.study.analysis import resample_for
+    from covpr.study.gates import CONTROL_SHARE, fusion_targets
+    from covpr.study.per_query import Study
+
+    study = Study.load(_targets_study(tmp_path / "pq"), (1, 5, 10))
+    rss = {d: resample_for(study, d, 500) for d in study.groups}
+    doc = fusion_targets(study, rss)
+    rule, avg, srf = (doc["methods"][m] for m in (RULE, "avg", "srf"))
+    assert rule["targets"] == {"control_share": True, "far": True, "gibson_vs_srf": True, "near_vs_srf": True}
+    assert rule["control_share"]["mean"] >= CONTROL_SHARE and rule["far"]["gain"]["mean"] == 0
+    assert avg["targets"]["far"] is False and avg["far"]["decided"] == -1  # averaging loses far away
+    assert srf["targets"]["control_share"] is False and srf["control_share"]["mean"] < 0.6
+    assert doc["model"] == "none" and "srf-tau" not in doc["methods"]  # only what the study evaluated
