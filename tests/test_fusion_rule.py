@@ -278,3 +278,8 @@ def test_fusion_targets_from_per_query_files(tmp_path):
     assert avg["targets"]["far"] is False and avg["far"]["decided"] == -1  # averaging loses far away
     assert srf["targets"]["control_share"] is False and srf["control_share"]["mean"] < 0.6
     assert doc["model"] == "none" and "srf-tau" not in doc["methods"]  # only what the study evaluated
+    from covpr.study.report import fusion_targets_section
+
+    text = "\n".join(fusion_targets_section({"fusion_targets": doc}))
+    assert "## A fusion rule" in text and f"| `{RULE}` | met | met | met | met |" in text
+    assert "| `avg` | met | missed |" in text

@@ -227,9 +227,9 @@ def readme_summary(results: Mapping[str, Any]) -> str:
         if is_smoke(results):
             L += [f"Claims: {len(claims)} declared, no verdicts (a smoke run).", ""]
         else:
-            counts = dict.fromkeys(c["verdict"] or "n/a" for c in claims)
-            L += ["Claims (declared endpoints): " + "; ".join(
-                f"{v} {sum(1 for c in claims if (c['verdict'] or 'n/a') == v)}" for v in counts) + ".", ""]
+            verdicts = [c["verdict"] or "n/a" for c in claims]
+            L += [f"Claims, each by its declared endpoint ({len(claims)}): " + ", ".join(
+                f"{verdicts.count(v)} {v}" for v in dict.fromkeys(verdicts)) + ".", ""]
     return "\n".join(_wrap(L)).rstrip("\n") + "\n"
 
 
@@ -481,6 +481,7 @@ def render_report(results: Mapping[str, Any]) -> str:
         L += _img(results, "team_size", "recall against team size")
 
     L += _gated_section(results, k)
+    L += fusion_targets_section(results)
 
     why = results.get("why") or {}
     if why:
@@ -608,10 +609,10 @@ def render_report(results: Mapping[str, Any]) -> str:
 
 
 GATE_TARGETS = (("no_decided_loss", "no decided loss (sweep, heading)"),
-                ("far_within_margin", "far gain within the margin"),
-                ("near_not_below_srf", "nearest bin not below SRF"),
+                ("far_within_margin", "non-inferior far away"),
+                ("near_not_below_srf", "nearest bin non-inferior to SRF"),
                 ("shared_not_below_srf", "shared view not below SRF"),
-                ("gibson_not_below_srf", "gibson_like not below SRF"))
+                ("gibson_not_below_srf", "gibson_like non-inferior to SRF"))
 
 
 def gate_tables(results: Mapping[str, Any]) -> list[str]:
@@ -648,9 +649,11 @@ def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
          f"ego's, `srf-learned-gate` one whose logistic score of that evidence (fit to predict a shared view on "
          f"near and far collaborators) is high enough; each gate's parameter was chosen on a val split, never on test data. Targets at R@{k}: no bin "
          f"of the sweep or of the heading set where the loss against single is decided (after the correction "
-         f"over the bins), a mean gain over the sweep from {far:g} m on within +-{margin * 100:g} point, at least "
-         "SRF's gain where the view is shared (the difference's interval includes 0 or favours the gate), and "
-         "not worse than SRF on `gibson_like`.", ""]
+         f"over the bins); and, as non-inferiority tests (margin {margin * 100:g} point, one-sided 95% "
+         f"building-level bound), no loss against single over the sweep from {far:g} m on pooled over its bins, "
+         "and not below SRF in the nearest bin and on `gibson_like`; at least SRF's gain where the view is "
+         "shared (the difference's interval includes 0 or favours the gate). SRF is SRF at query time on the "
+         "same single-agent model. A claim of absence is met only when its test decides it.", ""]
     L += gate_tables(results)
     by = next((r["fused_by_distance"] for r in g["methods"].values() if r.get("fused_by_distance")), None)
     if by:
@@ -666,6 +669,50 @@ def _gated_section(results: Mapping[str, Any], k: int) -> list[str]:
         L += [f"Messages: `{m}` decides before the collaborator sends; it sends on {_pct(v['sent_share'])} of the "
               f"sweep's groups, {v['mean_bytes']:.0f} of {v['full_bytes']} bytes per collaborator and query on "
               "average." for m, v in sent.items()] + [""]
+    return L
+
+
+FUSION_TARGETS = (("control_share", "control gain >= {share:.0%} of avg's"),
+                  ("far", "non-inferior from {far:g} m on"),
+                  ("gibson_vs_srf", "gibson_like non-inferior to SRF"),
+                  ("near_vs_srf", "nearest bin within {near:g} points of SRF"))
+
+
+def _ni(t: Mapping[str, Any] | None) -> str:
+    """A non-inferiority record: the gain with its interval and the one-sided lower bound."""
+    if not t:
+        return "n/a"
+    return f"{fmt(t['gain'], signed=True)}, bound {_n(t.get('lower_one_sided'), '+.3f')}"
+
+
+def fusion_targets_section(results: Mapping[str, Any]) -> list[str]:
+    """The fusion rule (``srf-confidence``) against its four targets, and every query-time method's numbers
+    on the same model as its trade-off (``fusion_targets``, :func:`covpr.study.gates.fusion_targets`)."""
+    t = results.get("fusion_targets")
+    if not t or not t.get("methods"):
+        return []
+    k, far, near = t["k"], t["far_m"], 100 * t["near_margin"]
+    labels = [(key, lab.format(share=t["control_share"], far=far, near=near)) for key, lab in FUSION_TARGETS]
+    L = ["## A fusion rule that keeps averaging's gain near and loses nothing far", "",
+         f"`{t['rule']}` weights each collaborator by what the robots can know (measured range, both robots' own "
+         "retrieval confidence, the agreement of their top-5 lists), calibrated on val splits; every method here "
+         f"runs at query time on the `{t['model']}` model, at R@{k}. Targets: a positive-control gain at least "
+         f"{t['control_share']:.0%} of averaging's (the interval of the ratio above it), non-inferior to single "
+         f"from {far:g} m on and to SRF on `gibson_like` (margin {100 * t['margin']:g} point), and within "
+         f"{near:g} points of SRF in the sweep's nearest bin (non-inferiority, margin {near:g} points). "
+         "A target is met only when decided; the other methods' rows are their trade-offs.", ""]
+    rows = []
+    for m, r in t["methods"].items():
+        share = r.get("control_share")
+        rows.append([f"`{m}`", fmt(r.get("control_gain"), signed=True),
+                     "n/a" if not share or share["mean"] is None else
+                     f"{share['mean']:.2f} [{_n(share['ci95'][0], '.2f')}, {_n(share['ci95'][1], '.2f')}]",
+                     _ni(r.get("far")), _ni(r.get("gibson_vs_srf")), _ni(r.get("near_vs_srf"))])
+    L += _table(["method", "control gain", "share of avg's", f"minus single from {far:g} m",
+                 "minus SRF, gibson_like", "minus SRF, nearest bin"], rows) + [""]
+    L += _table(["method"] + [lab for _, lab in labels],
+                [[f"`{m}`"] + [{True: "met", False: "missed", None: "n/a"}[r["targets"].get(key)] for key, _ in labels]
+                 for m, r in t["methods"].items()]) + [""]
     return L
 
 
