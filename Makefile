@@ -23,8 +23,10 @@ test-scale: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-# The smoke benchmark: generate tiny datasets, train, evaluate every method, sweeps, report (minutes on
-# 2 cores). Rerunning skips the stages already done; `make demo DEMO_OUT=...` writes elsewhere.
+# The smoke benchmark on the shipped indoor model: generate tiny datasets, one short fine-tune each of the
+# single-robot model and SRF (and of the two controls), evaluate every method, sweeps, report (a few
+# minutes on 2 cores; docs/speed.md). Rerunning skips the stages already done; `make demo DEMO_OUT=...`
+# writes elsewhere. The tools are then in .venv/bin (or `source .venv/bin/activate`).
 demo: $(STAMP)
 	$(VENV)/bin/covpr bench --preset smoke --out $(DEMO_OUT)
 

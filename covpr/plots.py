@@ -159,7 +159,12 @@ def _lines(ax, series: Series, values: Sequence, j: int, ylim: tuple[float, floa
     if any(isinstance(v, str) or isinstance(v, bool) for v in values):
         ax.set_xticks(x, [_label(v) for v in values])
     elif len(values) and all(isinstance(v, int) for v in values):
-        ax.set_xticks(x)  # bins and team sizes are whole numbers
+        if len(values) <= 8:
+            ax.set_xticks(x)  # bins and team sizes are whole numbers
+        else:  # every one of 15 bins labelled ran together ("101112131415") on a 3.6-inch panel
+            from matplotlib.ticker import MaxNLocator
+
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=8, integer=True))
     if ylim is not None:
         ax.set_ylim(*ylim)
     ax.grid(alpha=0.3)

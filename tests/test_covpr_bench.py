@@ -303,9 +303,20 @@ def test_merge_of_one_seed_runs_equals_a_two_seed_run(tmp_path, capsys):
 
 
 def test_smoke_preset_exercises_every_section():
-    """What ``make demo`` runs: the controls, the heading set and the far-training set are all on."""
+    """What ``make demo`` runs: the controls, the heading set and the far-training set are all on, on the
+    shipped model (one short fine-tune each of single and SRF, the controls as short; no training from
+    scratch), and its claims table gives no verdicts (``bench.smoke``)."""
+    from covpr.study.preset import run_specs, training_config
+
     p = load_bench_preset("smoke")
-    assert p.bench.equal_training and p.bench.far_training
+    assert p.bench.equal_training and p.bench.far_training and p.bench.smoke
+    specs = run_specs(p)
+    assert [r.label for r in specs] == ["none", "srf", "none-ft", "srf-far"]
+    for r in specs:
+        cfg = training_config(p, r, 0, "x.pt" if r.init else "")
+        assert cfg.model.weights == "covpr-indoor" and cfg.train.epochs == 1
+        assert cfg.train.max_queries_per_epoch <= 32
+    assert not load_bench_preset("cpu").bench.smoke
     assert p.datasets.heading.enabled and p.datasets.gibson_far.enabled
     cpu = load_bench_preset("cpu")
     assert len(cpu.bench.seeds) >= 3 and cpu.bench.equal_training and cpu.bench.far_training

@@ -56,14 +56,14 @@ def _texts(fig):
     return out
 
 
-def _overlaps(fig, slack: float = 1.0) -> list[str]:
-    """Pairs of text boxes that overlap by more than ``slack`` pixels each way: titles, legends and tick
+def _overlaps(fig, gap: float = 1.0) -> list[str]:
+    """Pairs of text boxes closer than ``gap`` pixels (overlapping or touching): titles, legends and tick
     labels, each with every other (tick labels of one axis with each other too)."""
     bad = []
     for (_, la, a), (_, lb, b) in itertools.combinations(_texts(fig), 2):
         w = min(a.x1, b.x1) - max(a.x0, b.x0)
         h = min(a.y1, b.y1) - max(a.y0, b.y0)
-        if w > slack and h > slack:
+        if w > -gap and h > -gap:
             bad.append(f"{la} overlaps {lb}")
     return bad
 

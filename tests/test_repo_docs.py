@@ -38,7 +38,8 @@ def test_no_reference_to_a_design_file_outside_the_repository():
 
 
 @pytest.mark.parametrize("doc", ["README.md", "CONTRIBUTING.md", "CHANGELOG.md", "docs/architecture.md",
-                                 "docs/speed.md", "docs/scans_walkthrough.md", "docs/scenes.md", "docs/simulator.md"])
+                                 "docs/speed.md", "docs/scans_walkthrough.md", "docs/scenes.md", "docs/simulator.md",
+                                 "docs/results.md", "docs/commands.md"])
 def test_relative_links_resolve(doc):
     text = (REPO / doc).read_text(encoding="utf-8")
     targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text)
@@ -47,12 +48,22 @@ def test_relative_links_resolve(doc):
 
 
 def test_readme_is_a_front_door():
-    """About 200 lines for a newcomer: measurements live in docs/speed.md (current figures, each with its
-    machine and command), corrections of earlier figures in CHANGELOG.md, the path from scans in
-    docs/scans_walkthrough.md."""
+    """Five minutes for a newcomer (issue 33): at most 150 lines, no prose line over 120 characters, no
+    table wider than 8 columns; the two commands and how to reach the CLI after them; one picture; the
+    commands, full results, measurements, scans and corrections live in docs/ and CHANGELOG.md."""
     readme = (REPO / "README.md").read_text(encoding="utf-8")
-    assert len(readme.splitlines()) <= 220, f"README.md has {len(readme.splitlines())} lines"
-    for target in ("(docs/speed.md)", "(CHANGELOG.md)", "(docs/scans_walkthrough.md)", "(docs/reliability.md)"):
+    lines = readme.splitlines()
+    assert len(lines) <= 150, f"README.md has {len(lines)} lines"
+    long = [ln for ln in lines if len(ln) > 120 and not ln.startswith("|")]
+    assert not long, long
+    widest = max((len(ln.strip().strip("|").split("|")) for ln in lines if ln.startswith("|")), default=0)
+    assert widest <= 8, f"a README table has {widest} columns"
+    assert "make demo" in readme and "make test" in readme
+    assert "source .venv/bin/activate" in readme and ".venv/bin/covpr-sim" in readme
+    pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", readme)
+    assert len(pictures) == 1 and (REPO / pictures[0]).is_file(), pictures
+    for target in ("(docs/speed.md)", "(CHANGELOG.md)", "(docs/scans_walkthrough.md)", "(docs/reliability.md)",
+                   "(docs/results.md)", "(docs/commands.md)"):
         assert target in readme, target
     assert not re.search(r"correction|withdrawn|previous README|older README", readme, re.I)
     speed = (REPO / "docs" / "speed.md").read_text(encoding="utf-8")
@@ -80,33 +91,35 @@ def test_every_committed_spec_loads(path):
     load_spec(path)  # strict: an unknown key or a bad value raises, naming it
 
 
-def test_readme_results_blocks_are_generated_from_the_committed_studies():
-    """The README's results tables are the committed studies', by construction: ``covpr bench rebuild DIR
-    --readme README.md`` writes each block, and it must equal what the records give."""
+@pytest.mark.parametrize("doc, kind", [("README.md", "compact"), ("docs/results.md", "full")])
+def test_results_blocks_are_generated_from_the_committed_studies(doc, kind):
+    """The results tables of the README (compact) and of docs/results.md (full) are the committed
+    studies', by construction: ``covpr bench rebuild DIR --readme FILE`` writes each block, and it must
+    equal what the records give."""
     import json
-    import re
 
-    from covpr.study.report import README_BEGIN, README_END, readme_summary
+    from covpr.study.report import FULL_BEGIN, README_BEGIN, README_END, readme_summary, study_summary
 
-    text = (REPO / "README.md").read_text()
-    head = re.escape(README_BEGIN.split("{folder}")[0])
+    marker, make = (README_BEGIN, readme_summary) if kind == "compact" else (FULL_BEGIN, study_summary)
+    text = (REPO / doc).read_text()
+    head = re.escape(marker.split("{folder}")[0])
     folders = re.findall(head + r"(\S+) ", text)
     assert "docs/results/indoor" in folders  # the study of the strong-descriptor regime
     for folder in folders:
-        begin = README_BEGIN.format(folder=folder)
+        begin = marker.format(folder=folder)
         start = text.index(begin) + len(begin) + 1
         block = text[start: text.index(README_END, start)]
         results = json.loads((REPO / folder / "results.json").read_text())
-        assert block == readme_summary(results), folder
+        assert block == make(results), folder
 
 
 def test_readme_block_of_a_gated_study_has_its_gate_targets_and_two_blocks_are_kept_apart():
     import json
 
-    from covpr.study.report import README_BEGIN, README_END, readme_summary, replace_readme_block
+    from covpr.study.report import README_BEGIN, README_END, replace_readme_block, study_summary
 
     results = json.loads((REPO / "docs" / "results" / "gates_covpr_indoor" / "results.json").read_text())
-    block = readme_summary(results)
+    block = study_summary(results)
     assert "Gated fusion on the single-agent model" in block and "`srf-tau`" in block
     assert "no decided loss (sweep, heading)" in block
     doc = "\n".join([README_BEGIN.format(folder="a"), "old a", README_END, "between",
