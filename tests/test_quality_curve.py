@@ -236,6 +236,20 @@ def test_a_second_run_recomputes_nothing_and_a_longer_list_only_the_new(tiny, cu
     assert {m for (_, m) in study.hits["sweep"]} == {"single", "avg", "srf"}
 
 
+def test_a_unit_holds_what_covpr_eval_writes(tiny, curve_a, tmp_path):
+    """The curve's hits are covpr eval's (the same evaluation code): every method, every group, every K."""
+    from covpr.evaluation.evaluate import evaluate_checkpoint, read_per_query
+    from covpr.study.per_query import read_jsonl_gz
+
+    data, run = tiny
+    evaluate_checkpoint(_ck(run, 2), data, ("single", "avg", "srf"), tmp_path / "eval")
+    ref = {(r["method"], r["query_id"]): tuple(int(r["hits"][f"@{k}"]) for k in KS)
+           for r in read_per_query(tmp_path / "eval" / "per_query.jsonl")}
+    rows = read_jsonl_gz(curve_a / Q.HITS_DIR / "s0_e002_sweep.jsonl.gz")
+    got = {(r["method"], r["group"]): tuple(r[f"hit@{k}"] for k in KS) for r in rows}
+    assert got == ref and {r["trained"] for r in rows} == {f"{CURVE_TRAINED}2"}
+
+
 def test_merge_of_two_seeds_and_what_it_refuses(tiny, curve_a, tmp_path):
     data, run = tiny
     b = tmp_path / "b"

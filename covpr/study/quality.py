@@ -574,9 +574,10 @@ class QualityResult:
         raise KeyError((dataset, name))
 
     def to_dict(self) -> dict[str, Any]:
-        def est(e: Estimate) -> dict[str, Any]:
+        def est(e: Estimate, decides: bool = True) -> dict[str, Any]:
             d = e.to_dict()
-            d["decided"] = e.decided()
+            if decides:
+                d["decided"] = e.decided()
             return d
 
         return {
@@ -600,7 +601,7 @@ class QualityResult:
                 "meets_target": self.span.meets_target},
             "pools": [{"dataset": p.dataset, "pool": p.pool, "n": p.n, "buildings": p.buildings, "scheme": p.scheme,
                        "points": [{"trained": c.label, "epoch": _epoch(c.label), "seeds": c.seeds,
-                                   f"single_recall@{self.k}": est(c.single),
+                                   f"single_recall@{self.k}": est(c.single, decides=False),
                                    f"gain@{self.k}": {m: est(g) for m, g in c.gains.items()}} for c in p.points],
                        "slope": {s.method: {"points": s.points, "bootstrap": est(s.bootstrap),
                                             "wls": None if s.wls_slope is None else {
@@ -763,17 +764,24 @@ def markdown(result: QualityResult, title: str = "Gain against descriptor qualit
           f"checkpoint on the same groups. {len(result.seeds)} training seed(s); intervals: 95% paired bootstrap over "
           "buildings (and seeds), `groups` scheme where a dataset has fewer than 5 buildings; p: exact sign-flip, "
           "Holm over the checkpoints of one method and pool; **decided** when the adjusted p and the interval "
-          "agree.", "", "## Gain per checkpoint", "",
-          f"| dataset | pool | epoch | groups (buildings) | single R@{k} | method | gain | p (Holm) | decided |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for p in result.pools:
-        for c in p.points:
-            for m, g in c.gains.items():
-                dec = {1: "gain", -1: "loss", 0: "no"}[g.decided()]
-                L.append(f"| {p.dataset} | {p.pool} | {_epoch(c.label)} | {p.n} ({p.buildings}{_dagger(p)}) | "
-                         f"{_ci(c.single)} | {m} | {_ci(g, True)} | {format_p(g.p_adjusted)[2:] or 'n/a'} | {dec} |")
+          "agree.", ""]
+    pooled = [p for p in result.pools if not p.pool.startswith("bin ")]
+    binned = [p for p in result.pools if p.pool.startswith("bin ")]
+    for heading, pools in (("Gain per checkpoint", pooled), ("Gain per checkpoint and distance bin", binned)):
+        if not pools:
+            continue
+        L += [f"## {heading}", "",
+              f"| dataset | pool | epoch | groups (buildings) | single R@{k} | method | gain | p (Holm) | decided |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for p in pools:
+            for c in p.points:
+                for m, g in c.gains.items():
+                    dec = {1: "gain", -1: "loss", 0: "no"}[g.decided()]
+                    L.append(f"| {p.dataset} | {p.pool} | {_epoch(c.label)} | {p.n} ({p.buildings}{_dagger(p)}) | "
+                             f"{_ci(c.single)} | {m} | {_ci(g, True)} | {format_p(g.p_adjusted)[2:] or 'n/a'} | {dec} |")
+        L.append("")
     if any(p.scheme == "groups" for p in result.pools):
-        L += ["", "† fewer than 5 buildings: the groups are resampled as if independent (no between-building "
+        L += ["† fewer than 5 buildings: the groups are resampled as if independent (no between-building "
               "variance in the interval)."]
     L += ["", f"## Slope of the gain against single-agent R@{k}", "",
           f"In gain per unit of single R@{k} (0.1 = one point of gain per 10 points of single R@{k}). Bootstrap: refit "
