@@ -48,7 +48,7 @@ BASE = {
     "model.layer": "layer3", "model.num_clusters": 32, "model.weights": "none",
     "data.image_size": 64, "data.pos_radius_m": 1.5, "data.neg_radius_m": 3.0,
     "train.recipe": "multisimilarity", "train.places_per_batch": 32, "train.views_per_place": 4,
-    "train.augment": "light", "train.lr": 1e-4, "train.lr_step_epochs": 1000, "train.epochs": 1000,
+    "train.augment": "light", "train.lr": 3e-4, "train.lr_step_epochs": 1000, "train.epochs": 1000,
     "train.num_threads": 1, "train.precision": "fp32", "train.kmeans_images": 400,
     "train.kmeans_features_per_image": 16, "train.seed": 0, "train.steps_per_epoch": 1_000_000,
     "eval.batch_size": 64,
@@ -81,6 +81,8 @@ ARMS = (
     Arm("bld180", "buildings: all 180", buildings=180),
     Arm("px128", "resolution: 128 px", {"data.image_size": 128}),
     Arm("layer4", "backbone depth: to layer4 (512 channels)", {"model.layer": "layer4"}),
+    Arm("lr1e-4", "learning rate: 1e-4 (Adam)", {"train.lr": 1e-4}),
+    Arm("lr1e-3", "learning rate: 1e-3 (Adam)", {"train.lr": 1e-3}),
     Arm("upper", "upper bound: trained on the val buildings' own database views (never their queries)",
         {"train.place_anchors": "database", "data.pos_radius_m": 1.51}, upper=True),
 )

@@ -1,6 +1,7 @@
-"""The shipped indoor backbone: its file is loaded only when its sha256 matches (a corrupt or substituted
-file is one clear error), fp16 storage loads into the fp32 network, and its pretraining buildings are
-shared with no other committed spec."""
+"""The shipped indoor model (covpr-indoor): its file is loaded only when its sha256 matches (a corrupt or
+substituted file is one clear error), fp16 storage loads into the fp32 network, a whole-model file serves both
+``model.weights = "covpr-indoor"`` (its backbone) and ``--checkpoint covpr-indoor`` (the whole PlaceNet), and its
+pretraining buildings are shared with no other committed spec."""
 
 from __future__ import annotations
 
@@ -55,6 +56,37 @@ def test_corrupt_or_replaced_weights_are_one_clear_error(tmp_path, monkeypatch):
         load_backbone_weights(ResNet18("layer3"), "covpr-indoor")
 
 
+def _ship_whole(tmp_path, monkeypatch):
+    from covpr.config import load_config
+    from covpr.models.placenet import model_from_config
+    from covpr.training.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = load_config("smoke", ["model.num_clusters=4", "data.image_size=32"])
+    net = model_from_config(cfg)
+    path = tmp_path / "covpr_indoor.pt"
+    save_checkpoint(path, cfg, net.half().float(), 3, 0.5, 3, [])
+    monkeypatch.setattr(backbone, "INDOOR_FILE", str(path))
+    monkeypatch.setattr(backbone, "INDOOR_SHA256", hashlib.sha256(path.read_bytes()).hexdigest())
+    return path, net
+
+
+def test_a_whole_shipped_model_serves_weights_and_checkpoint(tmp_path, monkeypatch):
+    from covpr.errors import CheckpointError
+    from covpr.models.checkpoint import load_checkpoint
+
+    path, net = _ship_whole(tmp_path, monkeypatch)
+    ck = load_checkpoint("covpr-indoor")
+    assert ck.path == path and ck.epoch == 3
+    assert all(torch.equal(ck.model[k], v) for k, v in net.state_dict().items())
+    bb = ResNet18("layer3")
+    load_backbone_weights(bb, "covpr-indoor")
+    assert all(torch.equal(v, net.backbone.state_dict()[k]) for k, v in bb.state_dict().items())
+    path.write_bytes(path.read_bytes() + b"x")  # replaced: refused by the hash, one line
+    with pytest.raises((UsageError, CheckpointError), match="sha256"):
+        load_checkpoint("covpr-indoor")
+
+
 def _buildings(spec) -> set[tuple[str, str, int]]:
     sc = spec.scenes
     ids = [f"{split}_{i}" for split in ("train", "val", "test") for i in range(getattr(sc, split))]
@@ -62,14 +94,15 @@ def _buildings(spec) -> set[tuple[str, str, int]]:
     return {(sc.family_of(i), over, layout_seed(spec, sid)) for i, sid in enumerate(ids)}
 
 
-def test_pretraining_buildings_are_shared_with_no_other_spec():
-    pre = load_spec(REPO / "datasets" / "pretrain.toml")
+@pytest.mark.parametrize("name", ["pretrain.toml", "pretrain_v2.toml"])
+def test_pretraining_buildings_are_shared_with_no_other_spec(name):
+    pre = load_spec(REPO / "datasets" / name)
     assert pre.scenes.train >= 60 and pre.queries.train >= 5000 and pre.queries.val >= 300
     assert {pre.scenes.family_of(i) for i in range(pre.scenes.train)} == {"apartment", "office", "hall"}
     mine = _buildings(pre)
     assert len(mine) == pre.scenes.train + pre.scenes.val
     for other in sorted((REPO / "datasets").glob("*.toml")):
-        if other.name == "pretrain.toml":
+        if other.name == name:
             continue
         spec = load_spec(other)
         if spec.scenes.family == "mesh":
