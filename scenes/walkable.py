@@ -77,9 +77,28 @@ MAX_EXTENT_M = 500.0
 Gibson or Matterport building under 100 m); a scan in millimetres or centimetres, or scaled by mistake (a 6 m
 room at 1e6 would need a 3.46 TiB floor raster), is refused with this limit named instead of exhausting
 memory or overflowing float32."""
-MAX_GRID_CELLS = 40_000_000
-"""Most cells of the floor grid (extent over ``resolution_m``, both axes): 200 m x 200 m at 3 cm; the
-analysis holds a few arrays of this size (about 320 MB each at float64)."""
+MAX_GRID_CELLS = 6_000_000
+"""Most cells of the floor grid (extent over ``resolution_m``, both axes): 120 m x 50 m at 5 cm, 240 m x
+240 m at 10 cm. The analysis holds a few dozen values per cell at once (measured: about 0.6 KiB per cell
+for a box room, 1.1 KiB for a floor of 0.5 m triangles, see ``BYTES_PER_CELL``), so this cap keeps its
+peak memory under about 4 GiB; a larger grid is refused before anything is sized by it, naming the cells
+it would need and a resolution that fits (the cap was 40,000,000: a 250 m x 250 m scan at 5 cm, inside
+it, needed over 14 GiB)."""
+BYTES_PER_CELL = 700
+"""Peak bytes of the analysis per grid cell, as measured (rounded up) on a 60 m x 60 m box room with a
+floor of 0.5 m triangles at 5 cm after the samples' deduplication; what the refusal estimates with."""
+MAX_SURFACE_SAMPLES = 4 * MAX_GRID_CELLS
+"""Most distinct (cell, height) surface samples (:func:`surface_samples`) of the upward or the downward
+faces: four surface heights per cell of the largest grid. A mesh of sloped or stacked surfaces needing more
+is refused (use a coarser resolution) instead of holding them all."""
+SAMPLE_BLOCK = 1 << 22
+"""Surface samples made at once (a block of lattice points, a band of raster rows): bounds the
+temporaries of :func:`surface_samples` whatever the triangle count and sizes."""
+MAX_SCAN_TRIANGLES = 4_000_000
+"""Most triangles of a scan (all its parts, each node of an instanced mesh counted): loading, the floor
+analysis and the lit render mesh hold about 1 KiB per triangle, so this keeps a scan under about 4 GiB.
+Indoor scans hold well under that (Gibson and Replica meshes: up to about 1-2 M); a larger one is refused
+when it is read, before any per-triangle array is built (decimate it, e.g. with trimesh or Blender)."""
 
 
 SUMMARY_DROPPED = 4
@@ -241,42 +260,94 @@ def _lattice(k: int) -> np.ndarray:
     return np.stack([1 - a - b, a, b], axis=1)
 
 
-def surface_samples(tris: np.ndarray, grid: _Grid, big_cells: float = 16.0) -> tuple[np.ndarray, np.ndarray]:
+class _Samples:
+    """Collects (cell, height) samples in blocks and keeps them distinct once they are many: exact
+    duplicates (the ~8 lattice samples of a flat triangle per cell) say nothing more to any later step,
+    which only asks whether a height occurs in a cell. More than ``MAX_SURFACE_SAMPLES`` distinct ones is a
+    SpecError naming ``name``."""
+
+    def __init__(self, grid: _Grid, name: str) -> None:
+        self.grid, self.name = grid, name
+        self.cells: list[np.ndarray] = []
+        self.zs: list[np.ndarray] = []
+        self.pending = 0
+
+    def add(self, cells: np.ndarray, zs: np.ndarray) -> None:
+        self.cells.append(cells)
+        self.zs.append(zs)
+        self.pending += len(cells)
+        if self.pending > 2 * SAMPLE_BLOCK:
+            self._compact()
+
+    def _compact(self) -> None:
+        c, z = _distinct(np.concatenate(self.cells), np.concatenate(self.zs))
+        if len(c) > MAX_SURFACE_SAMPLES:
+            h, w = self.grid.shape
+            raise SpecError(f"mesh: {self.name}: its near-horizontal faces need more than {MAX_SURFACE_SAMPLES:,} "
+                            f"distinct surface samples on a {w} x {h} grid at resolution_m = {self.grid.res:g} m "
+                            "(sloped or stacked surfaces); use a coarser resolution or a smaller scan")
+        self.cells, self.zs, self.pending = [c], [z], len(c)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self.cells:
+            return np.zeros(0, np.int64), np.zeros(0)
+        if len(self.cells) > 1 and self.pending > SAMPLE_BLOCK:
+            self._compact()
+        return np.concatenate(self.cells), np.concatenate(self.zs)
+
+
+def _distinct(cells: np.ndarray, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct (cell, height) pairs, sorted by cell then height."""
+    order = np.lexsort((zs, cells))
+    c, z = cells[order], zs[order]
+    keep = np.r_[True, (c[1:] != c[:-1]) | (z[1:] != z[:-1])]
+    return c[keep], z[keep]
+
+
+def surface_samples(tris: np.ndarray, grid: _Grid, big_cells: float = 16.0,
+                    name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
     """((P,) flat cell index, (P,) height): samples of near-horizontal triangles covering every cell they
     cover.
 
     Triangles with every edge under half a cell are sampled at their vertices (such a triangle holding a
     cell's centre has its vertices inside that cell); medium ones on a barycentric lattice of sub-triangles
     under half a cell; large ones (an edge over ``big_cells`` cells) are rasterised, one sample per cell at
-    its centre, on the triangle's plane.
+    its centre, on the triangle's plane. Samples are made ``SAMPLE_BLOCK`` at a time; once there are many,
+    exact duplicates are merged (no later step counts them), and more than ``MAX_SURFACE_SAMPLES`` distinct
+    ones is a SpecError naming ``name``. The order of the samples is unspecified.
     """
     if len(tris) == 0:
         return np.zeros(0, np.int64), np.zeros(0)
     edge = np.max(np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2), axis=1)
     k = np.maximum(np.ceil(edge / (0.5 * grid.res)).astype(np.int64), 1)
-    cells, zs = [], []
+    out = _Samples(grid, name)
     large = edge > big_cells * grid.res
     small_t, small_k = tris[~large], k[~large]
     for kv in np.unique(small_k):
-        t = small_t[small_k == kv]
+        t_all = small_t[small_k == kv]
         w = _lattice(int(kv))
-        p = (w[None, :, 0, None] * t[:, None, 0] + w[None, :, 1, None] * t[:, None, 1]
-             + w[None, :, 2, None] * t[:, None, 2]).reshape(-1, 3)
-        cells.append(grid.cells(p))
-        zs.append(p[:, 2])
+        step = max(1, SAMPLE_BLOCK // len(w))
+        for i in range(0, len(t_all), step):
+            t = t_all[i:i + step]
+            p = (w[None, :, 0, None] * t[:, None, 0] + w[None, :, 1, None] * t[:, None, 1]
+                 + w[None, :, 2, None] * t[:, None, 2]).reshape(-1, 3)
+            out.add(grid.cells(p), p[:, 2])
     if large.any():
-        c, z = _raster(tris[large], grid)
-        cells.append(c)
-        zs.append(z)
-    return np.concatenate(cells), np.concatenate(zs)
+        _raster(tris[large], grid, out.add)
+    return out.result()
 
 
-def _raster(tris: np.ndarray, grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Cells of each near-horizontal triangle (cv2.fillPoly, 4 bits sub-pixel), heights on its plane."""
+def _raster(tris: np.ndarray, grid: _Grid, add=None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Cells of each near-horizontal triangle (cv2.fillPoly, 4 bits sub-pixel), heights on its plane. The
+    filled cells are read in bands of rows (``SAMPLE_BLOCK`` cells at a time) and handed to ``add(cells,
+    heights)``; without ``add`` they are returned concatenated."""
+    if add is None:
+        cells, zs = [], []
+        _raster(tris, grid, lambda c, z: (cells.append(c), zs.append(z)))
+        return (np.concatenate(cells), np.concatenate(zs)) if cells else (np.zeros(0, np.int64), np.zeros(0))
     h, w = grid.shape
     n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     uv = (tris[:, :, :2] - grid.origin) / grid.res - 0.5  # pixel coordinates, pixel centres at integers
-    cells, zs = [], []
     lo = np.maximum(np.floor(uv.min(axis=1)).astype(np.int64) - 1, 0)
     hi = np.minimum(np.ceil(uv.max(axis=1)).astype(np.int64) + 1, [w - 1, h - 1])
     pts = np.round((uv - lo[:, None, :]) * 16).astype(np.int32)
@@ -285,20 +356,18 @@ def _raster(tris: np.ndarray, grid: _Grid) -> tuple[np.ndarray, np.ndarray]:
         (c0, r0), (c1, r1) = lo[i], hi[i]
         if c1 < c0 or r1 < r0:
             continue
-        sub = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)
+        sub = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.uint8)  # 1 byte per cell of the triangle's box
         cv2.fillPoly(sub, [pts[i]], 1, lineType=cv2.LINE_8, shift=4)
-        rr, cc = np.nonzero(sub)
-        rr += r0
-        cc += c0
         t, nn = tris[i], n[i]
-        x = grid.origin[0] + (cc + 0.5) * grid.res
-        y = grid.origin[1] + (rr + 0.5) * grid.res
-        z = t[0, 2] - (nn[0] * (x - t[0, 0]) + nn[1] * (y - t[0, 1])) / nn[2]
-        cells.append(rr * w + cc)
-        zs.append(np.clip(z, zlo[i], zhi[i]))
-    if not cells:
-        return np.zeros(0, np.int64), np.zeros(0)
-    return np.concatenate(cells), np.concatenate(zs)
+        band = max(1, SAMPLE_BLOCK // sub.shape[1])
+        for b in range(0, sub.shape[0], band):
+            rr, cc = np.nonzero(sub[b:b + band])
+            rr += r0 + b
+            cc += c0
+            x = grid.origin[0] + (cc + 0.5) * grid.res
+            y = grid.origin[1] + (rr + 0.5) * grid.res
+            z = t[0, 2] - (nn[0] * (x - t[0, 0]) + nn[1] * (y - t[0, 1])) / nn[2]
+            add(rr * w + cc, np.clip(z, zlo[i], zhi[i]))
 
 
 def slice_points(tris: np.ndarray, z0: float, ks: np.ndarray, pitch_m: float, spacing_m: float) -> np.ndarray:
@@ -413,16 +482,19 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     lo_xyz, hi_xyz = tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)
     origin = np.array([lo_xyz[0] - 2 * res, lo_xyz[1] - 2 * res])
     shape = (int(np.ceil((hi_xyz[1] - lo_xyz[1]) / res)) + 4, int(np.ceil((hi_xyz[0] - lo_xyz[0]) / res)) + 4)
-    if shape[0] * shape[1] > MAX_GRID_CELLS:
+    if shape[0] * shape[1] > MAX_GRID_CELLS:  # refused before any array is sized by the grid
+        fits = res * math.sqrt(shape[0] * shape[1] / MAX_GRID_CELLS)
         raise SpecError(f"mesh: {name}: a floor grid of {shape[1]} x {shape[0]} cells at resolution_m = {res:g} m "
-                        f"exceeds {MAX_GRID_CELLS:,} cells; use a coarser resolution or a smaller scan")
+                        f"exceeds {MAX_GRID_CELLS:,} cells (about {shape[0] * shape[1] * BYTES_PER_CELL / 2**30:.0f} "
+                        f"GiB of memory); use a resolution of at least {math.ceil(fits * 100) / 100:g} m or a "
+                        "smaller scan")
     g = _Grid(origin, res, shape)
     spacing = 0.5 * res
     z0 = float(lo_xyz[2]) - 1.0
     span = float(hi_xyz[2] - lo_xyz[2]) + camera_height_m + 4.0
 
     # 1. surface nodes: per cell, one per distinct upward surface height
-    up_cell, up_z = surface_samples(tris[up], g)
+    up_cell, up_z = surface_samples(tris[up], g, name=name)
     order = np.lexsort((up_z, up_cell))
     uc, uz = up_cell[order], up_z[order]
     new = np.r_[True, (uc[1:] != uc[:-1]) | (np.diff(uz) > LAYER_GAP_M)]
@@ -430,7 +502,7 @@ def analyse_walkable(tris: np.ndarray, robot_radius_m: float = 0.25, resolution_
     node_cell, node_z = uc[last], uz[last]  # the top of each layer
 
     # 2. clearance: flat samples (either side) plus steep faces cut by horizontal planes
-    down_cell, down_z = surface_samples(tris[flat & ~up], g)
+    down_cell, down_z = surface_samples(tris[flat & ~up], g, name=name)
     hi_clear = camera_height_m + CLEAR_ABOVE_CAMERA_M
     reach = max_step_m + STEP_TOLERANCE_M
     kmin = np.ceil((node_z + OBSTACLE_FROM_M - z0) / SLICE_PITCH_M - 1e-6).astype(np.int64)

@@ -482,3 +482,27 @@ def test_a_full_disk_names_the_file_the_rebuild_writes(full, capsys, monkeypatch
     assert err.startswith(f"error: {m}/")  # a plot, results.json or report.md of the folder
     monkeypatch.undo()
     assert not list(m.rglob("*.tmp"))
+
+
+def test_where_a_folder_cannot_be_locked_the_lock_is_a_no_follow_file_beside_it(tmp_path, monkeypatch):
+    """NFS answers flock on a folder with EBADF (its flock is a POSIX lock, which needs a file open for
+    writing): the lock falls back to a file beside the folder, with the same spelling-proof identity."""
+    import fcntl as real_fcntl
+
+    from covpr_sim.commands import _common
+
+    flock = real_fcntl.flock
+
+    def nfs_flock(fd, op):
+        if stat.S_ISDIR(os.fstat(fd).st_mode):
+            raise OSError(errno.EBADF, "Bad file descriptor")
+        return flock(fd, op)
+
+    monkeypatch.setattr(_common.fcntl, "flock", nfs_flock)
+    out = tmp_path / "out"
+    (tmp_path / "link").symlink_to(out, target_is_directory=True)
+    with writer_lock(out):
+        assert (tmp_path / ".out.covpr-lock").read_text().strip() == str(os.getpid()) and out.is_dir()
+        with pytest.raises(SimUsageError, match=f"pid {os.getpid()}"), writer_lock(tmp_path / "link"):
+            pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link"]

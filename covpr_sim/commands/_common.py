@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import shutil
@@ -71,6 +72,11 @@ def _busy(flag: str, path: str | os.PathLike, holder: str) -> UsageError:
                       "finish or choose another folder")
 
 
+FLOCK_UNSUPPORTED = {errno.EBADF, errno.ENOLCK, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP}
+"""What ``flock`` on a folder answers where the file system cannot lock one (NFS emulates ``flock`` with
+POSIX locks, which need a file open for writing): the lock falls back to a file beside the folder."""
+
+
 @contextlib.contextmanager
 def writer_lock(path: str | os.PathLike, flag: str = "--out", wait: bool = False) -> Iterator[None]:
     """Hold the one-writer lock of the output folder ``path`` for the whole block: an exclusive ``flock`` on
@@ -80,43 +86,56 @@ def writer_lock(path: str | os.PathLike, flag: str = "--out", wait: bool = False
     empty, with the parents this call made). A second writer is refused (:class:`UsageError` naming the
     holder's pid, from ``/proc/locks``), or with ``wait`` blocks until the first is done (runs of one study
     sharing its datasets). The kernel drops the lock when its holder dies, so a killed writer leaves no
-    stale lock."""
-    import stat
-
+    stale lock. Where the file system cannot lock a folder (:data:`FLOCK_UNSUPPORTED`), the lock is a file
+    beside it in its real parent, taken as :func:`file_lock` takes one."""
     real = Path(os.path.realpath(path))
     if real.exists() and not real.is_dir():
         raise UsageError(f"{flag}: {str(path)!r} exists and is not a folder")
     made = _make_dirs(_missing_dirs(real), path, flag)
     fd = -1
     try:
-        while True:
-            try:
-                fd = os.open(real, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
-            except OSError as e:
-                raise UsageError(f"{flag}: cannot lock {str(path)!r} ({e.strerror or type(e).__name__})") from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = lock_holder(os.fstat(fd))
-                os.close(fd)
-                fd = -1
-                raise _busy(flag, path, holder) from None
-            try:  # the holder before us may have removed (or replaced) the folder: lock the one on disk
-                now, ours = os.stat(real, follow_symlinks=False), os.fstat(fd)
-                same = stat.S_ISDIR(now.st_mode) and (now.st_dev, now.st_ino) == (ours.st_dev, ours.st_ino)
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-            fd = -1
-            made += _make_dirs(_missing_dirs(real), path, flag)
-            time.sleep(0.01)
-        yield
+        fd = _lock_folder(real, path, flag, wait, made)
+        if fd < 0:
+            with _lock_beside(real, path, flag, wait):
+                yield
+        else:
+            yield
     finally:
         _remove_empty(made)  # still holding the lock: a waiting writer finds the folder gone and makes it anew
         if fd >= 0:
             os.close(fd)
+
+
+def _lock_folder(real: Path, path: str | os.PathLike, flag: str, wait: bool, made: list[Path]) -> int:
+    """An fd of the folder ``real`` holding its ``flock``; -1 where the file system cannot lock a folder."""
+    import stat
+
+    while True:
+        try:
+            fd = os.open(real, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        except OSError as e:
+            raise UsageError(f"{flag}: cannot lock {str(path)!r} ({e.strerror or type(e).__name__})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = lock_holder(os.fstat(fd))
+            os.close(fd)
+            raise _busy(flag, path, holder) from None
+        except OSError as e:
+            os.close(fd)
+            if e.errno in FLOCK_UNSUPPORTED:
+                return -1
+            raise UsageError(f"{flag}: cannot lock {str(path)!r} ({e.strerror or type(e).__name__})") from None
+        try:  # the holder before us may have removed (or replaced) the folder: lock the one on disk
+            now, ours = os.stat(real, follow_symlinks=False), os.fstat(fd)
+            same = stat.S_ISDIR(now.st_mode) and (now.st_dev, now.st_ino) == (ours.st_dev, ours.st_ino)
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)
+        made += _make_dirs(_missing_dirs(real), path, flag)
+        time.sleep(0.01)
 
 
 @contextlib.contextmanager
@@ -125,12 +144,22 @@ def file_lock(path: str | os.PathLike, flag: str = "--out") -> Iterator[None]:
     in the file's real folder (:data:`LOCK_NAME`), created there no-follow through an fd of that folder, and
     only ever written (the holder's pid) when it is a plain file of one link, so a planted link or hard link
     is refused and nothing outside is truncated. Refused like :func:`writer_lock`; removed at the end."""
-    import stat
-
     real = Path(os.path.realpath(path))
     if real.is_dir():
         raise UsageError(f"{flag}: {str(path)!r} is a folder; expected a file")
     made = _make_dirs(_missing_dirs(real.parent), path, flag)
+    try:
+        with _lock_beside(real, path, flag, wait=False):
+            yield
+    finally:
+        _remove_empty(made)
+
+
+@contextlib.contextmanager
+def _lock_beside(real: Path, path: str | os.PathLike, flag: str, wait: bool) -> Iterator[None]:
+    """``flock`` on ``.NAME.covpr-lock`` beside ``real`` (a resolved path), as :func:`file_lock` describes."""
+    import stat
+
     name = LOCK_NAME.format(name=real.name)
     dfd = fd = -1
     try:
@@ -152,7 +181,7 @@ def file_lock(path: str | os.PathLike, flag: str = "--out") -> Iterator[None]:
                 raise UsageError(f"{flag}: cannot lock {str(path)!r}: {real.parent / name} is not a plain file "
                                  "of its own (a link?); remove it")
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or lock_holder(st)
                 os.close(fd)
@@ -178,7 +207,6 @@ def file_lock(path: str | os.PathLike, flag: str = "--out") -> Iterator[None]:
             os.close(fd)
         if dfd >= 0:
             os.close(dfd)
-        _remove_empty(made)
 
 
 def die_with_parent() -> None:
