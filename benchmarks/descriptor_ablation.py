@@ -81,6 +81,8 @@ ARMS = (
     Arm("bld180", "buildings: all 180", buildings=180),
     Arm("px128", "resolution: 128 px", {"data.image_size": 128}),
     Arm("layer4", "backbone depth: to layer4 (512 channels)", {"model.layer": "layer4"}),
+    Arm("same_bld", "multi-similarity with hard in-batch negatives: 4 buildings x 8 places per batch",
+        {"train.places_per_scene": 8}),
     Arm("lr1e-4", "learning rate: 1e-4 (Adam)", {"train.lr": 1e-4}),
     Arm("lr1e-3", "learning rate: 1e-3 (Adam)", {"train.lr": 1e-3}),
     Arm("upper", "upper bound: trained on the val buildings' own database views (never their queries)",

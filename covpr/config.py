@@ -164,6 +164,10 @@ class TrainConfig:
     """multisimilarity: places P per step."""
     views_per_place: int = 4
     """multisimilarity: images K per place (the anchor and K-1 database views; fewer where a place has fewer)."""
+    places_per_scene: int = 0
+    """multisimilarity: 0 = a batch's places come from any buildings (mostly one each: easy negatives); k > 0 =
+    places_per_batch // k buildings with k places each, so in-batch negatives are look-alike rooms of the same
+    building (the hard negatives the triplet protocol mines from its cache)."""
     max_view_yaw_deg: float = 45.0
     """multisimilarity: a database frame is a view of a place within data.pos_radius_m and this heading gap."""
     place_anchors: str = "queries"
@@ -216,7 +220,8 @@ class TrainConfig:
             raise ConfigError(f"train.ms_epsilon: expected a value in [0, 2], got {self.ms_epsilon}")
         if self.num_threads > 1024:
             raise ConfigError(f"train.num_threads: must be at most 1024, got {self.num_threads}")
-        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed", "patience", "steps_per_epoch"):
+        for f in ("weight_decay", "max_queries_per_epoch", "num_threads", "seed", "patience", "steps_per_epoch",
+                  "places_per_scene"):
             if getattr(self, f) < 0:
                 raise ConfigError(f"train.{f}: must be >= 0, got {getattr(self, f)}")
 

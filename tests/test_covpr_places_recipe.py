@@ -81,6 +81,19 @@ def test_a_batch_never_holds_two_confusable_places(data):
             start += k
 
 
+def test_places_per_scene_fills_a_batch_from_few_buildings(data):
+    split = open_split(data, "train")
+    imgs = load_split_images(split, 32)
+    places = build_places(split, imgs.agent_index.numpy(), 1.5, 45.0)
+    rng = np.random.default_rng(1)
+    order = rng.permutation(len(places))
+    batch, _ = sample_batch(places, order, 0, 2, 2, 0.5, rng, per_scene=2)
+    scenes = [int(places.scene[np.flatnonzero(places.anchor_row == r)[0]]) for r in batch.anchor_rows]
+    assert len(scenes) == 2 and len(set(scenes)) == 1  # 2 // 2 = one building, both places from it
+    first = int(places.scene[order[0]])
+    assert scenes[0] == first
+
+
 def test_light_jitter_is_seeded_bounded_and_identity_at_zero():
     imgs = torch.randint(0, 256, (5, 3, 8, 8), dtype=torch.uint8)
     j = LightJitter()

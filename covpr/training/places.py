@@ -96,20 +96,29 @@ class PlaceBatch:
 
 
 def sample_batch(places: PlaceSet, order: np.ndarray, start: int, num_places: int, views_per_place: int,
-                 neg_radius_m: float, rng: np.random.Generator) -> tuple[PlaceBatch, int]:
+                 neg_radius_m: float, rng: np.random.Generator, per_scene: int = 0) -> tuple[PlaceBatch, int]:
     """Take places from ``order[start:]`` in turn, skipping any within ``neg_radius_m`` of one already taken
     in the same scene, until ``num_places`` are taken; each place brings its anchor and
     ``views_per_place - 1`` of its other views (drawn without replacement; fewer when it has fewer).
+    ``per_scene`` > 0: the batch holds ``num_places // per_scene`` scenes with ``per_scene`` places each (the
+    first scenes met in ``order``; places of other scenes are passed over), so that most of a place's
+    in-batch negatives are other places of its own building, the look-alike rooms retrieval must tell apart.
     Returns the batch and the position in ``order`` after the last place considered."""
     taken: list[int] = []
+    count: dict[int, int] = {}
+    max_scenes = max(1, num_places // per_scene) if per_scene else num_places
     pos = start
     while pos < len(order) and len(taken) < num_places:
         i = int(order[pos])
         pos += 1
-        same = [j for j in taken if places.scene[j] == places.scene[i]]
+        sc = int(places.scene[i])
+        if per_scene and (count.get(sc, 0) >= per_scene or (sc not in count and len(count) >= max_scenes)):
+            continue
+        same = [j for j in taken if places.scene[j] == sc]
         if same and np.min(np.linalg.norm(places.position[same] - places.position[i], axis=1)) <= neg_radius_m:
             continue
         taken.append(i)
+        count[sc] = count.get(sc, 0) + 1
     anchor_rows = places.anchor_row[taken]
     db_rows, labels = [], list(range(len(taken)))
     for lab, i in enumerate(taken):

@@ -529,7 +529,7 @@ class Trainer:
         (covpr.training.places), mined and weighted in the batch; returns (new position, step record)."""
         t = self.cfg.train
         batch, pos = sample_batch(self.places, order, pos, t.places_per_batch, t.views_per_place,
-                                  self.cfg.data.neg_radius_m, self.rng)
+                                  self.cfg.data.neg_radius_m, self.rng, t.places_per_scene)
         if len(np.unique(batch.labels)) < 2:  # the epoch's tail: nothing to contrast
             return pos, {"loss": 0.0, "images": 0, "places": int(len(batch.anchor_rows)), "pairs": 0}
         anchors, db = torch.from_numpy(batch.anchor_rows), torch.from_numpy(batch.db_rows)
