@@ -32,7 +32,14 @@ from .frames import UP_AXES, up_to_world
 from .free_space import OccupancyGrid
 from .layout import Light
 from .lights import kelvin_to_rgb
-from .walkable import MAX_STEP_M, ImplausibleFloor, Walkable, analyse_walkable, check_coordinates
+from .walkable import (
+    MAX_SCAN_TRIANGLES,
+    MAX_STEP_M,
+    ImplausibleFloor,
+    Walkable,
+    analyse_walkable,
+    check_coordinates,
+)
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 UNDECODABLE = {"KHR_texture_basisu": "KTX2/Basis Universal textures",
@@ -194,6 +201,7 @@ def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
     files = mesh_files(sources)
     scene = trimesh.Scene()
     corners = []
+    triangles = 0
     for k, path in enumerate(files):
         part = _read_one(path)
         tag = os.path.basename(path) if len(files) == 1 else f"{k:03d}_{os.path.basename(path)}"
@@ -201,6 +209,11 @@ def read_parts(sources) -> tuple[trimesh.Scene, tuple[str, ...]]:
             transform, name = part.graph[node]
             g = part.geometry[name]
             if isinstance(g, trimesh.Trimesh) and len(g.faces):
+                triangles += len(g.faces)
+                if triangles > MAX_SCAN_TRIANGLES:  # before any per-triangle array is built from them
+                    raise SpecError(f"mesh: {path!r}: the scan holds more than {MAX_SCAN_TRIANGLES:,} triangles "
+                                    f"({triangles:,} so far, about 1 KiB of memory each); decimate it (trimesh, "
+                                    "Blender, MeshLab) to fewer triangles")
                 transform = np.asarray(transform, dtype=np.float64)
                 v = np.asarray(g.vertices, dtype=np.float64)
                 # finite vertices and a bounded extent before anything sizes a grid by them (walkable.py)

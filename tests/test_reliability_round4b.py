@@ -458,3 +458,120 @@ def test_simulator_raises_simulator_error_for_a_scan_it_cannot_load(tmp_path):
     (tmp_path / "broken.obj").write_text("v 0 0 nan\n")
     with pytest.raises(SimulatorError):
         Simulator(str(tmp_path / "broken.obj"), camera=CameraIntrinsics(16, 16, 90.0))
+
+
+# --- 7. scans within the caps fit in memory; beyond them, refused before allocating ------------------------
+
+
+def _room_tris(width: float, depth: float, squares: float | None = None) -> np.ndarray:
+    """(F, 3, 3) a room: four walls and a floor (two triangles, or ``squares`` m squares of two each)."""
+    import trimesh
+    from scan_meshes import box, walls
+
+    parts = walls(width, depth, 3.0)
+    if squares is None:
+        parts.append(box([width, depth, 0.1], [0, 0, -0.05]))
+    else:
+        xs = np.arange(-width / 2, width / 2 + 1e-9, squares)
+        ys = np.arange(-depth / 2, depth / 2 + 1e-9, squares)
+        x, y = np.meshgrid(xs, ys)
+        v = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+        i = np.arange(x.size).reshape(x.shape)
+        a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+        parts.append(trimesh.Trimesh(v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])]),
+                                     process=False))
+    return trimesh.util.concatenate(parts).triangles.astype(np.float64)
+
+
+def test_a_scan_too_large_for_memory_is_refused_before_allocating():
+    """250 m x 250 m at 5 cm lay inside the old cap (40 M cells) and needed over 14 GiB; the cap is now what
+    about 4 GiB holds, checked before any grid-sized array exists."""
+    import tracemalloc
+
+    import scenes
+    from scenes.walkable import BYTES_PER_CELL, MAX_GRID_CELLS, analyse_walkable
+
+    assert MAX_GRID_CELLS * BYTES_PER_CELL <= 4.2e9
+    tris = _room_tris(250.0, 250.0)
+    tracemalloc.start()
+    try:
+        with pytest.raises(scenes.SpecError, match=r"5006 x 5006 cells .* exceeds 6,000,000 cells .*at least 0\.11 m"):
+            analyse_walkable(tris, resolution_m=0.05)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 2**20, peak  # refused before allocating: no grid-sized array was made
+
+
+def test_sampling_and_rasterising_in_blocks_gives_the_same_floor(monkeypatch):
+    from scenes import walkable
+
+    tris = _room_tris(9.0, 7.0, squares=0.5)  # medium triangles: lattice samples, with duplicates per cell
+    big = _room_tris(9.0, 7.0)  # two large floor triangles: rasterised
+    want = [walkable.analyse_walkable(t) for t in (tris, big)]
+    monkeypatch.setattr(walkable, "SAMPLE_BLOCK", 997)  # tiny blocks: many compactions and raster bands
+    got = [walkable.analyse_walkable(t) for t in (tris, big)]
+    for a, b in zip(want, got, strict=True):
+        assert np.array_equal(a.free.free, b.free.free) and np.array_equal(a.walkable_cells, b.walkable_cells)
+        assert np.array_equal(a.free.floor_z_m, b.free.floor_z_m, equal_nan=True)
+        assert np.array_equal(a.ceiling_z_m, b.ceiling_z_m, equal_nan=True)
+        assert (a.levels, a.storeys, a.dropped, a.open_fraction) == (b.levels, b.storeys, b.dropped, b.open_fraction)
+    g = walkable._Grid(np.zeros(2), 0.05, (200, 200))
+    flat = tris[np.abs(walkable._normals(tris)[0]) > walkable.NORMAL_UP]
+    c1, z1 = walkable.surface_samples(flat, g)
+    assert len(np.unique(c1 * 1000 + np.round(z1 * 100))) == len(c1)  # distinct: the duplicates were merged
+
+
+def test_more_surface_samples_than_the_cap_is_one_line(monkeypatch):
+    import scenes
+    from scenes import walkable
+
+    monkeypatch.setattr(walkable, "SAMPLE_BLOCK", 1000)
+    monkeypatch.setattr(walkable, "MAX_SURFACE_SAMPLES", 5000)
+    with pytest.raises(scenes.SpecError, match=r"room: its near-horizontal faces need more than 5,000 distinct"):
+        walkable.analyse_walkable(_room_tris(9.0, 7.0, squares=0.5), name="room")
+
+
+def test_a_scan_with_more_triangles_than_the_cap_is_refused_when_read(tmp_path, capsys, monkeypatch):
+    import trimesh
+
+    import scenes
+    from covpr_sim.cli import main as sim_main
+    from scenes import external
+
+    path = tmp_path / "room.ply"
+    trimesh.Trimesh(*_room_ply_arrays(_room_tris(9.0, 7.0, squares=0.5))).export(path)
+    monkeypatch.setattr(external, "MAX_SCAN_TRIANGLES", 500)
+    with pytest.raises(scenes.SpecError, match="more than 500 triangles"):
+        external.load_external(path)
+    assert sim_main(["scene", "--mesh", str(path), "--out", str(tmp_path / "s"), "--views", "0"]) == 2
+    one_line_error(capsys, "room.ply", "more than 500 triangles", "decimate")
+    assert not (tmp_path / "s").exists()
+
+
+def _room_ply_arrays(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return tris.reshape(-1, 3), np.arange(len(tris) * 3).reshape(-1, 3)
+
+
+def test_lighting_is_computed_in_blocks_with_the_same_values_and_bounded_memory(monkeypatch):
+    import tracemalloc
+
+    from covpr_sim.render import lighting
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-20, 20, (10_000, 3))
+    n = rng.normal(size=(10_000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    lights = [lighting.PointLight((float(x), float(y), 2.5)) for x in np.linspace(-19, 19, 25)
+              for y in np.linspace(-19, 19, 20)]  # 500 lights without a zone, as a large scan gets
+    lights.append(lighting.PointLight((0.0, 0.0, 2.5), zone=(-5.0, -5.0, 5.0, 5.0)))
+    lit = lighting.Lighting(lights, double_sided=True)
+    tracemalloc.start()
+    try:
+        whole = lit.irradiance(p, n)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 80 * 2**20, peak  # (V, U) at once held 10,000 x 500 x 41 bytes = 205 MB
+    monkeypatch.setattr(lighting, "IRRADIANCE_BLOCK", 700_000)
+    assert np.array_equal(lit.irradiance(p, n), whole)  # a vertex's value does not depend on its block

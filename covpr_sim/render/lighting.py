@@ -33,6 +33,11 @@ K_DIFFUSE = 0.96 / math.pi
 FILL_DIRECTION = tuple(np.array([0.35, 0.6, 0.72]) / np.linalg.norm([0.35, 0.6, 0.72]))
 ZONE_OFFSET_M = 0.02
 NEAREST_UNZONED = 4
+IRRADIANCE_BLOCK = 1 << 20
+"""Vertices x zone-less lights lit at once by :meth:`Lighting.irradiance`: its temporaries (the (block, U,
+3) light vectors, the (block, U) distances and their order) then hold about 40 MiB, instead of 41 bytes
+per vertex and light for the whole mesh at once (a 10 M-triangle floor under thousands of lights held
+10 GB)."""
 
 
 @dataclass(frozen=True)
@@ -76,7 +81,19 @@ class Lighting:
 
     def irradiance(self, points: np.ndarray, normals: np.ndarray, point_lights: bool = True) -> np.ndarray:
         """points, normals: (V, 3) world metres / unit vectors -> (V, 3) linear irradiance E (float64).
-        point_lights=False: ambient and fill only."""
+        point_lights=False: ambient and fill only.
+
+        Vertices are lit ``IRRADIANCE_BLOCK // U`` at a time (U: the lights without a zone, whose 4 nearest
+        are found by sorting the (block, U) distances), so the temporaries stay near ``IRRADIANCE_BLOCK``
+        values whatever V and U are; each vertex's value does not depend on the block it is in."""
+        points, normals = np.asarray(points), np.asarray(normals)
+        out = np.empty((len(points), 3))
+        step = max(1, IRRADIANCE_BLOCK // max(1, int((~self._zoned).sum())))
+        for i in range(0, len(points), step):
+            out[i:i + step] = self._irradiance(points[i:i + step], normals[i:i + step], point_lights)
+        return out
+
+    def _irradiance(self, points: np.ndarray, normals: np.ndarray, point_lights: bool) -> np.ndarray:
         p = np.asarray(points, np.float64)
         n = np.asarray(normals, np.float64)
         e = np.full((len(p), 3), self.ambient)
