@@ -46,7 +46,7 @@ sys.path.insert(0, str(REPO))
 
 BASE = {
     "model.layer": "layer3", "model.num_clusters": 32, "model.weights": "none",
-    "data.image_size": 64, "data.pos_radius_m": 1.5, "data.neg_radius_m": 3.0,
+    "data.image_size": 64, "data.pos_radius_m": 1.5, "data.neg_radius_m": 3.0, "data.train_scenes": 60,
     "train.recipe": "multisimilarity", "train.places_per_batch": 32, "train.views_per_place": 4,
     "train.augment": "light", "train.lr": 3e-4, "train.lr_step_epochs": 1000, "train.epochs": 1000,
     "train.num_threads": 1, "train.precision": "fp32", "train.kmeans_images": 400,
@@ -58,13 +58,12 @@ BASE = {
 
 @dataclass(frozen=True)
 class Arm:
-    """One ablation arm: ``changes`` to :data:`BASE`, the number of training buildings, and whether it is
-    the upper bound (trained on the validation buildings' database)."""
+    """One ablation arm: ``changes`` to :data:`BASE`, and whether it is the upper bound (trained on the
+    validation buildings' database)."""
 
     name: str
     what: str
     changes: dict = field(default_factory=dict)
-    buildings: int = 60
     upper: bool = False
 
 
@@ -77,8 +76,8 @@ ARMS = (
     Arm("views2", "views per place: 2 (the anchor and one database view)", {"train.views_per_place": 2,
                                                                               "train.places_per_batch": 64}),
     Arm("no_aug", "augmentation: none", {"train.augment": "none"}),
-    Arm("bld20", "buildings: the first 20", buildings=20),
-    Arm("bld180", "buildings: all 180", buildings=180),
+    Arm("bld20", "buildings: the first 20", {"data.train_scenes": 20}),
+    Arm("bld180", "buildings: all 180", {"data.train_scenes": 0}),
     Arm("px128", "resolution: 128 px", {"data.image_size": 128}),
     Arm("layer4", "backbone depth: to layer4 (512 channels)", {"model.layer": "layer4"}),
     Arm("same_bld", "multi-similarity with hard in-batch negatives: 4 buildings x 8 places per batch",
@@ -120,10 +119,10 @@ def run_arm(arm: Arm, data: Path, out: Path, budget_s: float, every_s: float) ->
 
     class ArmTrainer(Trainer):
         def select_splits(self):
-            train, val = open_split(self.root, "train"), open_split(self.root, "val")
             if arm.upper:
+                val = open_split(self.root, "val")
                 return val, val
-            return train.take_scenes(tuple(train.scene_ids[: arm.buildings])), val
+            return super().select_splits()
 
         def validate(self):
             t0 = time.process_time()
@@ -188,11 +187,12 @@ def run_arm(arm: Arm, data: Path, out: Path, budget_s: float, every_s: float) ->
             breakdown[name] = {"groups": int(mask.sum()), "recall@1": e.value, "ci95": list(e.ci95)}
     from covpr.machine import machine_info
 
-    return {"arm": arm.name, "what": arm.what, "config": {**BASE, **arm.changes}, "buildings": arm.buildings
-            if not arm.upper else len(tr.train_split.scene_ids), "upper_bound": arm.upper,
+    return {"arm": arm.name, "what": arm.what, "config": {**BASE, **arm.changes},
+            "buildings": len(tr.train_split.scene_ids), "upper_bound": arm.upper,
             "train_images": int(len(tr.images.database) + len(tr.images.agents)),
             "places": len(tr.places) if tr.places is not None else None, "setup_cpu_s": setup_cpu,
             "val_groups": len(scenes), "val_buildings": len(set(scenes)), "curve": curve,
+            "hits@1": [int(h) for h in hits[0]], "scenes": scenes,
             "final": {"recall@1": est.value, "ci95": list(est.ci95), "buildings": est.buildings}, "by_condition": breakdown,
             "machine": machine_info(with_torch=True), "load_average_end": list(os.getloadavg())}
 

@@ -80,6 +80,9 @@ class DataConfig:
     """Training negatives: database frames farther than this (or in another scene), metres."""
     val_fraction: float = 0.2
     """Without a ``val`` split, this fraction of the train scenes (at least one) is held out for validation."""
+    train_scenes: int = 0
+    """Train on the first this many scenes of the train split only (0 = all of them): one generated set serves
+    runs of several sizes (the descriptor ablation's 20 / 60 / 180 buildings)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.image_size, bool) or not isinstance(self.image_size, int) \
@@ -90,6 +93,8 @@ class DataConfig:
         if self.neg_radius_m < self.pos_radius_m:
             raise ConfigError(f"data.neg_radius_m: must be >= data.pos_radius_m ({self.pos_radius_m}), "
                               f"got {self.neg_radius_m}")
+        if self.train_scenes < 0:
+            raise ConfigError(f"data.train_scenes: must be >= 0 (0 = every train scene), got {self.train_scenes}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"data.val_fraction: expected a value in [0, 1), got {self.val_fraction}")
 

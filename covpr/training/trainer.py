@@ -197,6 +197,8 @@ def pin_threads(n: int) -> int:
 
 def split_train_val(root: Path, cfg: RunConfig, rng: np.random.Generator) -> tuple[DatasetSplit, DatasetSplit | None]:
     train = open_split(root, "train")
+    if cfg.data.train_scenes:
+        train = train.take_scenes(tuple(train.scene_ids[: cfg.data.train_scenes]))
     if "val" in available_splits(root):
         return train, open_split(root, "val")
     scenes = list(train.scene_ids)
