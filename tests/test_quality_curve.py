@@ -109,6 +109,7 @@ def test_wls_equals_the_closed_form():
     assert (lo, hi) == pytest.approx((beta[1] - t.ppf(0.975, 4) * sd, beta[1] + t.ppf(0.975, 4) * sd), rel=1e-9)
     assert p == pytest.approx(2 * t.sf(abs(beta[1] / sd), 4), rel=1e-9)
     assert Q.wls_slope(x[:2], y[:2], se[:2]) is None and Q.wls_slope(x, y, np.r_[0.0, se[1:]]) is None
+    assert Q.wls_slope(x, 0.3 - x, se) is None  # an exact line: no residual to test with
 
 
 def test_the_bootstrap_slope_finds_a_real_slope_and_not_a_flat_one():

@@ -38,7 +38,8 @@ gain against single R@1 over the checkpoints is tested two ways:
 - **weighted least squares (secondary):** statsmodels' WLS of y on x with weights 1 / SE(y)^2, which treats
   the checkpoints as independent and x as exact (its interval is too narrow when they are not).
 
-Slopes are in gain (recall fraction) per unit of single-agent recall@1. The one figure
+Slopes are in gain (recall fraction) per unit of single-agent recall@1. The gain contains -x itself, so a
+slope of -1 means the fused recall stays put while single recall rises, 0 that both rise together. The one figure
 (:func:`plot_quality_curve`) draws, per pool, each method's gain against single R@1 as points with error
 bars on both axes (no line or band between checkpoints: they are separate models).
 """
@@ -686,13 +687,15 @@ def slope_vs_quality(singles: Sequence[np.ndarray], fused: Sequence[np.ndarray],
 
 def wls_slope(x: Sequence[float], y: Sequence[float], se: Sequence[float]) -> tuple[float, tuple[float, float], float] | None:
     """statsmodels WLS of y on x with weights 1 / se^2: (slope, 95% interval, two-sided p), or None when it
-    cannot be fit (fewer than 3 points, or an SE that is zero or not finite)."""
+    cannot be fit (fewer than 3 points, an SE that is zero or not finite, or an exact fit with no residual)."""
     x, y, se = (np.asarray(v, np.float64) for v in (x, y, se))
     if x.size < 3 or not (np.all(np.isfinite(se)) and np.all(se > 0)) or np.ptp(x) == 0:
         return None
     import statsmodels.api as sm
 
     fit = sm.WLS(y, sm.add_constant(x, has_constant="add"), weights=1.0 / se ** 2).fit()
+    if not fit.ssr > 1e-12 * max(float(np.sum(y * y / se ** 2)), 1e-300):
+        return None  # the line goes through every point: no residual, so no standard error to test with
     lo, hi = fit.conf_int(alpha=0.05)[1]
     return float(fit.params[1]), (float(lo), float(hi)), float(fit.pvalues[1])
 
@@ -787,7 +790,8 @@ def markdown(result: QualityResult, title: str = "Gain against descriptor qualit
           f"In gain per unit of single R@{k} (0.1 = one point of gain per 10 points of single R@{k}). Bootstrap: refit "
           "in every replicate of the buildings and seeds (the primary test; decided when its interval excludes 0). "
           "WLS: statsmodels, weights 1/SE^2, treating the checkpoints as independent (too narrow when they share "
-          "queries, as here).", "",
+          f"queries, as here). Since gain = fused R@{k} - single R@{k}, a slope of -1 means the fused recall does not "
+          f"move with single R@{k} at all, and 0 that it moves one for one.", "",
           f"| dataset | pool | method | checkpoints | single R@{k} range | slope (bootstrap) | decided | WLS slope, p |",
           "|---|---|---|---|---|---|---|---|"]
     for p in result.pools:
