@@ -218,3 +218,15 @@ def test_verdict_wording_names_the_budget():
     assert verdict(e, +1, trained_to_plateau=False) == "not reproduced at this budget"
     assert verdict(e, -1) == "reproduced"
     assert verdict(Estimate(0.0, (-0.1, 0.1), 50, (0.0,)), +1) == "not decided at this size"
+
+
+def test_regime_gives_steps_per_seed_and_the_pretraining_it_started_from():
+    from covpr.study.analysis import Regime
+
+    r = Regime("covpr-indoor", 128, 95.0, False, (71, 100, 114), None)
+    text = r.describe(0.638)
+    assert "71, 100, 114 optimizer steps per seed (single-agent)" in text and "mean" not in text
+    assert "after pretraining steps not recorded here" in text and "not trained to a plateau" in text
+    assert "after 1,234 pretraining steps" in Regime("covpr-indoor", 128, 95.0, True, (95,), 1234).describe(None)
+    assert "pretraining" not in Regime("none", 64, 10.0, True, (10,)).describe(None)
+    assert "10 optimizer steps (single-agent, mean over seeds)" in Regime("none", 64, 10.0, True).describe(None)

@@ -57,20 +57,33 @@ EQUAL_TRAINING = "none-ft"
 @dataclass(frozen=True)
 class Regime:
     """What the models of a study were: initialisation, image size, the single-agent model's optimizer steps
-    (mean over seeds; None when the runs predate their recording) and whether every run stopped on a
-    plateau of its validation recall."""
+    (mean over seeds; None when the runs predate their recording), whether every run stopped on a plateau
+    of its validation recall, the single-agent model's steps of each seed (``steps_per_seed``, in seed
+    order; empty when not recorded) and the optimizer steps that made its initial weights
+    (``pretraining_steps``: the shipped backbone's pretraining; None when not recorded, 0 from random)."""
 
     weights: str
     image_size: int
     steps: float | None
     plateau: bool
+    steps_per_seed: tuple[int, ...] = ()
+    pretraining_steps: int | None = None
 
     def describe(self, single_r1: float | None) -> str:
-        steps = "optimizer steps not recorded" if self.steps is None else f"{self.steps:.0f} optimizer steps"
+        if self.steps_per_seed:
+            each = ", ".join(f"{s:,}" for s in self.steps_per_seed)
+            steps = f"{each} optimizer steps per seed (single-agent)"
+        elif self.steps is None:
+            steps = "optimizer steps not recorded (single-agent)"
+        else:
+            steps = f"{self.steps:.0f} optimizer steps (single-agent, mean over seeds)"
+        if self.weights != "none":
+            steps += (", after pretraining steps not recorded here" if self.pretraining_steps is None else
+                      f", after {self.pretraining_steps:,} pretraining steps of the initial weights")
         init = "random initialisation" if self.weights == "none" else f"{self.weights} weights"
         r1 = "" if single_r1 is None else f", single-agent R@1 {single_r1:.3f}"
         trained = "trained to a plateau" if self.plateau else "not trained to a plateau"
-        return f"{init}, {self.image_size} px, {steps} (single-agent), {trained}{r1}"
+        return f"{init}, {self.image_size} px, {steps}, {trained}{r1}"
 
 
 def resample_for(study: Study, dataset: str, num_resamples: int = NUM_RESAMPLES,
@@ -294,6 +307,7 @@ def build_results(study: Study, methods: Sequence[str], num_resamples: int = NUM
     single_r1 = doc["datasets"].get(main, {}).get("single_recall", {}).get(f"@{k1}", {}).get("mean")
     doc["regime"] = None if regime is None else {
         "weights": regime.weights, "image_size": regime.image_size, "optimizer_steps": regime.steps,
+        "optimizer_steps_per_seed": list(regime.steps_per_seed), "pretraining_steps": regime.pretraining_steps,
         "plateau": regime.plateau, "text": regime.describe(single_r1)}
     doc["claims"] = paper_claims(study, rss, endpoints, regime, single_r1)
     doc["statistics"]["largest_mc_error"] = _f(max((v for v in _walk(doc, "mc_error") if v is not None),

@@ -63,11 +63,12 @@ def regime_of(metas: Sequence[Mapping[str, Any]]) -> Regime:
         m = re.search(r"(\d+) px, weights (\S+)", m0.get("model", ""))
         size, weights = (int(m.group(1)), m.group(2)) if m else (0, "unknown")
     runs = [v for meta in metas for v in meta["training"].values()]
-    single = [v.get("optimizer_steps") for v in runs if v.get("label") == "none"]
+    single = [v.get("optimizer_steps") for v in sorted(runs, key=lambda v: v.get("seed", 0)) if v.get("label") == "none"]
     steps = float(sum(single) / len(single)) if single and all(s is not None for s in single) else None
     # an equal-training control runs exactly its fusion model's epochs by design: its plateau is that model's
     plateau = bool(runs) and all(v.get("stop_reason") == "plateau" for v in runs if not v.get("matches"))
-    return Regime(str(weights), int(size), steps, plateau)
+    return Regime(str(weights), int(size), steps, plateau, tuple(int(s) for s in single) if steps is not None else (),
+                  r.get("pretraining_steps"))
 
 
 def _endpoints(meta: Mapping[str, Any]) -> tuple[Endpoint, ...]:
