@@ -86,6 +86,9 @@ ARMS = (
     Arm("lr1e-3", "learning rate: 1e-3 (Adam)", {"train.lr": 1e-3}),
     Arm("upper", "upper bound: trained on the val buildings' own database views (never their queries)",
         {"train.place_anchors": "database", "data.pos_radius_m": 1.51}, upper=True),
+    Arm("upper_no_aug", "upper bound without light augmentation", {"train.place_anchors": "database",
+                                                                   "data.pos_radius_m": 1.51, "train.augment": "none"},
+        upper=True),
 )
 ARM_BY_NAME = {a.name: a for a in ARMS}
 
