@@ -48,11 +48,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.resume:
             dist.on_main(_check_resume, args)  # only rank 0 touches the run folder
-        cfg, size_note = resolve_image_size(cfg, args.data)  # data.image_size = 0: the dataset's own size
-        if size_note and dist.is_main:
-            print(size_note, flush=True)
+        def sized(cfg):  # data.image_size = 0: the dataset's own size (read under the writer's lock)
+            cfg, note = resolve_image_size(cfg, args.data)
+            if note and dist.is_main:
+                print(note, flush=True)
+            return cfg
+
         if args.resume:
             with writer_lock(args.out) if dist.is_main else contextlib.nullcontext():
+                cfg = sized(cfg)
                 s = train(cfg, args.data, args.out, resume=True, progress=progress, dist=dist)
         else:
             # rank 0 owns the output folder: a failure before the first epoch removes what it created
@@ -60,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
             folder = output_folder(args.out, args.force, resumable=lambda out: (out / CKPT_DIR / "last.pt").is_file(),
                                    restart=killed_before_first_epoch) if dist.is_main else contextlib.nullcontext()
             with folder:
+                cfg = sized(cfg)
                 s = train(cfg, args.data, args.out, progress=progress, dist=dist)
     except BaseException:
         dist.close(wait=False)  # torchrun then stops the other ranks
