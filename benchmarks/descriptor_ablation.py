@@ -69,7 +69,7 @@ class Arm:
 
 ARMS = (
     Arm("base", "multi-similarity, 32 places x 4 views, light augmentation, 64 px, 60 buildings, layer3"),
-    Arm("triplet", "recipe: the NetVLAD triplet protocol (cache, hard negatives)",
+    Arm("triplet", "recipe: the NetVLAD triplet protocol (cache, hard negatives; no augmentation)",
         {"train.recipe": "triplet", "train.augment": "none", "train.batch_size": 8, "train.fill_steps": True,
          "train.num_negatives": 10, "train.neg_pool_size": 1000, "train.margin": 0.1,
          "train.cache_refresh_queries": 1_000_000, "train.max_queries_per_epoch": 1_000_000}),
@@ -227,9 +227,11 @@ def report(out: Path) -> str:
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     fig, ax = plt.subplots(figsize=(8, 5))
-    for r in recs:
+    colours = plt.get_cmap("tab20").colors  # one colour per arm (more arms than the default cycle's ten)
+    for i, r in enumerate(recs):
         c = r["curve"]
-        ax.plot([p["train_cpu_s"] for p in c], [p["val_recall@1"] for p in c], marker="o", label=r["arm"])
+        ax.plot([p["train_cpu_s"] for p in c], [p["val_recall@1"] for p in c], marker="os^Dv"[i % 5],
+                color=colours[(2 * i) % 20 if i < 10 else (2 * i + 1) % 20], label=r["arm"])
     ax.set_xlabel("training CPU seconds (one thread)")
     ax.set_ylabel("val R@1 (600 groups, 6 buildings)")
     ax.set_title("Descriptor ablation from random weights")
