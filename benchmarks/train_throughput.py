@@ -246,7 +246,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=None, help="images per fixed step (default 8; --quick: 4)")
     ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 8; --quick: 4)")
     ap.add_argument("--new-shapes", type=int, default=None, help="first-vs-repeat shapes (default 4; --quick: 2)")
-    ap.add_argument("--precisions", default="fp32,bf16")
+    ap.add_argument("--precisions", default="auto",
+                    help="comma-separated precisions, or auto (default): fp32, and bf16 only where this CPU computes "
+                         "it natively (elsewhere bf16 is about 10x slower and its arms would take most of the run)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--loop", action="store_true", help="also the real loop against bare steps (slow)")
     ap.add_argument("--queries", type=int, default=None,
@@ -259,7 +261,14 @@ def main() -> None:
     batch = args.batch or (4 if args.quick else 8)
     rounds = args.rounds or (4 if args.quick else 8)
     new_shapes = args.new_shapes or (2 if args.quick else 4)
-    precisions = args.precisions.split(",")
+    if args.precisions == "auto":
+        from covpr.models.precision import native_bf16
+
+        precisions = ["fp32", "bf16"] if native_bf16() else ["fp32"]
+        print(f"precisions: {', '.join(precisions)} (auto: bf16 {'is' if len(precisions) > 1 else 'is not'} "
+              "native on this CPU)", flush=True)
+    else:
+        precisions = args.precisions.split(",")
     rows, rates, ratios = [], {}, {}
     for size in sizes:
         r, q, o = measure_shapes(size, precisions, args.preset, batch, rounds, new_shapes)

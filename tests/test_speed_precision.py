@@ -15,7 +15,7 @@ from covpr.training.trainer import Trainer
 
 
 def test_unknown_precision_is_a_config_error():
-    with pytest.raises(ConfigError, match=r"train\.precision: expected one of fp32, bf16, got 'fp16'"):
+    with pytest.raises(ConfigError, match=r"train\.precision: expected one of fp32, bf16, auto, got 'fp16'"):
         load_config("smoke", ["train.precision=fp16"])
     assert load_config("smoke").train.precision == "fp32"
 
