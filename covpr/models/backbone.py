@@ -187,12 +187,12 @@ def check_weight_values(state: Mapping[str, torch.Tensor], own: Mapping[str, tor
 
 
 INDOOR_WEIGHTS = "covpr-indoor"
-INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights",
-                           "covpr_indoor_resnet18_layer3.pt")
-"""The shipped indoor backbone: ResNet18 to layer3 pretrained as a single-agent PlaceNet on
-``datasets/pretrain.toml`` (60 procedural buildings of all three families), stored in fp16; model card:
-docs/covpr_indoor.md. Rebuilt by ``scripts/pretrain_indoor.py``."""
-INDOOR_SHA256: str | None = "318b0cd977f7caf2e665762c433c1598d79f583abb7c52ec5d5a81e08bac5be2"
+INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights", "covpr_indoor.pt")
+"""The shipped indoor model, covpr-indoor v2: a whole single-agent PlaceNet (ResNet18 to layer3 + NetVLAD) as a
+covpr checkpoint without training state, stored in fp16; ``--checkpoint covpr-indoor`` reads all of it,
+``model.weights = "covpr-indoor"`` its backbone. Model card: docs/covpr_indoor.md; trained and exported by
+``scripts/pretrain_indoor.py``."""
+INDOOR_SHA256: str | None = "681cabcef3055b08956091d624a06c2802505158b3efc71b6b6768f126f8c4b7"
 """sha256 of :data:`INDOOR_FILE` as committed (None: the weights are not in this checkout yet). The file is
 refused unless it matches, so a corrupt or substituted file never initialises a model."""
 
