@@ -126,3 +126,14 @@ def test_the_committed_weights_match_their_hash_size_and_card():
     net = ResNet18("layer3")
     load_backbone_weights(net, "covpr-indoor")
     assert all(torch.isfinite(v).all() for v in net.state_dict().values() if v.is_floating_point())
+    from covpr.models.checkpoint import load_checkpoint
+
+    ck = load_checkpoint("covpr-indoor")  # the whole model: the card's numbers are its numbers
+    assert ck.train_state is None and ck.config.model.layer == card["layer"]
+    assert ck.config.data.image_size == card["image_size"] and ck.epoch == card["segments"][-1]["val"]["epoch"]
+    import sys
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    from pretrain_indoor import card_block
+
+    assert card_block(card) in (REPO / "docs" / "covpr_indoor.md").read_text()  # the card's block is generated
