@@ -197,23 +197,9 @@ INDOOR_SHA256: str | None = "681cabcef3055b08956091d624a06c2802505158b3efc71b6b6
 refused unless it matches, so a corrupt or substituted file never initialises a model."""
 
 
-def _indoor_state() -> Mapping[str, torch.Tensor]:
-    what = f"model.weights = {INDOOR_WEIGHTS!r}"
-    if INDOOR_SHA256 is None or not os.path.isfile(INDOOR_FILE):
-        raise UsageError(f"{what}: the shipped weights are not in this checkout ({INDOOR_FILE}); build them with "
-                         "scripts/pretrain_indoor.py, or use 'none', 'imagenet' or a file path")
-    digest = _sha256(INDOOR_FILE)
-    if digest != INDOOR_SHA256:
-        raise UsageError(f"{what}: {INDOOR_FILE} has sha256 {digest[:16]}..., expected {INDOOR_SHA256[:16]}... "
-                         "(a corrupt or replaced file); restore it from the repository")
-    state = _load_state_file(INDOOR_FILE, what)
-    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
-
-
-def indoor_checkpoint_path() -> str:
+def indoor_checkpoint_path(what: str = f"--checkpoint {INDOOR_WEIGHTS}") -> str:
     """The shipped whole model's file (``covpr eval --checkpoint covpr-indoor``), after its sha256 matched
-    :data:`INDOOR_SHA256`; a UsageError otherwise."""
-    what = f"--checkpoint {INDOOR_WEIGHTS}"
+    :data:`INDOOR_SHA256`; a UsageError beginning with ``what`` otherwise."""
     if INDOOR_SHA256 is None or not os.path.isfile(INDOOR_FILE):
         raise UsageError(f"{what}: the shipped model is not in this checkout ({INDOOR_FILE}); build it with "
                          "scripts/pretrain_indoor.py")
@@ -222,6 +208,12 @@ def indoor_checkpoint_path() -> str:
         raise UsageError(f"{what}: {INDOOR_FILE} has sha256 {digest[:16]}..., expected {INDOOR_SHA256[:16]}... "
                          "(a corrupt or replaced file); restore it from the repository")
     return INDOOR_FILE
+
+
+def _indoor_state() -> Mapping[str, torch.Tensor]:
+    what = f"model.weights = {INDOOR_WEIGHTS!r}"
+    state = _load_state_file(indoor_checkpoint_path(what), what)
+    return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
 
 def load_backbone_weights(net: ResNet18, weights: str) -> None:
