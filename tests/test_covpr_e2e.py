@@ -64,6 +64,7 @@ def test_eval_all_methods_writes_metrics(single_run, data, tmp_path, capsys):
     assert "| srf-cluster |" in (out / "metrics.md").read_text()
 
 
+@pytest.mark.slow  # 30 to 50 s: make test-scale (CI runs it after make test), keeping make test near 5 minutes
 def test_multi_agent_from_single_and_cross_evaluation(single_run, data, tmp_path):
     run = tmp_path / "srf"
     rc = main(["train", "smoke", "--data", str(data), "--out", str(run), *FAST, "--set", "train.fusion=srf",
@@ -79,6 +80,8 @@ def test_multi_agent_from_single_and_cross_evaluation(single_run, data, tmp_path
     assert m["train_fusion"] == "srf" and set(m["methods"]) == {"single", "srf"}
 
 
+@pytest.mark.slow  # the longest default test (50 s under load); bit-identical resume is also held by
+# test_covpr_early_stopping.py and test_covpr_places_recipe.py in the default suite
 def test_resume_continues_exactly(data, tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
     small = ["--set", "train.kmeans_images=20", "--set", "train.max_queries_per_epoch=6", "--no-progress"]
