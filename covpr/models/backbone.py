@@ -192,7 +192,7 @@ INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__fil
 covpr checkpoint without training state, stored in fp16; ``--checkpoint covpr-indoor`` reads all of it,
 ``model.weights = "covpr-indoor"`` its backbone. Model card: docs/covpr_indoor.md; trained and exported by
 ``scripts/pretrain_indoor.py``."""
-INDOOR_SHA256: str | None = "681cabcef3055b08956091d624a06c2802505158b3efc71b6b6768f126f8c4b7"
+INDOOR_SHA256: str | None = "49fea3225edb3495726d46d0677619e36f7d5a16816342ae47d3b04ccf8f90a6"
 """sha256 of :data:`INDOOR_FILE` as committed (None: the weights are not in this checkout yet). The file is
 refused unless it matches, so a corrupt or substituted file never initialises a model."""
 
