@@ -162,8 +162,11 @@ def test_killed_run_resumes_and_completes(killed_and_resumed, capsys):
     assert len(res["datasets"]["gibson_like"]["spec_sha256"]) == 64
     assert res["datasets"]["gibson_like"]["detectable_gain"]["@1"] is not None
     assert res["datasets"]["gibson_like"]["scheme"] == "groups"   # one test building: groups resampled
-    assert [c["name"] for c in res["claims"]] == ["error_reduction", "avg_below_srf", "reorder_hurts",
-                                                  "gain_shrinks_with_distance"]
+    names = [c["name"] for c in res["claims"]]
+    assert names[:4] == ["error_reduction", "avg_below_srf", "reorder_hurts", "gain_shrinks_with_distance"]
+    # then the declared non-inferiority endpoints this preset's methods and datasets can answer
+    assert "srf_no_loss_far" in names[4:] and set(names[4:]) <= {
+        "srf_no_loss_far", "query_time_srf_no_loss_far", "confidence_no_loss_far", "confidence_not_below_srf"}
     assert {c["verdict"] for c in res["claims"]} <= {"reproduced", "contradicted", "not reproduced at this budget",
                                                       "not decided at this size"}
     assert all(c["regime"].startswith("random initialisation, 32 px") for c in res["claims"])
