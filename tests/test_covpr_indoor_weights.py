@@ -137,3 +137,21 @@ def test_the_committed_weights_match_their_hash_size_and_card():
     from pretrain_indoor import card_block
 
     assert card_block(card) in (REPO / "docs" / "covpr_indoor.md").read_text()  # the card's block is generated
+
+
+def test_covpr_eval_runs_the_committed_model_on_any_dataset(tmp_path):
+    """``covpr eval --checkpoint covpr-indoor`` as a user runs it: the shipped whole model, no training."""
+    import json
+
+    from synthetic_data import write_synthetic_dataset
+
+    from covpr.cli import main
+
+    if backbone.INDOOR_SHA256 is None:
+        pytest.skip("the shipped weights are not built yet")
+    data = write_synthetic_dataset(tmp_path / "d", scenes={"train": 1, "test": 1}, size=48, room_m=(4.0, 3.0),
+                                   yaws=2, queries_per_scene=4)
+    assert main(["eval", "--checkpoint", "covpr-indoor", "--data", str(data), "--out", str(tmp_path / "e"),
+                 "--methods", "single,srf"]) == 0
+    m = json.loads((tmp_path / "e" / "metrics.json").read_text())
+    assert set(m["methods"]) == {"single", "srf"} and 0 <= m["methods"]["single"]["recall@1"] <= 1
