@@ -32,6 +32,13 @@ def data(tmp_path_factory):
                                    room_m=(4.0, 3.0), yaws=4, queries_per_scene=6)
 
 
+@pytest.fixture(scope="module")
+def places(data):
+    """The query-anchored places of the synthetic train split (1.5 m, 45 degrees)."""
+    split = open_split(data, "train")
+    return build_places(split, load_split_images(split, 32).agent_index.numpy(), 1.5, 45.0)
+
+
 def _gap(a, b):
     return abs((a - b + np.pi) % (2 * np.pi) - np.pi)
 
@@ -57,10 +64,7 @@ def test_places_equal_a_naive_reference(data):
         assert len(places) > 0
 
 
-def test_a_batch_never_holds_two_confusable_places(data):
-    split = open_split(data, "train")
-    imgs = load_split_images(split, 32)
-    places = build_places(split, imgs.agent_index.numpy(), 1.5, 45.0)
+def test_a_batch_never_holds_two_confusable_places(places):
     rng = np.random.default_rng(0)
     order = rng.permutation(len(places))
     pos = 0
@@ -81,10 +85,7 @@ def test_a_batch_never_holds_two_confusable_places(data):
             start += k
 
 
-def test_places_per_scene_fills_a_batch_from_few_buildings(data):
-    split = open_split(data, "train")
-    imgs = load_split_images(split, 32)
-    places = build_places(split, imgs.agent_index.numpy(), 1.5, 45.0)
+def test_places_per_scene_fills_a_batch_from_few_buildings(places):
     rng = np.random.default_rng(1)
     order = rng.permutation(len(places))
     batch, _ = sample_batch(places, order, 0, 2, 2, 0.5, rng, per_scene=2)
