@@ -82,7 +82,8 @@ def card_block(card: dict) -> str:
     for i, seg in enumerate(card["segments"], 1):
         v = seg["val"]
         r1 = v["recall@1"]
-        lines += [f"Segment {i} (started {seg['started']}, from {seg['init_from'] or 'random weights'}, "
+        lines += [f"Segment {i} (started {seg['started']}, from "
+                  f"{ {None: 'random weights', 'covpr-indoor': 'the committed model'}.get(seg['init_from'], seg['init_from'])}, "
                   f"{seg['precision']}, {seg['threads']} thread(s), {seg['machine']}): "
                   f"{seg['epochs_run']} epochs, {seg['train_cpu_s'] / 3600:.2f} CPU hours, stopped: "
                   f"{seg['stopped'] or 'not yet (the session ended first; the next segment goes on)'}; best epoch "
