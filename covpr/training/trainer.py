@@ -273,6 +273,9 @@ class Trainer:
         self.precision = resolve_precision(t.precision, self.device)  # "auto" is decided here, on this machine
         check_precision(self.precision, self.device)
         self.places: PlaceSet | None = None
+        if t.recipe == "multisimilarity" and dist.active:  # its steps have no gradient sharing across ranks
+            raise UsageError("train.recipe: 'multisimilarity' runs in one process; data-parallel training "
+                             "(torchrun) has the triplet recipe only")
         if t.recipe == "multisimilarity":
             self.places = build_places(self.train_split, self.images.agent_index.numpy(), cfg.data.pos_radius_m,
                                        t.max_view_yaw_deg, t.place_anchors)
