@@ -15,6 +15,13 @@ augmentation) at 64 px on the first 60 training buildings; each other arm change
   database frames, never a validation query), so its val recall says how far the data itself lets a
   descriptor of this size go (``data``) and how far the base arm is from it (``descriptor``).
 
+The ``ft_*`` arms ask the same question at the other end of the curve: what lifts the shipped model once its
+training has flattened. Each starts from the committed ``covpr-indoor`` (its sha256 in the arm's JSON) with
+the triplet protocol it was trained with (:data:`FINETUNE`: 64 px, 60 buildings, Adam at 3e-5, one cache
+refresh from the starting model) and changes one thing: ``ft_light`` light augmentation of every training
+image, ``ft_bld180`` all 180 training buildings, ``ft_px128`` 128 px. Run them into their own folder
+(``--out docs/results/ablation_finetune --arms ft_base,ft_light,ft_bld180,ft_px128``).
+
 Each arm runs in its own process (one thread pinned: the arms can run two at a time on 2 cores without
 disturbing each other's count of CPU seconds) and writes ``OUT/<arm>.json``: the curve (training CPU s, wall s,
 steps, val R@1/5/10) and, at its last point, R@1 with a 95% building-level bootstrap interval (6 buildings;
@@ -54,6 +61,12 @@ BASE = {
     "eval.batch_size": 64,
 }
 """The base arm's config (``covpr train --set`` keys)."""
+FINETUNE = {
+    "train.init_from": "covpr-indoor", "train.recipe": "triplet", "train.augment": "none", "train.lr": 3e-5,
+    "train.batch_size": 8, "train.fill_steps": True, "train.num_negatives": 10, "train.neg_pool_size": 1000,
+    "train.margin": 0.1, "train.cache_refresh_queries": 1_000_000, "train.max_queries_per_epoch": 1_000_000,
+}
+"""The ``ft_*`` arms' changes to :data:`BASE`: the shipped model and the protocol it was trained with."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +78,11 @@ class Arm:
     what: str
     changes: dict = field(default_factory=dict)
     upper: bool = False
+    finetune: bool = False
+
+    @property
+    def config(self) -> dict:
+        return {**BASE, **(FINETUNE if self.finetune else {}), **self.changes}
 
 
 ARMS = (
@@ -89,6 +107,11 @@ ARMS = (
     Arm("upper_no_aug", "upper bound without light augmentation", {"train.place_anchors": "database",
                                                                    "data.pos_radius_m": 1.51, "train.augment": "none"},
         upper=True),
+    Arm("ft_base", "from covpr-indoor: the triplet protocol at lr 3e-5 (the plain continuation)", finetune=True),
+    Arm("ft_light", "from covpr-indoor: light augmentation of every training image", {"train.augment": "light"},
+        finetune=True),
+    Arm("ft_bld180", "from covpr-indoor: all 180 training buildings", {"data.train_scenes": 0}, finetune=True),
+    Arm("ft_px128", "from covpr-indoor: 128 px", {"data.image_size": 128}, finetune=True),
 )
 ARM_BY_NAME = {a.name: a for a in ARMS}
 
@@ -96,7 +119,7 @@ ARM_BY_NAME = {a.name: a for a in ARMS}
 def _config(arm: Arm):
     from covpr.config import load_config
 
-    sets = {**BASE, **arm.changes}
+    sets = arm.config
     return load_config("smoke", [f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in sets.items()])
 
 
@@ -190,7 +213,12 @@ def run_arm(arm: Arm, data: Path, out: Path, budget_s: float, every_s: float) ->
             breakdown[name] = {"groups": int(mask.sum()), "recall@1": e.value, "ci95": list(e.ci95)}
     from covpr.machine import machine_info
 
-    return {"arm": arm.name, "what": arm.what, "config": {**BASE, **arm.changes},
+    init = None
+    if arm.finetune:
+        from covpr.models.backbone import INDOOR_SHA256
+
+        init = {"checkpoint": "covpr-indoor", "sha256": INDOOR_SHA256}
+    return {"arm": arm.name, "what": arm.what, "config": arm.config, "init_from": init,
             "buildings": len(tr.train_split.scene_ids), "upper_bound": arm.upper,
             "train_images": int(len(tr.images.database) + len(tr.images.agents)),
             "places": len(tr.places) if tr.places is not None else None, "setup_cpu_s": setup_cpu,
@@ -234,7 +262,8 @@ def report(out: Path) -> str:
                 color=colours[(2 * i) % 20 if i < 10 else (2 * i + 1) % 20], label=r["arm"])
     ax.set_xlabel("training CPU seconds (one thread)")
     ax.set_ylabel("val R@1 (600 groups, 6 buildings)")
-    ax.set_title("Descriptor ablation from random weights")
+    ax.set_title("Descriptor ablation from covpr-indoor (fine-tuning)" if recs and all(r.get("init_from") for r in recs)
+                 else "Descriptor ablation from random weights")
     ax.legend(fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
     fig.tight_layout()

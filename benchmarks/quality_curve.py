@@ -6,7 +6,11 @@ method, several test datasets (:mod:`covpr.study.quality`)::
         [--methods avg,reorder,srf,srf-cluster] [--seed S] [--calibrate-on DIR ...] [--bootstrap 4000]
     python benchmarks/quality_curve.py merge OUT_A OUT_B ... --out OUT      # other seeds / checkpoints
     python benchmarks/quality_curve.py report OUT                           # the analysis again
+    python benchmarks/quality_curve.py initial CONFIG --data DIR --out FILE [--set K=V]  # the epoch-0 point
 
+``initial`` writes the checkpoint a training of CONFIG starts from (random weights, NetVLAD centroids by
+k-means on DIR's training images, epoch 0): the curve's weakest point. ``--epoch-offset N`` counts the
+epochs of a later segment of one training (a run resumed from an earlier run's model) after the N before it.
 ``--checkpoint`` takes checkpoint files or run folders (all their ``checkpoints/epoch_*.pt``). ``run`` is
 resumable and extendable: one file per checkpoint x dataset, written atomically and skipped when present,
 so a second run recomputes nothing and a run with more checkpoints evaluates only those. ``--seed`` is the
@@ -40,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--methods", default=None,
                    help="comma-separated methods besides single (default avg,reorder,srf,srf-cluster)")
     r.add_argument("--seed", type=int, default=None, help="training seed of the checkpoints (default: their train.seed)")
+    r.add_argument("--epoch-offset", type=int, default=0,
+                   help="epochs trained before these checkpoints' run began (a later segment of one training)")
     r.add_argument("--calibrate-on", nargs="*", default=[], help="datasets whose val split calibrates gated methods")
     r.add_argument("--device", default="cpu")
     r.add_argument("--batch-size", type=int, default=None)
@@ -49,6 +55,11 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("folders", nargs="+")
     m.add_argument("--out", required=True)
     m.add_argument("--bootstrap", type=int, default=None)
+    i = sub.add_parser("initial", help="write the epoch-0 checkpoint of a config (random weights, k-means centroids)")
+    i.add_argument("config")
+    i.add_argument("--data", required=True, help="the training dataset whose images the k-means samples")
+    i.add_argument("--out", required=True, help="the checkpoint file to write")
+    i.add_argument("--set", action="append", default=[], help="config overrides (as covpr train --set)")
     p = sub.add_parser("report", help="gather and analyse a curve folder again")
     p.add_argument("out")
     p.add_argument("--bootstrap", type=int, default=None)
@@ -71,13 +82,35 @@ def _report(out: str, bootstrap: int | None) -> None:
           f"{len(res.methods)} methods{span} ({time.perf_counter() - t0:.0f} s)")
 
 
+def initial_checkpoint(config: str, data: str, out: str, overrides: list[str]) -> Path:
+    """The model a training of ``config`` on ``data`` starts from, saved as its epoch-0 checkpoint."""
+    import tempfile
+
+    from covpr.config import load_config
+    from covpr.errors import UsageError
+    from covpr.training.checkpoint import save_checkpoint
+    from covpr.training.trainer import Trainer
+
+    cfg = load_config(config, overrides)
+    if cfg.train.init_from or cfg.model.weights != "none":
+        raise UsageError("train.init_from / model.weights: the initial checkpoint starts from random weights; "
+                         "set train.init_from = '' and model.weights = 'none'")
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(cfg, data, tmp, progress=False)
+        save_checkpoint(out, tr.cfg, tr.model, 0, -1.0, -1, [], tr.dataset)
+    return Path(out)
+
+
 def run(a: argparse.Namespace) -> int:
     from covpr.machine import machine_info
     from covpr.study import quality as Q
 
+    if a.cmd == "initial":
+        print(f"wrote {initial_checkpoint(a.config, a.data, a.out, a.set)}")
+        return 0
     if a.cmd == "run":
         methods = Q.DEFAULT_METHODS if a.methods is None else tuple(x.strip() for x in a.methods.split(",") if x.strip())
-        plan = Q.make_plan(a.checkpoint, a.data, methods, a.seed, a.calibrate_on)
+        plan = Q.make_plan(a.checkpoint, a.data, methods, a.seed, a.calibrate_on, a.epoch_offset)
         s = Q.run_curve(plan, a.out, a.device, a.batch_size)
         print(f"{len(s.evaluated)} units evaluated ({s.seconds:.0f} s), {len(s.skipped)} already done")
         if not a.no_report:

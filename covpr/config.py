@@ -24,9 +24,9 @@ from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
-GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate", "srf-confidence")
-"""Gated SRF and srf-confidence (covpr.models.fusion, covpr.evaluation.gates): query-time methods whose gate
-(a weight for srf-confidence) is calibrated on val splits."""
+GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate", "srf-confidence", "avg-range")
+"""Gated SRF, srf-confidence and avg-range (covpr.models.fusion, covpr.evaluation.gates): query-time methods whose
+gate (a weight for srf-confidence) is calibrated on val splits."""
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED_METHODS)
 DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]
 """What ``covpr eval`` and ``eval.methods`` run by default: the gated SRFs (the last three) also embed a
@@ -188,8 +188,8 @@ class TrainConfig:
     ms_base: float = 0.0
     ms_epsilon: float = 0.1
     augment: str = "none"
-    """Photometric augmentation of training images: "none" or "light" (covpr.training.augment: brightness,
-    contrast, tint and gamma, the image-space counterpart of the generator's light change)."""
+    """Photometric augmentation of training images, both recipes: "none" or "light" (covpr.training.augment:
+    brightness, contrast, tint and gamma, the image-space counterpart of the generator's light change)."""
 
     def __post_init__(self) -> None:
         _choice("train.fusion", self.fusion, FUSIONS)

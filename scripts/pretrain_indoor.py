@@ -45,6 +45,14 @@ def _run(cmd: list[str]) -> None:
         raise SystemExit(f"error: {' '.join(cmd[:2])} failed")
 
 
+def run_id(run: Path) -> str:
+    """A run's identity across its resumes (a resume rewrites config.toml and trims the log after the last
+    finished epoch, never its head): the sha256 of the log's first three records, its start, its
+    initialisation (k-means or init_from) and its first step's numbers."""
+    head = "\n".join((run / "log.jsonl").read_text().split("\n")[:3])
+    return hashlib.sha256(head.encode()).hexdigest()[:12]
+
+
 def _segment(run: Path) -> dict:
     """The run folder as one segment of the card: its per-epoch curve, CPU seconds, init and stop reason."""
     from covpr.training.trainer import read_log
@@ -60,8 +68,7 @@ def _segment(run: Path) -> dict:
                                                                      ("images", "images"))}}
               for e in summary["epochs"]]
     started = time.strftime("%Y-%m-%d", time.gmtime((run / "config.toml").stat().st_mtime))
-    return {"run_id": hashlib.sha256((run / "log.jsonl").read_text().split("\n", 1)[0].encode()
-                                     + str((run / "config.toml").stat().st_mtime_ns).encode()).hexdigest()[:12],
+    return {"run_id": run_id(run),
             "started": started, "init_from": init, "precision": start.get("precision"),
             "threads": start.get("threads"),
             "train_cpu_s": sum(timing.get(e["epoch"], {}).get("cpu_seconds") or 0.0 for e in summary["epochs"]),
@@ -198,7 +205,10 @@ def main(argv: list[str] | None = None) -> int:
 
             if INDOOR_SHA256 is not None and Path(INDOOR_FILE).is_file():
                 sets.append("train.init_from=covpr-indoor")  # a new segment goes on from the committed model
-        cmd = [str(bin_ / "covpr"), "train", str(CONFIG), "--data", str(data), "--out", str(run), "--no-progress"]
+        # a resumed run trains on its own config.toml, which holds the overrides it started with (init_from
+        # included); any --set given again must agree with it, or covpr train refuses
+        config = run / "config.toml" if resume else CONFIG
+        cmd = [str(bin_ / "covpr"), "train", str(config), "--data", str(data), "--out", str(run), "--no-progress"]
         cmd += (["--resume"] if resume else []) + [x for s in sets for x in ("--set", s)]
         _run(cmd)
     print(f"covpr-indoor: {export(run, data)}")

@@ -139,6 +139,29 @@ def test_training_is_deterministic_and_resumes_bit_identically(data, tmp_path):
     assert start["precision"] == "fp32" or start["bf16_native"]
 
 
+def test_light_augmentation_reaches_the_triplet_steps_and_stays_seeded(data, tmp_path, monkeypatch):
+    sets = ["train.recipe=triplet", "train.epochs=1", "train.max_queries_per_epoch=4", "train.batch_size=2",
+            "train.num_negatives=2", "train.kmeans_images=12", "train.kmeans_features_per_image=8",
+            "data.image_size=32", "train.num_threads=1"]
+    seen = []
+    real = Trainer.jittered
+
+    def spy(self, imgs):
+        out = real(self, imgs)
+        seen.append((imgs.clone(), out.clone()))
+        return out
+
+    monkeypatch.setattr(Trainer, "jittered", spy)
+    weights = []
+    for name, aug in (("a", "light"), ("b", "light"), ("c", "none")):
+        _run(data, tmp_path / name, [*sets, f"train.augment={aug}"])
+        weights.append(torch.load(tmp_path / name / CKPT_DIR / "last.pt", weights_only=True)["model"])
+    lit = [(i, o) for i, o in seen[: len(seen) // 3 * 2]]
+    assert lit and all(not torch.equal(i.float(), o.float()) for i, o in lit)  # each triplet step is jittered
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # and seeded: two runs agree
+    assert any(not torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
+
+
 def test_min_delta_plateau_reads_the_history(data, tmp_path):
     script = [0.50, 0.505, 0.508, 0.509, 0.60]  # +0.5, +0.8, +0.9 points over epoch 1: none beats it by a point
 

@@ -283,3 +283,60 @@ def test_fusion_targets_from_per_query_files(tmp_path):
     text = "\n".join(fusion_targets_section({"fusion_targets": doc}))
     assert "## A fusion rule" in text and f"| `{RULE}` | met | met | met | met |" in text
     assert "| `avg` | met | missed |" in text
+
+
+# --- avg-range: average pooling with the collaborators the robots measure to be near -----------------------
+
+AVG_RANGE = "avg-range"
+
+
+def test_avg_range_is_registered_and_its_gate_is_the_measured_range():
+    from covpr.config import EVAL_METHODS
+    from covpr.study.gates import DECIDE_BEFORE_SENDING, RULES
+
+    assert AVG_RANGE in GATED and AVG_RANGE in WEIGHTED and AVG_RANGE in EVAL_METHODS and AVG_RANGE in RULES
+    assert AVG_RANGE in DECIDE_BEFORE_SENDING  # the range is measured before anything is sent
+    desc, split, _ = _scenario(50, 13)
+    cal = GateCalibration(0.5, 1.0, 1, 0.3, avg_range_max_m=2.0)
+    w = keep_mask(AVG_RANGE, desc, split, cal, 1.5)
+    np.testing.assert_array_equal(w, (measured_range(split, 0.3) <= 2.0).astype(float))
+    old = GateCalibration.from_dict({k: v for k, v in cal.to_dict().items() if k != "avg_range_max_m"})
+    with pytest.raises(ValueError, match="no avg-range r_max"):  # a calibration made before the rule
+        keep_mask(AVG_RANGE, desc, split, old, 1.5)
+    assert cal.covers(["srf-range", AVG_RANGE]) and not old.covers(["srf", AVG_RANGE]) and old.covers(["srf-tau"])
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_avg_range_fusion_properties(n):
+    ego, coll = rand_unit(6, 16), rand_unit(6, n, 16, seed=20 + n)
+    keep = torch.from_numpy(np.random.default_rng(n).random((6, n)) < 0.5).to(torch.float64)
+    out = fuse(ego, coll, AVG_RANGE, keep=keep)
+    # a copy of the ego changes nothing; permutation invariance; a closed gate is single; one open is avg
+    with_copy = fuse(ego, torch.cat([coll, ego.unsqueeze(1)], 1), AVG_RANGE,
+                     keep=torch.cat([keep, torch.ones(6, 1, dtype=torch.float64)], 1))
+    torch.testing.assert_close(with_copy, out)
+    perm = list(range(n))[::-1]
+    torch.testing.assert_close(fuse(ego, coll[:, perm], AVG_RANGE, keep=keep[:, perm]), out)
+    torch.testing.assert_close(fuse(ego, coll, AVG_RANGE, keep=0 * keep), ego)
+    one = torch.ones(6, 1, dtype=torch.float64)
+    torch.testing.assert_close(fuse(ego, coll[:, :1], AVG_RANGE, keep=one), fuse(ego, coll[:, :1], "avg"))
+
+
+def test_avg_range_calibration_averages_near_and_keeps_the_ego_alone_far():
+    desc, split, near = _scenario(240, 10)
+    cal = calibrate([(desc, split)], threshold_m=1.5, range_noise_m=0.3)
+    # near collaborators are 1 m away, far ones 6 m: the chosen r_max takes every near one and no far one,
+    # and ties go to the least fusing value
+    rng_m = measured_range(split, 0.3)[:, 0]
+    assert rng_m[near].max() <= cal.avg_range_max_m < rng_m[~near].min()
+    obj = cal.objective[AVG_RANGE]
+    assert obj["recall@1"][obj["grid"].index(cal.avg_range_max_m)] == max(obj["recall@1"])
+    assert GateCalibration.from_dict(json.loads(json.dumps(cal.to_dict()))) == cal
+    assert "avg-range r_max" in describe(cal)
+    test, tsplit, tnear = _scenario(300, 11, split="test")
+    res = evaluate_descriptors(test, tsplit, ("single", "avg", AVG_RANGE), (1,), 1.5, calibration=cal)
+    hits = {m: np.array([r.hits[0] for r in res.per_query if r.method == m]) for m in res.methods}
+    gain = {m: hits[m].astype(float) - hits["single"] for m in hits}
+    np.testing.assert_array_equal(gain[AVG_RANGE][tnear], gain["avg"][tnear])  # one collaborator: avg itself
+    assert gain[AVG_RANGE][tnear].mean() > 0
+    assert gain[AVG_RANGE][~tnear].mean() == 0 > gain["avg"][~tnear].mean()

@@ -277,6 +277,35 @@ def test_merge_of_two_seeds_and_what_it_refuses(tiny, curve_a, tmp_path):
         Q.run_curve(Q.make_plan([_ck(run, 2)], [f"sweep={other}"], ("srf",), seed=1), b, log=_quiet)
 
 
+def test_a_later_segment_counts_its_epochs_after_the_earlier_ones(tiny):
+    data, run = tiny
+    plan = Q.make_plan([_ck(run, 1), _ck(run, 3)], [f"sweep={data}"], ("avg",), epoch_offset=9)
+    assert [c.epoch for c in plan.checkpoints] == [10, 12] and plan.checkpoints[0].label == f"{CURVE_TRAINED}10"
+    with pytest.raises(Q.UsageError, match="--epoch-offset"):
+        Q.make_plan([_ck(run, 1)], [f"sweep={data}"], ("avg",), epoch_offset=-1)
+
+
+def test_the_initial_checkpoint_is_the_k_means_start_of_a_training(tiny, tmp_path):
+    from covpr.models.checkpoint import load_checkpoint
+
+    data = write_synthetic_dataset(tmp_path / "train", scenes={"train": 2, "val": 1}, size=32, queries_per_scene=6,
+                                   max_collaborators=1, max_distance_m=3.0, grid_m=2.5, yaws=2)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[model]\nlayer = "layer3"\nnum_clusters = 4\nweights = "none"\n[data]\nimage_size = 32\n'
+                   '[train]\nkmeans_images = 8\nkmeans_features_per_image = 8\nnum_threads = 1\n')
+    out = tmp_path / "epoch_000.pt"
+    assert _script().main(["initial", str(cfg), "--data", str(data), "--out", str(out)]) == 0
+    ck = load_checkpoint(out)
+    assert ck.epoch == 0 and ck.config.model.num_clusters == 4
+    c = ck.model["netvlad.centroids"]
+    assert torch.isfinite(c).all() and c.abs().sum() > 0  # centroids from k-means
+    plan = Q.make_plan([out], [f"sweep={tiny[0]}"], ("avg",))
+    assert plan.checkpoints[0].epoch == 0
+    rc = _script().main(["initial", str(cfg), "--data", str(data), "--out", str(tmp_path / "x.pt"),
+                         "--set", "train.init_from=covpr-indoor"])
+    assert rc == 2 and not (tmp_path / "x.pt").exists()
+
+
 def _script():
     spec = importlib.util.spec_from_file_location("quality_curve_script", REPO / "benchmarks" / "quality_curve.py")
     mod = importlib.util.module_from_spec(spec)

@@ -33,6 +33,10 @@ Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collabor
   then chosen together by R@1 like ``tau`` (ties: the least total weight). Before its descriptor the
   collaborator sends its two similarities and its 5 database indices (about 30 bytes; the range the robots
   measure themselves), and its descriptor is needed only when ``w_n > 0``.
+- ``avg-range`` (fused as ``srf-confidence`` with 0/1 weights, so one collaborator at weight 1 is average
+  pooling): ``w_n = 1`` when the measured range (as ``srf-range``) is at most its own ``r_max``, chosen on the
+  same grid by the R@1 of *this* fusion. Averaging gains most where the views are shared and loses most where
+  they are not; the range is what the robots know of that before anything is sent.
 
 Calibration (:func:`calibrate`): on calibration splits (the study: the val splits of ``gibson_like``,
 collaborators within 1 m, and ``gibson_far``, 0.5 to 8 m, both in held-out buildings, so the gates see
@@ -46,6 +50,7 @@ percentiles of the calibration similarities (and -1: always fuse); ``r_max`` 0 t
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -90,6 +95,7 @@ class GateCalibration:
     source       : what they were calibrated on (dataset, split, groups).
     objective    : method -> {"grid": [...], "recall@1": [...], "fused": [...]} on the calibration split.
     confidence   : srf-confidence's model: as ``learned`` (of :data:`CONFIDENCE_FEATURES`), plus ``scale``.
+    avg_range_max_m: avg-range's largest measured range averaged, metres (nan: a calibration made before it).
     """
 
     tau: float
@@ -100,15 +106,23 @@ class GateCalibration:
     source: str = ""
     objective: Mapping[str, Mapping[str, list]] = field(default_factory=dict, repr=False)
     confidence: Mapping[str, Any] = field(default_factory=dict)
+    avg_range_max_m: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def covers(self, methods: Sequence[str]) -> bool:
+        """Does this calibration hold the parameters of every gated method of ``methods`` (one made before a
+        method existed lacks it)?"""
+        lacks = {"srf-learned-gate": not self.learned, "srf-confidence": not self.confidence,
+                 "avg-range": not math.isfinite(self.avg_range_max_m)}
+        return not any(lacks.get(m, False) for m in methods)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> GateCalibration:
         return cls(float(d["tau"]), float(d["range_max_m"]), int(d["consistent_k"]), float(d["range_noise_m"]),
                    dict(d.get("learned", {})), str(d.get("source", "")), dict(d.get("objective", {})),
-                   dict(d.get("confidence", {})))
+                   dict(d.get("confidence", {})), float(d.get("avg_range_max_m", math.nan)))
 
 
 def similarities(desc: Descriptors) -> np.ndarray:
@@ -283,6 +297,11 @@ def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radiu
             raise ValueError("srf-confidence: the calibration holds no confidence model (recalibrate)")
         w = confidence_weights(confidence_features(desc, split, cal.range_noise_m), cal.confidence)
         return np.where(valid, w, 0.0)
+    if method == "avg-range":
+        if not math.isfinite(cal.avg_range_max_m):
+            raise ValueError("avg-range: the calibration holds no avg-range r_max (recalibrate)")
+        keep = measured_range(split, cal.range_noise_m)[:, : valid.shape[1]] <= cal.avg_range_max_m
+        return np.where(valid & keep, 1.0, 0.0)
     if method == "srf-tau":
         keep = similarities(desc) > cal.tau
     elif method == "srf-range":
@@ -352,6 +371,8 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
     ranges = [measured_range(s, range_noise_m)[:, : d.valid.shape[1] - 1] for d, s in parts]
     rmax, obj_range = _choose(list(RANGE_GRID_M), [[r <= x for r in ranges] for x in RANGE_GRID_M], parts,
                               threshold_m)
+    amax, obj_avg = _choose(list(RANGE_GRID_M), [[(r <= x).astype(np.float64) for r in ranges] for x in RANGE_GRID_M],
+                            parts, threshold_m, "avg-range")
     k, obj_k = _choose(list(K_GRID), [[agreement(d, s, k, threshold_m) for d, s in parts] for k in K_GRID], parts,
                        threshold_m)
     learned, obj_learned = _calibrate_learned(parts, threshold_m)
@@ -360,7 +381,8 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
     return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m), learned,
                            source or f"{where}, {sum(len(s.queries) for _, s in parts)} groups",
                            {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k,
-                            "srf-learned-gate": obj_learned, "srf-confidence": obj_confidence}, confidence)
+                            "srf-learned-gate": obj_learned, "srf-confidence": obj_confidence, "avg-range": obj_avg},
+                           confidence, float(amax))
 
 
 def _calibrate_confidence(parts, threshold_m: float, range_noise_m: float) -> tuple[dict[str, Any], dict[str, list]]:
@@ -434,6 +456,7 @@ def describe(cal: GateCalibration) -> str:
     learned = f", learned gate p > {cal.learned['threshold']:.3f}" if cal.learned else ""
     conf = (f", confidence weight min(1, {cal.confidence['scale']:g} p) above p > {cal.confidence['threshold']:.3f}"
             if cal.confidence else "")
+    avg = f", avg-range r_max = {cal.avg_range_max_m:g} m" if math.isfinite(cal.avg_range_max_m) else ""
     return (f"tau = {cal.tau:.4f}, r_max = {cal.range_max_m:g} m (range noise sigma {cal.range_noise_m:g} m), "
-            f"k = {cal.consistent_k}{learned}{conf}; calibrated on {cal.source}")
+            f"k = {cal.consistent_k}{learned}{conf}{avg}; calibrated on {cal.source}")
 

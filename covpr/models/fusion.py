@@ -38,6 +38,10 @@ With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators
   alone. A collaborator identical to the ego adds ``Yn - c_n Y0 = 0`` (changes nothing, for any weight),
   ``w_n`` depends on collaborator n alone (permutation invariance), and zero weights give the single-agent
   descriptor.
+- ``avg-range`` (beyond the paper): ``srf-confidence``'s form with ``w_n = 1`` when the *measured* range to
+  collaborator n (true distance plus the ranging noise, as ``srf-range``) is at most ``r_max``, else 0: average
+  pooling with the collaborators the robots know to be near, the ego alone otherwise. ``r_max`` is chosen on
+  val splits (:func:`covpr.evaluation.gates.calibrate`); the gate is decided before anything is sent.
 
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
 collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;
@@ -59,8 +63,9 @@ from ..config import GATED_METHODS
 GATED = GATED_METHODS
 """Gated SRF and ``srf-confidence``: the gate (``keep``, a weight for srf-confidence) is computed outside the
 fusion, see :mod:`covpr.evaluation.gates`."""
-WEIGHTED = ("srf-confidence",)
-"""The methods of :data:`GATED` whose ``keep`` is a weight in [0, 1] instead of a 0/1 gate."""
+WEIGHTED = ("srf-confidence", "avg-range")
+"""The methods of :data:`GATED` fused in srf-confidence's form ``s(Y0 + sum_n h_n (Yn - c_n Y0))``: their ``keep``
+is a weight in [0, 1] (avg-range's is 0/1)."""
 METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned", *GATED)
 _EPS = 1e-12
 
@@ -125,7 +130,7 @@ def fuse(
     gate  : srf-learned's gate (a :class:`LearnedGate` while training, :class:`GateParams` to evaluate);
             required for ``srf-learned``, ignored otherwise.
     keep  : (B, N) bool, the gated fusions' gate (True = fuse collaborator n); for ``srf-confidence`` (B, N)
-            float weights in [0, 1]; required for them, ignored otherwise.
+            float weights in [0, 1] (``avg-range``: either); required for them, ignored otherwise.
     """
     if method not in METHODS:
         raise ValueError(f"fusion method: expected one of {', '.join(METHODS)}, got {method!r}")

@@ -36,14 +36,14 @@ from .estimates import clean, est, overlap_bin
 from .per_query import Study
 from .preset import GATE_MODEL
 
-RULE = "srf-confidence"
-"""The fusion rule beyond the paper (:mod:`covpr.evaluation.gates`): its targets are :func:`fusion_targets`."""
+RULES = ("srf-confidence", "avg-range")
+"""The fusion rules beyond the paper (:mod:`covpr.evaluation.gates`): their targets are :func:`fusion_targets`."""
 CONTROL_SHARE = 0.8
 """Target: the rule keeps at least this share of average pooling's positive-control gain."""
 NEAR_MARGIN = 0.02
 """Target: in the sweep's nearest bin the rule is within this much (recall fraction) of SRF's recall."""
 TRADE_OFF = ("avg", "reorder", "srf", "srf-cluster", "srf-tau", "srf-range", "srf-consistent", "srf-learned-gate",
-             RULE)
+             *RULES)
 """The query-time methods whose trade-offs :func:`fusion_targets` tabulates, each on :data:`GATE_MODEL`."""
 FAR_M = 3.0
 """Sweep bins from this distance on (metres) are where the collaborator rarely shares the ego's view."""
@@ -51,7 +51,7 @@ MARGIN = 0.01
 """The "never hurts" margin on the far sweep bins: one recall point."""
 SHARED_OVERLAP = 0.3
 """Groups whose collaborator sees more than this share of the ego's view count as sharing it."""
-DECIDE_BEFORE_SENDING = ("srf-range",)
+DECIDE_BEFORE_SENDING = ("srf-range", "avg-range")
 """Gates decided before the collaborator sends its descriptor (a closed gate saves the message)."""
 
 
@@ -148,7 +148,7 @@ def _targets(r: Mapping[str, Any]) -> dict[str, bool | None]:
 
 
 def fusion_targets(study: Study, rss: Mapping[str, Resample]) -> dict[str, Any] | None:
-    """The fusion rule's targets, and the same four numbers for every query-time method of
+    """The fusion rules' targets, and the same four numbers for every query-time method of
     :data:`TRADE_OFF` on :data:`GATE_MODEL` (``results.json`` key ``fusion_targets``), at the first K:
 
     - ``control_share``: the method's positive-control gain (ego degraded) over average pooling's, with its
@@ -161,7 +161,7 @@ def fusion_targets(study: Study, rss: Mapping[str, Resample]) -> dict[str, Any] 
     otherwise, None when not measured. None when the study evaluated no method of :data:`TRADE_OFF`."""
     k = study.ks[0]
     m0 = GATE_MODEL
-    out: dict[str, Any] = {"k": k, "model": m0, "rule": RULE, "control_share": CONTROL_SHARE, "margin": MARGIN,
+    out: dict[str, Any] = {"k": k, "model": m0, "rules": list(RULES), "control_share": CONTROL_SHARE, "margin": MARGIN,
                            "near_margin": NEAR_MARGIN, "far_m": FAR_M, "methods": {}}
     for m in TRADE_OFF:
         if not any(study.has(d, m0, m) for d in ("control", "sweep", "gibson_like")):

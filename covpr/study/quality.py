@@ -214,14 +214,18 @@ def parse_dataset(arg: str) -> CurveDataset:
 
 
 def make_plan(checkpoints: Sequence[str | Path], datasets: Sequence[str], methods: Sequence[str] = DEFAULT_METHODS,
-              seed: int | None = None, calibrate_on: Sequence[str | Path] = ()) -> CurvePlan:
+              seed: int | None = None, calibrate_on: Sequence[str | Path] = (), epoch_offset: int = 0) -> CurvePlan:
     """The plan of one run from the command line's values. ``checkpoints``: ``.pt`` files or run folders
     (their ``checkpoints/epoch_*.pt``); ``seed``: the training seed (default: each checkpoint's
-    ``train.seed``). Two files of one (seed, epoch) are refused."""
+    ``train.seed``); ``epoch_offset``: epochs trained before these checkpoints' run began (a later segment
+    of one training, resumed from an earlier run's model, counts its epochs after the earlier ones). Two
+    files of one (seed, epoch) are refused."""
     from ..models.checkpoint import load_checkpoint
     from ..models.fusion import GATED
     from ..training.trainer import epoch_checkpoints
 
+    if epoch_offset < 0:
+        raise UsageError(f"--epoch-offset: epochs trained before these checkpoints, >= 0; got {epoch_offset}")
     methods = _check_methods([m for m in methods if m != "single"])
     cal = tuple(str(c) for c in calibrate_on)
     if any(m in GATED for m in methods) and not cal:
@@ -261,7 +265,7 @@ def make_plan(checkpoints: Sequence[str | Path], datasets: Sequence[str], method
             raise UsageError(f"--methods: srf-cluster needs NetVLAD cluster blocks, but {p} has model.aggregator = "
                              f"{ck.config.model.aggregator}; leave srf-cluster out")
         s = int(ck.config.train.seed if seed is None else seed)
-        c = CurveCheckpoint(s, int(ck.epoch), str(p), sha256_file(p))
+        c = CurveCheckpoint(s, int(ck.epoch) + epoch_offset, str(p), sha256_file(p))
         prev = cks.get((s, c.epoch))
         if prev is not None and prev.sha256 != c.sha256:
             raise UsageError(f"--checkpoint: {prev.path} and {p} are both seed {s} epoch {c.epoch}; pass one of them "
@@ -396,8 +400,10 @@ def _calibration(out: Path, c: CurveCheckpoint, plan: CurvePlan, model, cfg, bat
     from ..evaluation.gates import GateCalibration, calibrate_model, calibration_split
 
     path = out / CALIBRATION_FILE.format(seed=c.seed, epoch=c.epoch)
-    if path.is_file():
-        return GateCalibration.from_dict(json.loads(path.read_text()))
+    if path.is_file():  # kept unless it predates one of the plan's methods
+        cal = GateCalibration.from_dict(json.loads(path.read_text()))
+        if cal.covers(plan.methods):
+            return cal
     roots = [r for r in plan.calibrate_on if calibration_split(read_manifest(r)) == "val"]
     if not roots:
         raise UsageError(f"--calibrate-on: none of {', '.join(plan.calibrate_on)} has val query groups")

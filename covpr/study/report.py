@@ -686,7 +686,7 @@ def _ni(t: Mapping[str, Any] | None) -> str:
 
 
 def fusion_targets_section(results: Mapping[str, Any]) -> list[str]:
-    """The fusion rule (``srf-confidence``) against its four targets, and every query-time method's numbers
+    """The fusion rules (``srf-confidence``, ``avg-range``) against their four targets, and every query-time method's numbers
     on the same model as its trade-off (``fusion_targets``, :func:`covpr.study.gates.fusion_targets`)."""
     t = results.get("fusion_targets")
     if not t or not t.get("methods"):
@@ -694,8 +694,9 @@ def fusion_targets_section(results: Mapping[str, Any]) -> list[str]:
     k, far, near = t["k"], t["far_m"], 100 * t["near_margin"]
     labels = [(key, lab.format(share=t["control_share"], far=far, near=near)) for key, lab in FUSION_TARGETS]
     L = ["## A fusion rule that keeps averaging's gain near and loses nothing far", "",
-         f"`{t['rule']}` weights each collaborator by what the robots can know (measured range, both robots' own "
-         "retrieval confidence, the agreement of their top-5 lists), calibrated on val splits; every method here "
+         "`srf-confidence` weights each collaborator by what the robots can know (measured range, both robots' "
+         "own retrieval confidence, the agreement of their top-5 lists); `avg-range` averages the collaborators "
+         "whose measured range is short enough; both are calibrated on val splits; every method here "
          f"runs at query time on the `{t['model']}` model, at R@{k}. Targets: a positive-control gain at least "
          f"{t['control_share']:.0%} of averaging's (the interval of the ratio above it), non-inferior to single "
          f"from {far:g} m on and to SRF on `gibson_like` (margin {100 * t['margin']:g} point), and within "

@@ -458,6 +458,15 @@ class Trainer:
         torch.index_select(d, 0, db_rows, out=out[len(agent_rows):])
         return prepare_images(out, self.precision)
 
+    def jittered(self, imgs: torch.Tensor) -> torch.Tensor:
+        """``train.augment = "light"``: each image of a batch its own light (a query and its database images
+        differ, as under the generator's light change); seeded from the run's generator, so a resumed epoch
+        draws the same. Without augmentation the batch itself."""
+        if self.jitter is None:
+            return imgs
+        gen = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
+        return prepare_images(self.jitter(imgs, gen), self.precision)
+
     def mine(self, i: int, db_cache: np.ndarray, q_cache: np.ndarray) -> MinedQuery:
         """Mine training query ``i`` against the cache and remember its hardest negatives."""
         t = self.cfg.train
@@ -504,7 +513,7 @@ class Trainer:
         valid = qrows >= 0  # (b, A)
         db_rows = torch.from_numpy(np.stack([np.concatenate([[m.positive], m.negatives]) for _, m in use]))  # (b, 1+M)
         na = int(valid.sum())
-        imgs = self.gather_images(qrows[valid], db_rows.flatten())
+        imgs = self.jittered(self.gather_images(qrows[valid], db_rows.flatten()))
         with autocast(self.precision, self.device):
             desc = self.model(imgs).float()  # one batched forward of agents + positives + negatives
         valid = valid.to(desc.device)
@@ -540,10 +549,7 @@ class Trainer:
         anchors, db = torch.from_numpy(batch.anchor_rows), torch.from_numpy(batch.db_rows)
         if self.places.anchor_kind == "database":  # every image of the batch is a database frame
             anchors, db = anchors[:0], torch.cat([anchors, db])
-        imgs = self.gather_images(anchors, db)
-        if self.jitter is not None:  # seeded from the run's generator, so a resumed epoch draws the same
-            gen = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
-            imgs = prepare_images(self.jitter(imgs, gen), self.precision)
+        imgs = self.jittered(self.gather_images(anchors, db))
         with autocast(self.precision, self.device):
             desc = self.model(imgs).float()  # (n, D) unit descriptors
         labels = torch.from_numpy(batch.labels).to(desc.device)
