@@ -348,3 +348,36 @@ def test_the_script_end_to_end(tiny, tmp_path, capsys):
     assert len(doc["pools"][0]["points"]) == 3
     md = (out / Q.REPORT_MD).read_text()
     assert "## Slope of the gain" in md and (out / Q.PLOT_PNG).stat().st_size > 10_000
+
+
+def test_rule_targets_at_every_checkpoint_equal_the_study_s_on_the_same_hits(tmp_path):
+    from dataclasses import replace as dc_replace
+
+    from test_fusion_rule import RULE, _targets_study
+
+    from covpr.study.analysis import resample_for
+    from covpr.study.gates import fusion_targets
+
+    study = Study.load(_targets_study(tmp_path / "pq"), KS)
+    rss = {d: resample_for(study, d, 300) for d in study.groups}
+    want = fusion_targets(study, rss)
+    # the same hits as checkpoints 1 and 2 of a curve whose positive control is named as the script names it
+    name = {"control": "positive_control"}
+    curve = Study(study.ks, study.seeds, {name.get(d, d): g for d, g in study.groups.items()},
+                  {name.get(d, d): {(f"{CURVE_TRAINED}{e}", m): v for (_, m), v in hs.items() for e in (1, 2)}
+                   for d, hs in study.hits.items()})
+    got = Q.rule_targets(curve, 300)
+    assert list(got) == [f"{CURVE_TRAINED}1", f"{CURVE_TRAINED}2"]
+    for doc in got.values():
+        for m in want["methods"]:
+            a, b = doc["methods"][m], want["methods"][m]
+            assert a["targets"] == b["targets"]
+            assert a["far"]["gain"]["mean"] == pytest.approx(b["far"]["gain"]["mean"])
+            assert a["control_share"]["mean"] == pytest.approx(b["control_share"]["mean"])
+    res = dc_replace(Q.analyse(curve, num_resamples=300), targets=got)
+    md = Q.markdown(res)
+    assert "## The fusion rules against their targets, checkpoint by checkpoint" in md
+    assert "| 2 | " in md and f"| `{RULE}` |" in md and "4 of 4" in md
+    rows = [line for line in md.splitlines() if line.startswith("|")]
+    assert max(line.count("|") - 1 for line in rows) <= 10
+    assert json.loads(json.dumps(res.to_dict()))["fusion_targets"]["1"]["methods"][RULE]["targets"]["far"] is True

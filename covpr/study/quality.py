@@ -573,6 +573,8 @@ class QualityResult:
     span: Span | None
     resamples: int
     bootstrap_seed: int
+    targets: Mapping[str, Any] = field(default_factory=dict)
+    """trained label -> the fusion rules' targets at that checkpoint (:func:`rule_targets`)."""
 
     def pool(self, dataset: str, name: str) -> PoolCurve:
         for p in self.pools:
@@ -614,7 +616,8 @@ class QualityResult:
                                             "wls": None if s.wls_slope is None else {
                                                 "slope": _r(s.wls_slope), "ci95": [_r(v) for v in s.wls_ci95],
                                                 "p_value": s.wls_p}} for s in p.slopes}}
-                      for p in self.pools]}
+                      for p in self.pools],
+            "fusion_targets": {str(_epoch(t)): doc for t, doc in self.targets.items()}}
 
 
 def _r(v: float | None) -> float | None:
@@ -746,7 +749,39 @@ def analyse(study: Study, methods: Sequence[str] | None = None, num_resamples: i
     if main is not None and main.points:
         vals = [c.single.value for c in main.points]
         span = Span(main.dataset, min(vals), max(vals), main.points[int(np.argmax(vals))].label)
-    return QualityResult(k, tuple(study.seeds), tuple(all_methods), tuple(pools), span, num_resamples, bootstrap_seed)
+    return QualityResult(k, tuple(study.seeds), tuple(all_methods), tuple(pools), span, num_resamples, bootstrap_seed,
+                         rule_targets(study, num_resamples, bootstrap_seed))
+
+
+CONTROL_ALIASES = ("positive_control",)
+"""Names a curve may give the positive control (the study calls it ``control``)."""
+
+
+def rule_targets(study: Study, num_resamples: int = NUM_RESAMPLES,
+                 bootstrap_seed: int = BOOTSTRAP_SEED) -> dict[str, Any]:
+    """The fusion rules' targets (:func:`covpr.study.gates.fusion_targets`: positive-control share of
+    averaging's gain, non-inferiority from 3 m on, against SRF on ``gibson_like`` and in the nearest bin) at
+    every checkpoint, each seen as the study's query-time model; trained label -> its document (checkpoints
+    whose datasets answer none are left out)."""
+    from .gates import fusion_targets
+    from .preset import GATE_MODEL
+
+    rename = {} if "control" in study.groups else {d: "control" for d in CONTROL_ALIASES if d in study.groups}
+    rss = {rename.get(d, d): resample_for(study, d, num_resamples, bootstrap_seed) for d in study.groups}
+    labels = sorted({t for hs in study.hits.values() for (t, _) in hs if t.startswith(CURVE_TRAINED)}, key=_epoch)
+
+    def at(table: Mapping[str, Mapping[tuple[str, str], np.ndarray]], t: str) -> dict:
+        return {rename.get(d, d): {(GATE_MODEL, m): v for (tt, m), v in series.items() if tt == t}
+                for d, series in table.items()}
+
+    out = {}
+    for t in labels:
+        view = Study(study.ks, study.seeds, {rename.get(d, d): g for d, g in study.groups.items()},
+                     at(study.hits, t), at(study.values, t))
+        doc = fusion_targets(view, rss)
+        if doc is not None:
+            out[t] = doc
+    return out
 
 
 # --- report --------------------------------------------------------------------------------------------
@@ -809,7 +844,53 @@ def markdown(result: QualityResult, title: str = "Gain against descriptor qualit
             L.append(f"| {p.dataset} | {p.pool} | {s.method} | {s.points} | {min(xs):.3f} to {max(xs):.3f} | "
                      f"{_ci(s.bootstrap, True)} | {dec} | {w} |")
     L += ["", f"![gain against single-agent R@{k}]({PLOT_PNG})", ""]
+    L += _targets_markdown(result)
     return "\n".join(L) + "\n"
+
+
+def _targets_markdown(result: QualityResult) -> list[str]:
+    """The rules' four targets at every checkpoint (one row per checkpoint and method), then the strongest
+    checkpoint's full trade-off table (:func:`covpr.study.report.fusion_targets_section`)."""
+    from .gates import RULES
+    from .report import FUSION_TARGETS, _ni, fusion_targets_section
+
+    if not result.targets:
+        return []
+    single = {}
+    if result.span is not None:
+        main = result.pool(result.span.dataset, "all")
+        single = {c.label: c.single.value for c in main.points}
+    first = next(iter(result.targets.values()))
+    keys = [key for key, _ in FUSION_TARGETS]
+    L = ["## The fusion rules against their targets, checkpoint by checkpoint", "",
+         f"Each checkpoint's query-time methods as the study's `{first['model']}` model (R@{first['k']}): the share "
+         f"of averaging's positive-control gain (target >= {first['control_share']:.0%}, decided by the ratio's "
+         f"interval), non-inferiority to single from {first['far_m']:g} m on and to SRF on `gibson_like` (margin "
+         f"{100 * first['margin']:g} point), and to SRF in the nearest bin (margin {100 * first['near_margin']:g} "
+         "points); `met` only when decided.", "",
+         "| epoch | single R@1 | method | share of avg's control gain | from 3 m on, minus single | "
+         "minus SRF, gibson_like | minus SRF, nearest bin | targets met |", "|---|---|---|---|---|---|---|---|"]
+    for t, doc in result.targets.items():
+        for m in [*RULES, "srf", "avg"]:
+            r = doc["methods"].get(m)
+            if r is None:
+                continue
+            share = r.get("control_share")
+            sh = "n/a" if not share or share["mean"] is None else \
+                f"{share['mean']:.2f} [{_fmt(share['ci95'][0])}, {_fmt(share['ci95'][1])}]"
+            met = sum(bool(r["targets"].get(key)) for key in keys)
+            L.append(f"| {_epoch(t)} | {single.get(t, math.nan):.3f} | `{m}` | {sh} | {_ni(r.get('far'))} | "
+                     f"{_ni(r.get('gibson_vs_srf'))} | {_ni(r.get('near_vs_srf'))} | {met} of {len(keys)} |")
+    best = result.span.best_label if result.span is not None and result.span.best_label in result.targets else \
+        next(reversed(result.targets))
+    section = fusion_targets_section({"fusion_targets": result.targets[best]})
+    if section:
+        section[0] = f"## Every query-time method at the strongest checkpoint (epoch {_epoch(best)})"
+    return ["", *L, "", *section]
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
 
 
 def _dagger(p: PoolCurve) -> str:
