@@ -2,7 +2,9 @@
 
 - :mod:`~covpr.study.preset`: what a study generates, trains and evaluates, and its declared endpoints;
 - :mod:`~covpr.study.stages`: the stages (generate, train, evaluate, grids: orchestration only), which write
-  the per-query files and ``study.json``;
+  the per-query files and ``study.json``; the stage bodies beside it: :mod:`~covpr.study.bench_train`,
+  :mod:`~covpr.study.bench_eval`, :mod:`~covpr.study.bench_grids`, :mod:`~covpr.study.bench_report`, on the
+  folder's record :mod:`~covpr.study.bench_folder`;
 - :mod:`~covpr.study.per_query`: the per-query files, the one input of the analysis;
 - :mod:`~covpr.study.analysis`: ``results.json`` from the per-query files alone;
 - :mod:`~covpr.study.report`: ``report.md`` and plots from ``results.json`` and images alone;
