@@ -192,7 +192,7 @@ INDOOR_FILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__fil
 covpr checkpoint without training state, stored in fp16; ``--checkpoint covpr-indoor`` reads all of it,
 ``model.weights = "covpr-indoor"`` its backbone. Model card: docs/covpr_indoor.md; trained and exported by
 ``scripts/pretrain_indoor.py``."""
-INDOOR_SHA256: str | None = "c88000eb9af35b129b61963143db4f8718467a258e06a893cdfa4035de5c4e04"
+INDOOR_SHA256: str | None = "c24bfcca18c9db95a5dd4dcee5a0e604efa9085804072819cbeefc3c1f9c9a5f"
 """sha256 of :data:`INDOOR_FILE` as committed (None: the weights are not in this checkout yet). The file is
 refused unless it matches, so a corrupt or substituted file never initialises a model."""
 
