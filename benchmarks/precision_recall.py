@@ -24,16 +24,29 @@ Data: ``--data DIR`` (an existing dataset with train and test splits, and a val 
 else one is generated: ``gibson_like`` apartments at ``--size`` px with ``--test-queries`` test groups over
 ``--test-scenes`` scenes (the study-size run), or with ``--quick`` a tiny synthetic dataset
 (tests/synthetic_data.py, no GL, seconds). The training config is ``--preset`` (default cpu) at
-``data.image_size = --size`` plus ``--set`` overrides. Usage:
+``data.image_size = --size`` plus ``--set`` overrides.
+
+``--checkpoint CK`` trains nothing: is bf16 *inference* equivalent to fp32 for one trained model? CK is a
+checkpoint file, a run folder (its ``checkpoints/best.pt``) or ``covpr-indoor`` (the shipped model, as
+``covpr.models.checkpoint.load_checkpoint`` resolves it). The test split of ``--data DIR`` is embedded with
+the checkpoint's model at its own image size once in fp32 and once under bf16 autocast (channels_last, as a
+bf16 training's model), both through the same evaluation as the training arms, and the same paired analysis
+and verdict follow. The report records the checkpoint's and the dataset manifest's sha256, both arms'
+per-query hits, each arm's wall seconds and whether bf16 is native on this CPU (where it is not, torch's
+reference kernels computed the bf16 arm: slower, the same bf16 rounding). Bad input: one line
+``error: ...``, exit 2, nothing written. Usage:
 
   .venv/bin/python benchmarks/precision_recall.py --quick --json /tmp/pr.json       # minutes: machinery only
   .venv/bin/python benchmarks/precision_recall.py --size 128 --test-queries 1008 --test-scenes 12 \\
       --json docs/results/speed/precision_recall_128px.json                         # the decision at 128 px
+  .venv/bin/python benchmarks/precision_recall.py --checkpoint covpr-indoor --data out/gibson_like_128 \\
+      --json docs/results/speed/precision_recall_covpr_indoor.json                  # one model, no training
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import os
 import sys
@@ -55,7 +68,8 @@ from covpr.data.torch_data import load_split_images  # noqa: E402
 from covpr.evaluation.descriptors import Descriptors, embed  # noqa: E402
 from covpr.evaluation.evaluate import evaluate_descriptors  # noqa: E402
 from covpr.evaluation.stats import Estimate, Resample, gain_estimate, recall_estimate  # noqa: E402
-from covpr.training.trainer import Trainer  # noqa: E402
+from covpr.models.precision import native_bf16, prepare_model  # noqa: E402
+from covpr.training.trainer import CKPT_DIR, Trainer  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -111,8 +125,150 @@ def verdict(g: Estimate, n: int, margin: float, min_groups: int) -> str:
     return "not decided at this size"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def paired_analysis(hits: dict[str, np.ndarray], scenes: list, margin: float, min_groups: int
+                    ) -> tuple[Estimate, Estimate, Resample, str]:
+    """``hits``: precision -> (S, Q) R@1 hits (0/1) of S seeds over the same Q query groups, ``scenes`` the
+    groups' scene (building) ids. -> (bf16 - fp32 difference, fp32 R@1, the resampling, the verdict)."""
+    rs = Resample.draw(len(hits["fp32"]), scenes)
+    g = gain_estimate(hits["bf16"], hits["fp32"], rs)
+    r32 = recall_estimate(hits["fp32"], rs)
+    return g, r32, rs, verdict(g, len(scenes), margin, min_groups)
+
+
+def difference_line(g: Estimate, n: int, margin: float, min_groups: int, v: str) -> str:
+    return (f"R@1 bf16 - fp32 = {g.value:+.3f}, 95% paired bootstrap CI [{g.ci95[0]:+.3f}, {g.ci95[1]:+.3f}], "
+            f"sign-flip p = {g.p_value:.3g} (n = {n}); margin +-{margin:.3f}, at least {min_groups} groups "
+            f"-> {v}")
+
+
+def difference_dict(g: Estimate, n: int, scenes: list, rs: Resample) -> dict:
+    return {"bf16_minus_fp32": g.value, "ci95": list(g.ci95), "p_value": g.p_value, "n": n,
+            "scenes": len(set(scenes)), "bootstrap": rs.scheme}
+
+
+class BadInput(Exception):
+    """One line for the user (``error: ...``, exit 2): it names the option."""
+
+
+def resolve_checkpoint(ck: str):
+    """CK as ``--checkpoint`` takes it -> (the checked Checkpoint, the file read)."""
+    from covpr.errors import UsageError
+    from covpr.models.checkpoint import load_checkpoint
+
+    path = Path(ck)
+    if path.is_dir():
+        path = path / CKPT_DIR / "best.pt"
+        if not path.is_file():
+            raise BadInput(f"--checkpoint: {ck} is a folder without {CKPT_DIR}/best.pt (not a run folder?)")
+    try:
+        c = load_checkpoint(path)
+    except UsageError as e:  # CheckpointError, and covpr-indoor missing or failing its hash
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise BadInput(msg if msg.startswith("--checkpoint") else f"--checkpoint: {msg}") from None
+    return c, c.path
+
+
+def checkpoint_main(args: argparse.Namespace) -> int:
+    """The ``--checkpoint`` mode: one model, embedded in fp32 and under bf16 autocast, analysed paired."""
+    from covpr.errors import CheckpointError, UsageError
+    from covpr.models.checkpoint import load_model_state
+    from covpr.models.placenet import model_from_config
+    from covpr_sim.records import RecordError, sha256_file
+
+    given = [f for f, v in (("--quick", args.quick), ("--size", args.size), ("--epochs", args.epochs),
+                            ("--set", args.set), ("--seeds", args.seeds != 1)) if v]
+    if given:
+        raise BadInput(f"--checkpoint: trains nothing and evaluates at the model's own size; drop {', '.join(given)}")
+    if not args.data:
+        raise BadInput("--data: --checkpoint needs the dataset whose test split it evaluates")
+    ck, ck_path = resolve_checkpoint(args.checkpoint)
+    try:
+        if "test" not in available_splits(args.data):
+            raise BadInput(f"--data: {args.data} has no test split (it has {', '.join(available_splits(args.data)) or 'none'})")
+        test = open_split(args.data, "test")
+    except RecordError as e:
+        raise BadInput(f"--data: {str(e).splitlines()[0]}") from None
+    cfg = ck.config
+    size = cfg.data.image_size
+    model = model_from_config(cfg)
+    try:
+        load_model_state(model, ck)
+    except CheckpointError as e:
+        raise BadInput(f"--checkpoint: {e}") from None
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    load_before = list(os.getloadavg())
+    ck_sha = sha256_file(ck_path)
+    t0 = time.perf_counter()
+    try:
+        test_images = load_split_images(test, size)
+    except (RecordError, UsageError, OSError) as e:  # missing or damaged image files, a cache too large
+        raise BadInput(f"--data: {str(e).splitlines()[0]}") from None
+    decode_s = time.perf_counter() - t0
+    models = {"fp32": model, "bf16": prepare_model(copy.deepcopy(model), "bf16")}  # bf16: channels_last
+    per_query, wall = {}, {}
+    for prec in PRECISIONS:
+        t0 = time.perf_counter()
+        per_query[prec] = evaluate_in(models[prec], test, test_images, prec, cfg)
+        wall[prec] = time.perf_counter() - t0
+    ids = [r.query_id for r in per_query["fp32"]]
+    scenes = [r.scene_id for r in per_query["fp32"]]
+    if [r.query_id for r in per_query["bf16"]] != ids:
+        raise SystemExit("the arms' test queries differ in order; the comparison is not paired")
+    all_hits = {p: np.array([r.hits for r in per_query[p]], dtype=np.float64) for p in PRECISIONS}  # (Q, len(ks))
+    h = {p: all_hits[p][None, :, 0] for p in PRECISIONS}  # (1, Q) R@1 hits
+    n = len(ids)
+    g, r32, rs, v = paired_analysis(h, scenes, args.margin, args.min_groups)
+    ks = list(cfg.eval.ks)
+    native = native_bf16()
+    kernels = ("native bf16 kernels" if native else
+               "torch's reference kernels (no native bf16 on this CPU: slower, the same bf16 rounding)")
+    cpu = cpu_features()
+    stamp = ck.dataset
+    print(machine_info(with_torch=True))
+    print(f"cpu {cpu}; load average before {load_before}, after {list(os.getloadavg())}")
+    print(f"checkpoint {args.checkpoint} = {ck_path} (sha256 {ck_sha}, epoch {ck.epoch}"
+          + (f", trained on {stamp.name} {stamp.manifest_sha256[:12]}" if stamp else "") + ")")
+    print(f"dataset {test.manifest.name} at {args.data} (manifest sha256 {test.manifest_sha256}), test split: "
+          f"{n} groups in {len(set(scenes))} buildings (bootstrap over {rs.scheme}); single-agent at the model's "
+          f"{size} px, images decoded once in {decode_s:.0f} s; no training: one model, two precisions")
+    print(f"bf16 arm: autocast bf16, channels_last; bf16 native on this machine: {native} -> computed by {kernels}")
+    print(markdown_table(["precision", "wall s", *(f"R@{k}" for k in ks)],
+                         [[p, f"{wall[p]:.1f}", *(f"{all_hits[p][:, j].mean():.3f}" for j in range(len(ks)))]
+                          for p in PRECISIONS]))
+    print(f"R@1 fp32 {r32.value:.3f} [{r32.ci95[0]:.3f}, {r32.ci95[1]:.3f}]; bf16 {h['bf16'].mean():.3f}; "
+          f"queries whose R@1 hit differs: {int((h['bf16'] != h['fp32']).sum())} of {n}")
+    print(difference_line(g, n, args.margin, args.min_groups, v))
+    write_results_json(args.json, "precision_recall", {f"eval_s_{p}": wall[p] for p in PRECISIONS},
+                       {"bf16_vs_fp32_eval_time": wall["bf16"] / max(wall["fp32"], 1e-12)},
+                       mode="checkpoint", checkpoint=str(args.checkpoint), checkpoint_file=str(ck_path),
+                       checkpoint_sha256=ck_sha, checkpoint_epoch=ck.epoch,
+                       checkpoint_trained_on=None if stamp is None else {"name": stamp.name,
+                                                                          "manifest_sha256": stamp.manifest_sha256},
+                       dataset={"path": str(args.data), "name": test.manifest.name,
+                                "manifest_sha256": test.manifest_sha256, "split": "test"},
+                       image_size=size, cpu=cpu, bf16_native=native, bf16_kernels=kernels,
+                       load_average_before=load_before, wall_s=wall, decode_s=decode_s,
+                       recall_at_1={p: float(h[p].mean()) for p in PRECISIONS},
+                       recall_at_k={p: {str(k): float(all_hits[p][:, j].mean()) for j, k in enumerate(ks)}
+                                    for p in PRECISIONS},
+                       recall_at_1_fp32=r32.to_dict(),
+                       recall_at_1_diff=difference_dict(g, n, scenes, rs),
+                       per_query={"query_id": ids, "scene_id": scenes,
+                                  "hits_at_1": {p: [int(x) for x in h[p][0]] for p in PRECISIONS}},
+                       margin=args.margin, min_groups=args.min_groups, verdict=v)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    class Parser(argparse.ArgumentParser):
+        def error(self, message: str) -> None:  # one line, exit 2 (as the covpr commands)
+            self.exit(2, f"error: {message}\n")
+
+    ap = Parser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=None, metavar="CK",
+                    help="train nothing: compare fp32 and bf16 inference of this checkpoint file, run folder "
+                         "or covpr-indoor on the test split of --data")
     ap.add_argument("--data", default=None, help="an existing dataset (else one is generated)")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--size", type=int, default=None, help="image size in px (default 128; --quick: 32)")
@@ -126,7 +282,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="train.num_threads (0: torch's default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="more config overrides")
     add_result_args(ap)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.checkpoint is not None:
+        try:
+            return checkpoint_main(args)
+        except BadInput as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     size = args.size or (32 if args.quick else 128)
     epochs = args.epochs or (1 if args.quick else None)
     sets = [f"data.image_size={size}", f"train.num_threads={args.threads}", *args.set]
@@ -146,7 +308,8 @@ def main() -> None:
             data = generate_dataset(Path(tmp) / "data", size, args.train_queries, args.test_queries, args.test_scenes)
         gen_s = time.perf_counter() - t0
         if "test" not in available_splits(data):
-            raise SystemExit(f"{data}: no test split")
+            print(f"error: --data: {data} has no test split", file=sys.stderr)
+            return 2
         test = open_split(data, "test")
         test_images = load_split_images(test, size)
         rows, rates, init = [], {}, {}
@@ -176,11 +339,8 @@ def main() -> None:
             if init["fp32", seed] != init["bf16", seed]:
                 raise SystemExit(f"seed {seed}: the two arms did not start from the same weights; not paired")
         h = {p: np.stack(hits[p])[:, :, 0] for p in PRECISIONS}  # (S, Q) R@1 hits
-        rs = Resample.draw(args.seeds, scenes)
         n = len(ids)
-        g = gain_estimate(h["bf16"], h["fp32"], rs)
-        r32 = recall_estimate(h["fp32"], rs)
-        v = verdict(g, n, args.margin, args.min_groups)
+        g, r32, rs, v = paired_analysis(h, scenes, args.margin, args.min_groups)
     cpu = cpu_features()
     print(machine_info(with_torch=True))
     print(f"cpu {cpu}; load average before {load_before}, after {list(os.getloadavg())}")
@@ -189,9 +349,7 @@ def main() -> None:
           "start from the same weights")
     print(markdown_table(["precision", "seed", "epochs", "stopped", "train queries", "train img/s", "train s", "eval s",
                           *(f"R@{k}" for k in cfg.eval.ks)], rows))
-    print(f"R@1 bf16 - fp32 = {g.value:+.3f}, 95% paired bootstrap CI [{g.ci95[0]:+.3f}, {g.ci95[1]:+.3f}], "
-          f"sign-flip p = {g.p_value:.3g} (n = {n}); margin +-{args.margin:.3f}, at least {args.min_groups} groups "
-          f"-> {v}")
+    print(difference_line(g, n, args.margin, args.min_groups, v))
     write_results_json(args.json, "precision_recall", rates,
                        {"bf16_vs_fp32_train": rates["train_img_s_bf16"] / max(rates["train_img_s_fp32"], 1e-12)},
                        preset=args.preset, image_size=size, quick=bool(args.quick), cpu=cpu,
@@ -199,10 +357,10 @@ def main() -> None:
                        init_weights_sha256=[init["fp32", s] for s in range(args.seeds)],
                        recall_at_1={p: float(h[p].mean()) for p in PRECISIONS},
                        recall_at_1_fp32=r32.to_dict(),
-                       recall_at_1_diff={"bf16_minus_fp32": g.value, "ci95": list(g.ci95), "p_value": g.p_value,
-                                         "n": n, "scenes": len(set(scenes)), "bootstrap": rs.scheme},
+                       recall_at_1_diff=difference_dict(g, n, scenes, rs),
                        margin=args.margin, min_groups=args.min_groups, verdict=v)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -65,3 +65,57 @@ def test_precision_recall_verdict_needs_the_interval_inside_the_margin_and_enoug
     assert verdict(est(-0.02, 0.025), 999, 0.03, 1000) == "not decided at this size"  # too few groups
     assert verdict(est(-0.04, 0.01), 5000, 0.03, 1000) == "not decided at this size"  # crosses the margin
     assert verdict(est(-0.09, -0.04), 5000, 0.03, 1000) == "not equivalent"
+
+
+def test_precision_recall_checkpoint_mode_pairs_one_model_in_two_precisions(tmp_path, capsys):
+    """``--checkpoint``: no training; one model's test-split hits in fp32 and under bf16 autocast, paired."""
+    import hashlib
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from covpr.config import config_from_dict
+    from covpr.models.placenet import PlaceNet
+    from covpr.training.checkpoint import save_checkpoint
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from precision_recall import main
+
+    data = write_synthetic_dataset(tmp_path / "syn", scenes={"test": 3}, size=32, yaws=2, queries_per_scene=4,
+                                   max_collaborators=1)
+    cfg = config_from_dict({"model": {"layer": "layer3", "num_clusters": 4}, "data": {"image_size": 32}})
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    torch.manual_seed(0)
+    save_checkpoint(run / "checkpoints" / "best.pt", cfg, PlaceNet("layer3", 4, "none"), 1, -1.0, -1, [])
+    out = tmp_path / "pr.json"
+    assert main(["--checkpoint", str(run), "--data", str(data), "--json", str(out)]) == 0  # a run folder: best.pt
+    doc = json.loads(out.read_text())
+    pq = doc["per_query"]
+    h32, h16 = (np.array(pq["hits_at_1"][p], dtype=np.float64) for p in ("fp32", "bf16"))
+    assert len(h32) == len(h16) == len(pq["query_id"]) == len(pq["scene_id"]) == 12
+    assert set(h32) <= {0.0, 1.0} and set(h16) <= {0.0, 1.0} and len(set(pq["scene_id"])) == 3
+    d = doc["recall_at_1_diff"]
+    assert d["n"] == 12 and d["scenes"] == 3
+    assert d["bf16_minus_fp32"] == pytest.approx(float((h16 - h32).mean()))
+    assert doc["recall_at_1"] == pytest.approx({"fp32": h32.mean(), "bf16": h16.mean()})
+    assert doc["verdict"] == "not decided at this size" and doc["min_groups"] == 1000
+    assert doc["checkpoint_sha256"] == hashlib.sha256((run / "checkpoints" / "best.pt").read_bytes()).hexdigest()
+    assert doc["dataset"]["manifest_sha256"] == hashlib.sha256((data / "manifest.json").read_bytes()).hexdigest()
+    assert isinstance(doc["bf16_native"], bool) and set(doc["wall_s"]) == {"fp32", "bf16"}
+    assert doc["image_size"] == 32 and doc["machine"]
+    capsys.readouterr()
+
+    no_test = write_synthetic_dataset(tmp_path / "notest", scenes={"train": 1}, size=32, yaws=2, queries_per_scene=2,
+                                      max_collaborators=1)
+    bad = tmp_path / "bad.json"
+    for argv, option in ((["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data)], "--checkpoint"),
+                         (["--checkpoint", str(tmp_path / "syn"), "--data", str(data)], "--checkpoint"),
+                         (["--checkpoint", str(run), "--data", str(no_test)], "--data"),
+                         (["--checkpoint", str(run), "--data", str(tmp_path / "nowhere")], "--data")):
+        assert main([*argv, "--json", str(bad)]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {option}") and err.count("\n") == 1, err
+        assert not bad.exists()
