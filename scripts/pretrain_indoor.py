@@ -85,7 +85,7 @@ def card_block(card: dict) -> str:
     lines = [BEGIN, "", f"File `{card['file']}`, {card['bytes']:,} bytes, sha256 `{card['sha256']}`; "
              f"{card['layer']} + NetVLAD K = {card['num_clusters']}, {card['image_size']} px, recipe "
              f"`{card['recipe']}`; {card['total_train_cpu_s'] / 3600:.2f} CPU hours of training in "
-             f"{len(card['segments'])} segment(s).", ""]
+             f"{len(card['segments'])} segment(s){_shipped_line(card)}.", ""]
     for i, seg in enumerate(card["segments"], 1):
         v = seg["val"]
         r1 = v["recall@1"]
@@ -106,6 +106,15 @@ def card_block(card: dict) -> str:
     return "\n".join([*lines, END])
 
 
+def _shipped_line(card: dict) -> str:
+    """"; the file is segment N's epoch E" (the model a later, unimproved segment left in place)."""
+    s = card.get("shipped")
+    ids = [seg.get("run_id") for seg in card.get("segments", [])]
+    if not s or s["run_id"] not in ids:
+        return ""
+    return f"; the file is segment {ids.index(s['run_id']) + 1}'s epoch {s['epoch']}"
+
+
 def write_card_block(card: dict) -> None:
     """Replace the generated part of docs/covpr_indoor.md (between its markers) from the card's JSON."""
     text = CARD_MD.read_text()
@@ -114,12 +123,28 @@ def write_card_block(card: dict) -> None:
 
 
 def export(run: Path, data: Path) -> str:
-    """best.pt in fp16 -> the shipped file, its sha256 into backbone.py, the segment into the card's JSON."""
+    """best.pt in fp16 -> the shipped file, its sha256 into backbone.py, the segment into the card's JSON.
+
+    The file is replaced only when the run's best val R@1 beats the shipped model's (or the run is the one
+    that shipped it): a segment that never improves on the model it started from is recorded in the card,
+    and the shipped model stays."""
     import torch
 
     from covpr.machine import machine_info
     from covpr.models.backbone import INDOOR_FILE
 
+    card = json.loads(CARD_JSON.read_text()) if CARD_JSON.is_file() else {}
+    seg = {**_segment(run), "machine": machine_info(with_torch=True), "val": _val_interval(run, data)}
+    shipped = card.get("shipped")
+    if shipped is not None and seg["run_id"] != shipped["run_id"] and \
+            not seg["best_val_recall@1"] > shipped["val_recall@1"]:
+        segments = [s for s in card.get("segments", []) if s.get("run_id") != seg["run_id"]] + [seg]
+        card = {**card, "segments": segments,
+                "total_train_cpu_s": sum(s.get("train_cpu_s") or 0 for s in segments)}
+        _write_card(card)
+        print(f"kept the shipped model: this run's best val R@1 {seg['best_val_recall@1']:.3f} does not beat "
+              f"{shipped['val_recall@1']:.3f} (segment {shipped['run_id']}, epoch {shipped['epoch']})")
+        return str(card["sha256"])
     raw = torch.load(run / "checkpoints" / "best.pt", map_location="cpu", weights_only=True)
     raw.pop("train_state", None)
     raw["model"] = {k: v.half() if v.is_floating_point() else v for k, v in raw["model"].items()}
@@ -134,8 +159,6 @@ def export(run: Path, data: Path) -> str:
     text = re.sub(r'^INDOOR_SHA256: str \| None = .*$', f'INDOOR_SHA256: str | None = "{digest}"', text, count=1,
                   flags=re.M)
     BACKBONE_PY.write_text(text)
-    seg = {**_segment(run), "machine": machine_info(with_torch=True), "val": _val_interval(run, data)}
-    card = json.loads(CARD_JSON.read_text()) if CARD_JSON.is_file() else {}
     segments = [s for s in card.get("segments", []) if s.get("run_id") != seg["run_id"]] + [seg]
     manifest = json.loads((data / "manifest.json").read_text())
     cfg = raw["config"]
@@ -144,13 +167,18 @@ def export(run: Path, data: Path) -> str:
             "layer": cfg["model"]["layer"], "num_clusters": cfg["model"]["num_clusters"],
             "image_size": cfg["data"]["image_size"], "recipe": cfg["train"].get("recipe", "triplet"),
             "dataset_counts": manifest["counts"], "total_train_cpu_s": sum(s.get("train_cpu_s") or 0 for s in segments),
+            "shipped": {"run_id": seg["run_id"], "epoch": seg["best_epoch"], "val_recall@1": seg["best_val_recall@1"]},
             "segments": segments}
+    _write_card(card)
+    return digest
+
+
+def _write_card(card: dict) -> None:
     CARD_JSON.parent.mkdir(parents=True, exist_ok=True)
     tmp = CARD_JSON.with_name(CARD_JSON.name + ".tmp")
     tmp.write_text(json.dumps(card, indent=1) + "\n")
     os.replace(tmp, CARD_JSON)
     write_card_block(card)
-    return digest
 
 
 def _val_interval(run: Path, data: Path) -> dict:

@@ -130,7 +130,9 @@ def test_the_committed_weights_match_their_hash_size_and_card():
 
     ck = load_checkpoint("covpr-indoor")  # the whole model: the card's numbers are its numbers
     assert ck.train_state is None and ck.config.model.layer == card["layer"]
-    assert ck.config.data.image_size == card["image_size"] and ck.epoch == card["segments"][-1]["val"]["epoch"]
+    shipped = next(s for s in card["segments"] if s["run_id"] == card["shipped"]["run_id"])
+    assert ck.config.data.image_size == card["image_size"] and ck.epoch == shipped["val"]["epoch"] == \
+        card["shipped"]["epoch"]
     import sys
 
     sys.path.insert(0, str(REPO / "scripts"))
@@ -155,3 +157,54 @@ def test_covpr_eval_runs_the_committed_model_on_any_dataset(tmp_path):
                  "--methods", "single,srf"]) == 0
     m = json.loads((tmp_path / "e" / "metrics.json").read_text())
     assert set(m["methods"]) == {"single", "srf"} and 0 <= m["methods"]["single"]["recall@1"] <= 1
+
+
+def test_a_segment_that_does_not_beat_the_shipped_model_leaves_it_in_place(tmp_path, monkeypatch):
+    """scripts/pretrain_indoor.py's export on two real (tiny) runs: the first ships; a second whose best val R@1
+    is lower is recorded in the card and the file stays; once it is better it ships."""
+    import json
+    import shutil
+    import sys
+
+    from synthetic_data import write_synthetic_dataset
+
+    from covpr.config import load_config
+    from covpr.training.trainer import Trainer
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    import pretrain_indoor as P
+
+    data = write_synthetic_dataset(tmp_path / "d", scenes={"train": 2, "val": 1}, size=32, room_m=(4.0, 3.0), yaws=4,
+                                   queries_per_scene=6)
+    sets = ["train.epochs=1", "train.max_queries_per_epoch=4", "train.batch_size=2", "train.num_negatives=2",
+            "train.kmeans_images=12", "train.kmeans_features_per_image=8", "data.image_size=32", "train.num_threads=1"]
+    Trainer(load_config("smoke", sets), data, tmp_path / "r1", progress=False).run()
+    shutil.copytree(tmp_path / "r1", tmp_path / "r2")  # a second segment: its own log head, a lower best
+    log = (tmp_path / "r2" / "log.jsonl").read_text().split("\n")
+    (tmp_path / "r2" / "log.jsonl").write_text("\n".join([log[0] + " ", *log[1:]]))  # another head: another run
+
+    def best(run, r1):
+        p = run / "summary.json"
+        (p.write_text(json.dumps({**json.loads(p.read_text()), "best_val_recall@1": r1})))
+
+    best(tmp_path / "r1", 0.5)
+    best(tmp_path / "r2", 0.4)
+    weights, card_md, bb = tmp_path / "w.pt", tmp_path / "card.md", tmp_path / "backbone.py"
+    card_md.write_text(f"# card\n{P.BEGIN}\n{P.END}\n")
+    bb.write_text('INDOOR_SHA256: str | None = None\n')
+    monkeypatch.setattr(backbone, "INDOOR_FILE", str(weights))
+    for name, value in (("CARD_JSON", tmp_path / "training.json"), ("CARD_MD", card_md), ("BACKBONE_PY", bb),
+                        ("REPO", tmp_path)):
+        monkeypatch.setattr(P, name, value)
+    first = P.export(tmp_path / "r1", data)
+    assert bb.read_text() == f'INDOOR_SHA256: str | None = "{first}"\n'
+    stamp = weights.read_bytes()
+    assert P.export(tmp_path / "r2", data) == first and weights.read_bytes() == stamp  # 0.4 < 0.5: kept
+    card = json.loads((tmp_path / "training.json").read_text())
+    assert len(card["segments"]) == 2 and card["shipped"]["val_recall@1"] == 0.5
+    assert "the file is segment 1's epoch" in card_md.read_text()
+    best(tmp_path / "r2", 0.6)
+    P.export(tmp_path / "r2", data)
+    card = json.loads((tmp_path / "training.json").read_text())
+    assert len(card["segments"]) == 2 and card["shipped"]["val_recall@1"] == 0.6
+    assert "the file is segment 2's epoch" in card_md.read_text()
