@@ -68,8 +68,12 @@ def _segment(run: Path) -> dict:
                                                                      ("images", "images"))}}
               for e in summary["epochs"]]
     started = time.strftime("%Y-%m-%d", time.gmtime((run / "config.toml").stat().st_mtime))
+    import tomllib
+
+    train = tomllib.loads((run / "config.toml").read_text()).get("train", {})
     return {"run_id": run_id(run),
             "started": started, "init_from": init, "precision": start.get("precision"),
+            "lr": train.get("lr"), "augment": train.get("augment", "none"),
             "threads": start.get("threads"),
             "train_cpu_s": sum(timing.get(e["epoch"], {}).get("cpu_seconds") or 0.0 for e in summary["epochs"]),
             "epochs_run": summary["epochs_run"], "best_epoch": summary["best_epoch"],
@@ -91,7 +95,7 @@ def card_block(card: dict) -> str:
         r1 = v["recall@1"]
         lines += [f"Segment {i} (started {seg['started']}, from "
                   f"{ {None: 'random weights', 'covpr-indoor': 'the committed model'}.get(seg['init_from'], seg['init_from'])}, "
-                  f"{seg['precision']}, {seg['threads']} thread(s), {seg['machine']}): "
+                  f"{_recipe(seg)}{seg['precision']}, {seg['threads']} thread(s), {seg['machine']}): "
                   f"{seg['epochs_run']} epochs, {seg['train_cpu_s'] / 3600:.2f} CPU hours, stopped: "
                   f"{seg['stopped'] or 'not yet (the session ended first; the next segment goes on)'}; best epoch "
                   f"{seg['best_epoch']}: val R@1 {r1['mean']:.3f} [{r1['ci95'][0]:.2f}, {r1['ci95'][1]:.2f}] "
@@ -104,6 +108,14 @@ def card_block(card: dict) -> str:
                          f"{f(e['val_recall@10'])} | {f(e.get('wall_s'), 0)} | {f(e.get('cpu_s'), 0)} |")
         lines.append("")
     return "\n".join([*lines, END])
+
+
+def _recipe(seg: dict) -> str:
+    """"Adam 3e-05, light augmentation, " (segments recorded before these fields: nothing)."""
+    if seg.get("lr") is None:
+        return ""
+    aug = seg.get("augment", "none")
+    return f"Adam {seg['lr']:g}, {'no' if aug == 'none' else aug} augmentation, "
 
 
 def _shipped_line(card: dict) -> str:
