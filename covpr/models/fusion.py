@@ -61,8 +61,8 @@ from torch import nn
 from ..config import GATED_METHODS
 
 GATED = GATED_METHODS
-"""Gated SRF and ``srf-confidence``: the gate (``keep``, a weight for srf-confidence) is computed outside the
-fusion, see :mod:`covpr.evaluation.gates`."""
+"""Gated SRF, ``srf-confidence`` and ``avg-range``: the gate (``keep``, a weight for srf-confidence) is computed
+outside the fusion, see :mod:`covpr.evaluation.gates`."""
 WEIGHTED = ("srf-confidence", "avg-range")
 """The methods of :data:`GATED` fused in srf-confidence's form ``s(Y0 + sum_n h_n (Yn - c_n Y0))``: their ``keep``
 is a weight in [0, 1] (avg-range's is 0/1)."""
