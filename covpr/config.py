@@ -24,8 +24,9 @@ from .errors import ConfigError
 
 PRESETS = ("smoke", "cpu", "paper")
 FUSIONS = ("none", "avg", "srf", "srf-cluster", "srf-learned")
-GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate", "srf-confidence", "avg-range")
-"""Gated SRF, srf-confidence and avg-range (covpr.models.fusion, covpr.evaluation.gates): query-time methods whose
+GATED_METHODS = ("srf-tau", "srf-range", "srf-consistent", "srf-learned-gate", "srf-confidence", "avg-range",
+                 "avg-range-margin")
+"""Gated SRF, srf-confidence and avg-range (and its margin variant; covpr.models.fusion, covpr.evaluation.gates): query-time methods whose
 gate (a weight for srf-confidence) is calibrated on val splits."""
 EVAL_METHODS = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", *GATED_METHODS)
 DEFAULT_EVAL_METHODS = EVAL_METHODS[:6]

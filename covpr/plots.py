@@ -32,7 +32,8 @@ GREEN = (0.10, 0.70, 0.20)
 RED = (0.85, 0.10, 0.10)
 GREY = (0.55, 0.55, 0.55)
 METHOD_ORDER = ("single", "avg", "reorder", "srf", "srf-cluster", "srf-learned", "srf-tau", "srf-range",
-                "srf-consistent", "srf-learned-gate", "srf-confidence", "avg-range", "srf-far", "none-ft", "collaborator alone")
+                "srf-consistent", "srf-learned-gate", "srf-confidence", "avg-range", "avg-range-margin",
+                "srf-far", "none-ft", "collaborator alone")
 """Methods in the order of their colours: a method has the same colour in every plot and panel, whatever
 the other series drawn beside it (``reorder`` once took ``single``'s blue in a panel without ``single``)."""
 PALETTE = ("#1f77b4", "#ff7f0e", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",

@@ -340,3 +340,17 @@ def test_avg_range_calibration_averages_near_and_keeps_the_ego_alone_far():
     np.testing.assert_array_equal(gain[AVG_RANGE][tnear], gain["avg"][tnear])  # one collaborator: avg itself
     assert gain[AVG_RANGE][tnear].mean() > 0
     assert gain[AVG_RANGE][~tnear].mean() == 0 > gain["avg"][~tnear].mean()
+
+
+def test_avg_range_margin_takes_the_widest_gate_within_a_point_of_the_best():
+    from covpr.evaluation.gates import GATE_MARGIN, RANGE_GRID_M
+
+    desc, split, near = _scenario(240, 10)
+    cal = calibrate([(desc, split)], threshold_m=1.5, range_noise_m=0.3)
+    r1 = cal.objective["avg-range-margin"]["recall@1"]
+    i = list(RANGE_GRID_M).index(cal.avg_margin_max_m)
+    assert r1[i] >= max(r1) - GATE_MARGIN - 1e-9 and all(v < max(r1) - GATE_MARGIN for v in r1[i + 1:])
+    assert cal.avg_margin_max_m >= cal.avg_range_max_m
+    assert "margin variant" in describe(cal) and cal.covers(["avg-range-margin"])
+    w = keep_mask("avg-range-margin", desc, split, cal, 1.5)
+    np.testing.assert_array_equal(w, (measured_range(split, 0.3) <= cal.avg_margin_max_m).astype(float))

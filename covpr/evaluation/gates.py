@@ -37,6 +37,10 @@ Per collaborator n of a query group (c_n = Y0 . Yn, r_n the true ego-to-collabor
   pooling): ``w_n = 1`` when the measured range (as ``srf-range``) is at most its own ``r_max``, chosen on the
   same grid by the R@1 of *this* fusion. Averaging gains most where the views are shared and loses most where
   they are not; the range is what the robots know of that before anything is sent.
+- ``avg-range-margin``: ``avg-range`` with the *widest* ``r_max`` of the grid whose calibration R@1 is within
+  :data:`GATE_MARGIN` (one point) of the best: it fuses wherever the val splits do not show a loss beyond the
+  non-inferiority margin, instead of wherever they show a gain (a val split without degraded ego views, where
+  averaging pays, otherwise closes the gate). Added after the quality curve showed that closing.
 
 Calibration (:func:`calibrate`): on calibration splits (the study: the val splits of ``gibson_like``,
 collaborators within 1 m, and ``gibson_far``, 0.5 to 8 m, both in held-out buildings, so the gates see
@@ -78,6 +82,8 @@ CONFIDENCE_FEATURES = ("log_range_m", "ego_top1", "collaborator_top1", "ego_marg
 """srf-confidence's inputs per collaborator n: log(1 + measured range in metres); each robot's own top-1
 database similarity and its top-1 minus top-2 margin; log(1 + metres between the two robots' closest top-5
 database images, capped at AGREE_CAP_M). No similarity between the two robots' descriptors."""
+GATE_MARGIN = 0.01
+"""avg-range-margin: the widest gate whose calibration R@1 is at most this far (recall fraction) below the best."""
 CONFIDENCE_SCALES = (1.0, 2.0, 4.0)
 """The grid of srf-confidence's scale s: ``w = min(1, s p)`` above the threshold."""
 
@@ -96,6 +102,7 @@ class GateCalibration:
     objective    : method -> {"grid": [...], "recall@1": [...], "fused": [...]} on the calibration split.
     confidence   : srf-confidence's model: as ``learned`` (of :data:`CONFIDENCE_FEATURES`), plus ``scale``.
     avg_range_max_m: avg-range's largest measured range averaged, metres (nan: a calibration made before it).
+    avg_margin_max_m: avg-range-margin's, metres (nan likewise).
     """
 
     tau: float
@@ -107,6 +114,7 @@ class GateCalibration:
     objective: Mapping[str, Mapping[str, list]] = field(default_factory=dict, repr=False)
     confidence: Mapping[str, Any] = field(default_factory=dict)
     avg_range_max_m: float = math.nan
+    avg_margin_max_m: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -115,14 +123,16 @@ class GateCalibration:
         """Does this calibration hold the parameters of every gated method of ``methods`` (one made before a
         method existed lacks it)?"""
         lacks = {"srf-learned-gate": not self.learned, "srf-confidence": not self.confidence,
-                 "avg-range": not math.isfinite(self.avg_range_max_m)}
+                 "avg-range": not math.isfinite(self.avg_range_max_m),
+                 "avg-range-margin": not math.isfinite(self.avg_margin_max_m)}
         return not any(lacks.get(m, False) for m in methods)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> GateCalibration:
         return cls(float(d["tau"]), float(d["range_max_m"]), int(d["consistent_k"]), float(d["range_noise_m"]),
                    dict(d.get("learned", {})), str(d.get("source", "")), dict(d.get("objective", {})),
-                   dict(d.get("confidence", {})), float(d.get("avg_range_max_m", math.nan)))
+                   dict(d.get("confidence", {})), float(d.get("avg_range_max_m", math.nan)),
+                   float(d.get("avg_margin_max_m", math.nan)))
 
 
 def similarities(desc: Descriptors) -> np.ndarray:
@@ -297,10 +307,11 @@ def keep_mask(method: str, desc: Descriptors, split, cal: GateCalibration, radiu
             raise ValueError("srf-confidence: the calibration holds no confidence model (recalibrate)")
         w = confidence_weights(confidence_features(desc, split, cal.range_noise_m), cal.confidence)
         return np.where(valid, w, 0.0)
-    if method == "avg-range":
-        if not math.isfinite(cal.avg_range_max_m):
-            raise ValueError("avg-range: the calibration holds no avg-range r_max (recalibrate)")
-        keep = measured_range(split, cal.range_noise_m)[:, : valid.shape[1]] <= cal.avg_range_max_m
+    if method in ("avg-range", "avg-range-margin"):
+        r_max = cal.avg_range_max_m if method == "avg-range" else cal.avg_margin_max_m
+        if not math.isfinite(r_max):
+            raise ValueError(f"{method}: the calibration holds no {method} r_max (recalibrate)")
+        keep = measured_range(split, cal.range_noise_m)[:, : valid.shape[1]] <= r_max
         return np.where(valid & keep, 1.0, 0.0)
     if method == "srf-tau":
         keep = similarities(desc) > cal.tau
@@ -373,6 +384,8 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
                               threshold_m)
     amax, obj_avg = _choose(list(RANGE_GRID_M), [[(r <= x).astype(np.float64) for r in ranges] for x in RANGE_GRID_M],
                             parts, threshold_m, "avg-range")
+    best = max(obj_avg["recall@1"])  # the same fusion on the same grid: the widest r_max within the margin
+    wide = max(i for i, v in enumerate(obj_avg["recall@1"]) if v >= best - GATE_MARGIN - 1e-9)
     k, obj_k = _choose(list(K_GRID), [[agreement(d, s, k, threshold_m) for d, s in parts] for k in K_GRID], parts,
                        threshold_m)
     learned, obj_learned = _calibrate_learned(parts, threshold_m)
@@ -381,8 +394,8 @@ def calibrate(parts, threshold_m: float, range_noise_m: float = DEFAULT_RANGE_NO
     return GateCalibration(float(tau), float(rmax), int(k), float(range_noise_m), learned,
                            source or f"{where}, {sum(len(s.queries) for _, s in parts)} groups",
                            {"srf-tau": obj_tau, "srf-range": obj_range, "srf-consistent": obj_k,
-                            "srf-learned-gate": obj_learned, "srf-confidence": obj_confidence, "avg-range": obj_avg},
-                           confidence, float(amax))
+                            "srf-learned-gate": obj_learned, "srf-confidence": obj_confidence, "avg-range": obj_avg,
+                            "avg-range-margin": obj_avg}, confidence, float(amax), float(RANGE_GRID_M[wide]))
 
 
 def _calibrate_confidence(parts, threshold_m: float, range_noise_m: float) -> tuple[dict[str, Any], dict[str, list]]:
@@ -457,6 +470,7 @@ def describe(cal: GateCalibration) -> str:
     conf = (f", confidence weight min(1, {cal.confidence['scale']:g} p) above p > {cal.confidence['threshold']:.3f}"
             if cal.confidence else "")
     avg = f", avg-range r_max = {cal.avg_range_max_m:g} m" if math.isfinite(cal.avg_range_max_m) else ""
+    avg += f" (margin variant {cal.avg_margin_max_m:g} m)" if math.isfinite(cal.avg_margin_max_m) else ""
     return (f"tau = {cal.tau:.4f}, r_max = {cal.range_max_m:g} m (range noise sigma {cal.range_noise_m:g} m), "
             f"k = {cal.consistent_k}{learned}{conf}{avg}; calibrated on {cal.source}")
 

@@ -42,6 +42,8 @@ With ``s(x) = x / ||x||_2``, unit descriptors Y0 (ego) and Y1..YN (collaborators
   collaborator n (true distance plus the ranging noise, as ``srf-range``) is at most ``r_max``, else 0: average
   pooling with the collaborators the robots know to be near, the ego alone otherwise. ``r_max`` is chosen on
   val splits (:func:`covpr.evaluation.gates.calibrate`); the gate is decided before anything is sent.
+  ``avg-range-margin`` is the same fusion with its own ``r_max``: the widest whose val R@1 is within one point
+  of the best.
 
 Properties (tested): identical inputs give the single-agent descriptor; permutation invariance over
 collaborators; swapping the ego with a collaborator changes the output; unit norm; N = 0 returns the ego;
@@ -63,7 +65,7 @@ from ..config import GATED_METHODS
 GATED = GATED_METHODS
 """Gated SRF, ``srf-confidence`` and ``avg-range``: the gate (``keep``, a weight for srf-confidence) is computed
 outside the fusion, see :mod:`covpr.evaluation.gates`."""
-WEIGHTED = ("srf-confidence", "avg-range")
+WEIGHTED = ("srf-confidence", "avg-range", "avg-range-margin")
 """The methods of :data:`GATED` fused in srf-confidence's form ``s(Y0 + sum_n h_n (Yn - c_n Y0))``: their ``keep``
 is a weight in [0, 1] (avg-range's is 0/1)."""
 METHODS = ("none", "avg", "srf", "srf-cluster", "srf-learned", *GATED)

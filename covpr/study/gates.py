@@ -36,7 +36,7 @@ from .estimates import clean, est, overlap_bin
 from .per_query import Study
 from .preset import GATE_MODEL
 
-RULES = ("srf-confidence", "avg-range")
+RULES = ("srf-confidence", "avg-range", "avg-range-margin")
 """The fusion rules beyond the paper (:mod:`covpr.evaluation.gates`): their targets are :func:`fusion_targets`."""
 CONTROL_SHARE = 0.8
 """Target: the rule keeps at least this share of average pooling's positive-control gain."""
@@ -51,7 +51,7 @@ MARGIN = 0.01
 """The "never hurts" margin on the far sweep bins: one recall point."""
 SHARED_OVERLAP = 0.3
 """Groups whose collaborator sees more than this share of the ego's view count as sharing it."""
-DECIDE_BEFORE_SENDING = ("srf-range", "avg-range")
+DECIDE_BEFORE_SENDING = ("srf-range", "avg-range", "avg-range-margin")
 """Gates decided before the collaborator sends its descriptor (a closed gate saves the message)."""
 
 

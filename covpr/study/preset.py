@@ -162,6 +162,12 @@ DEFAULT_ENDPOINTS = (
              threshold=0.01, far_m=3.0),
     Endpoint("avg_range_not_below_srf", "avg-range is not below SRF on the same model (margin 1 point)",
              "noninferiority", method="none:avg-range", baseline="none:srf", threshold=0.01, far_m=0.0),
+    Endpoint("avg_range_margin_no_loss_far", "avg-range-margin loses nothing from 3 m on (margin 1 point)",
+             "noninferiority", dataset="sweep", method="none:avg-range-margin", baseline="none:single",
+             threshold=0.01, far_m=3.0),
+    Endpoint("avg_range_margin_not_below_srf", "avg-range-margin is not below SRF on the same model (margin 1 "
+             "point)", "noninferiority", method="none:avg-range-margin", baseline="none:srf", threshold=0.01,
+             far_m=0.0),
 )
 """The paper's four indoor claims, the positive control and the claims of absence (non-inferiority, margin
 1 point, pooled over the sweep's bins from 3 m on, or over every group), with their primary endpoints (R@1);
