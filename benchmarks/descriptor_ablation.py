@@ -228,8 +228,39 @@ def run_arm(arm: Arm, data: Path, out: Path, budget_s: float, every_s: float) ->
             "machine": machine_info(with_torch=True), "load_average_end": list(os.getloadavg())}
 
 
-def report(out: Path) -> str:
-    """ablation.md (table + condition breakdown) and ablation.png (curves) from the arms' JSON."""
+def paired_lines(recs: list[dict], data: Path) -> list[str]:
+    """Each arm minus the first arm (``base`` or ``ft_base``) on the same val groups, overall and by condition:
+    the paired gain with its 95% building-level interval and sign-flip p (covpr.evaluation.stats)."""
+    from covpr.data.reader import open_split
+    from covpr.evaluation.stats import Resample, format_p, gain_estimate
+
+    if len(recs) < 2 or not (data / "manifest.json").is_file():
+        return []
+    ref = recs[0]
+    masks = _conditions(open_split(data, "val"))
+    conds = {"all": None, "light changed": masks["light changed"], "light unchanged": ~masks["light changed"],
+             **{k: v for k, v in masks.items() if k != "light changed"}}
+    rs = Resample.draw(1, ref["scenes"], rng=0)
+    lines = ["", f"Paired against `{ref['arm']}` on the same val groups (gain, 95% building-level interval, "
+             "sign-flip p; decided when both agree):", "",
+             "| arm | condition | groups | gain in R@1 | p |", "|---|---|---|---|---|"]
+    base = np.array([ref["hits@1"]], float)
+    for r in recs[1:]:
+        if r["scenes"] != ref["scenes"]:
+            continue
+        hits = np.array([r["hits@1"]], float)
+        for name, mask in conds.items():
+            if mask is not None and not mask.sum():
+                continue
+            e = gain_estimate(hits, base, rs, mask)
+            lines.append(f"| `{r['arm']}` | {name} | {len(base[0]) if mask is None else int(mask.sum())} | "
+                         f"{e.value:+.3f} [{e.ci95[0]:+.3f}, {e.ci95[1]:+.3f}] | {format_p(e.p_value)} |")
+    return lines
+
+
+def report(out: Path, data: Path | None = None) -> str:
+    """ablation.md (table, condition breakdown, paired differences against the first arm when ``data`` is
+    given) and ablation.png (curves) from the arms' JSON."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -252,6 +283,8 @@ def report(out: Path) -> str:
             if b:
                 lines.append(f"| `{r['arm']}` | {k} | {b['groups']} | {b['recall@1']:.3f} "
                              f"[{b['ci95'][0]:.2f}, {b['ci95'][1]:.2f}] |")
+    if data is not None:
+        lines += paired_lines(recs, data)
     text = "\n".join(lines) + "\n"
     (out / "ablation.md").write_text(text)
     fig, ax = plt.subplots(figsize=(8, 5))
@@ -286,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     if a.report:
-        print(report(out))
+        print(report(out, Path(a.data)))
         return 0
     if a.one:
         rec = run_arm(ARM_BY_NAME[a.one], Path(a.data), out, a.budget, a.eval_every)
@@ -311,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                                             stdout=log, stderr=subprocess.STDOUT, env=env))
         time.sleep(2)
         running = [p for p in running if p.poll() is None]
-    print(report(out))
+    print(report(out, Path(a.data)))
     return 0
 
 
