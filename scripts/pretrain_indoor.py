@@ -147,13 +147,12 @@ def export(run: Path, data: Path) -> str:
 
     card = json.loads(CARD_JSON.read_text()) if CARD_JSON.is_file() else {}
     seg = {**_segment(run), "machine": machine_info(with_torch=True), "val": _val_interval(run, data)}
+    segments = [s for s in card.get("segments", []) if s.get("run_id") != seg["run_id"]] + [seg]
+    total_cpu = sum(s.get("train_cpu_s") or 0 for s in segments)
     shipped = card.get("shipped")
     if shipped is not None and seg["run_id"] != shipped["run_id"] and \
             not seg["best_val_recall@1"] > shipped["val_recall@1"]:
-        segments = [s for s in card.get("segments", []) if s.get("run_id") != seg["run_id"]] + [seg]
-        card = {**card, "segments": segments,
-                "total_train_cpu_s": sum(s.get("train_cpu_s") or 0 for s in segments)}
-        _write_card(card)
+        _write_card({**card, "segments": segments, "total_train_cpu_s": total_cpu})
         print(f"kept the shipped model: this run's best val R@1 {seg['best_val_recall@1']:.3f} does not beat "
               f"{shipped['val_recall@1']:.3f} (segment {shipped['run_id']}, epoch {shipped['epoch']})")
         return str(card["sha256"])
@@ -171,14 +170,13 @@ def export(run: Path, data: Path) -> str:
     text = re.sub(r'^INDOOR_SHA256: str \| None = .*$', f'INDOOR_SHA256: str | None = "{digest}"', text, count=1,
                   flags=re.M)
     BACKBONE_PY.write_text(text)
-    segments = [s for s in card.get("segments", []) if s.get("run_id") != seg["run_id"]] + [seg]
     manifest = json.loads((data / "manifest.json").read_text())
     cfg = raw["config"]
     card = {"model": "covpr-indoor v2", "file": os.path.relpath(INDOOR_FILE, REPO), "sha256": digest,
             "bytes": Path(INDOOR_FILE).stat().st_size, "spec": SPEC.name, "config": CONFIG.name,
             "layer": cfg["model"]["layer"], "num_clusters": cfg["model"]["num_clusters"],
             "image_size": cfg["data"]["image_size"], "recipe": cfg["train"].get("recipe", "triplet"),
-            "dataset_counts": manifest["counts"], "total_train_cpu_s": sum(s.get("train_cpu_s") or 0 for s in segments),
+            "dataset_counts": manifest["counts"], "total_train_cpu_s": total_cpu,
             "shipped": {"run_id": seg["run_id"], "epoch": seg["best_epoch"], "val_recall@1": seg["best_val_recall@1"]},
             "segments": segments}
     _write_card(card)

@@ -152,12 +152,14 @@ def test_light_augmentation_reaches_the_triplet_steps_and_stays_seeded(data, tmp
         return out
 
     monkeypatch.setattr(Trainer, "jittered", spy)
-    weights = []
+    weights, calls = [], {}
     for name, aug in (("a", "light"), ("b", "light"), ("c", "none")):
+        seen.clear()
         _run(data, tmp_path / name, [*sets, f"train.augment={aug}"])
+        calls[name] = list(seen)
         weights.append(torch.load(tmp_path / name / CKPT_DIR / "last.pt", weights_only=True)["model"])
-    lit = [(i, o) for i, o in seen[: len(seen) // 3 * 2]]
-    assert lit and all(not torch.equal(i.float(), o.float()) for i, o in lit)  # each triplet step is jittered
+    assert calls["a"] and all(not torch.equal(i.float(), o.float()) for i, o in calls["a"])  # every step jittered
+    assert all(torch.equal(i, o) for i, o in calls["c"])  # without augmentation the batch itself
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])  # and seeded: two runs agree
     assert any(not torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
 
