@@ -60,12 +60,14 @@ def _segment(run: Path) -> dict:
     summary = json.loads((run / "summary.json").read_text())
     log = [r for r, _ in read_log(run / "log.jsonl")]
     timing = {r["epoch"]: r for r in log if r.get("event") == "epoch"}
+    steps = epoch_steps(run)
     start = next((r for r in log if r.get("event") == "start"), {})
     init = next((r.get("checkpoint") for r in log if r.get("event") == "init_from"), None)
     epochs = [{"epoch": e["epoch"], "loss": e["loss"], **{k: e.get(k) for k in ("val_recall@1", "val_recall@5",
                                                                                "val_recall@10")},
                **{k: timing.get(e["epoch"], {}).get(v) for k, v in (("wall_s", "seconds"), ("cpu_s", "cpu_seconds"),
-                                                                     ("images", "images"))}}
+                                                                     ("images", "images"))},
+               "steps": steps.get(e["epoch"], 0)}
               for e in summary["epochs"]]
     started = time.strftime("%Y-%m-%d", time.gmtime((run / "config.toml").stat().st_mtime))
     import tomllib
@@ -78,6 +80,50 @@ def _segment(run: Path) -> dict:
             "train_cpu_s": sum(timing.get(e["epoch"], {}).get("cpu_seconds") or 0.0 for e in summary["epochs"]),
             "epochs_run": summary["epochs_run"], "best_epoch": summary["best_epoch"],
             "best_val_recall@1": summary["best_val_recall@1"], "stopped": summary["stopped"], "epochs": epochs}
+
+
+def epoch_steps(run: Path) -> dict[int, int]:
+    """Optimizer steps of each epoch of a run, counted from its log (a resumed run's log keeps them)."""
+    from covpr.training.trainer import read_log
+
+    out: dict[int, int] = {}
+    for r, _ in read_log(run / "log.jsonl"):
+        if r.get("event") == "step":
+            out[r["epoch"]] = out.get(r["epoch"], 0) + 1
+    return out
+
+
+def lineage_steps(card: dict) -> int | None:
+    """Optimizer steps that made the shipped model: its segment's steps up to the shipped epoch, plus those
+    of the model each segment started from (the shipped model of its day: the first segment before it with
+    the best val R@1, as the export guard keeps). None when a segment of the chain has no step counts."""
+    segs, shipped = card.get("segments", []), card.get("shipped")
+    i = next((j for j, s in enumerate(segs) if shipped and s.get("run_id") == shipped["run_id"]), None)
+    total, last = 0, None if shipped is None else shipped["epoch"]
+    while i is not None:
+        seg = segs[i]
+        steps = [e.get("steps") for e in seg["epochs"] if e["epoch"] <= last]
+        if any(n is None for n in steps):
+            return None
+        total += sum(steps)
+        if seg.get("init_from") is None:  # from random weights: the chain's start
+            return total
+        if i == 0:  # started from a model the card does not hold
+            return None
+        i = max(range(i), key=lambda j: segs[j]["best_val_recall@1"])
+        last = segs[i]["best_epoch"]
+    return None
+
+
+def recount(runs: list[Path]) -> None:
+    """Fill the per-epoch step counts of the card's segments from their run folders (matched by run id)."""
+    card = json.loads(CARD_JSON.read_text())
+    by_id = {run_id(r): epoch_steps(r) for r in runs}
+    for seg in card["segments"]:
+        for e in seg["epochs"] if seg["run_id"] in by_id else ():
+            e["steps"] = by_id[seg["run_id"]].get(e["epoch"], 0)
+    _write_card(card)
+    print(f"covpr-indoor: {lineage_steps(card)} optimizer steps made the shipped model")
 
 
 CARD_MD = REPO / "docs" / "covpr_indoor.md"
@@ -124,7 +170,8 @@ def _shipped_line(card: dict) -> str:
     ids = [seg.get("run_id") for seg in card.get("segments", [])]
     if not s or s["run_id"] not in ids:
         return ""
-    return f"; the file is segment {ids.index(s['run_id']) + 1}'s epoch {s['epoch']}"
+    steps = f", {s['optimizer_steps']:,} optimizer steps from random weights" if s.get("optimizer_steps") else ""
+    return f"; the file is segment {ids.index(s['run_id']) + 1}'s epoch {s['epoch']}{steps}"
 
 
 def write_card_block(card: dict) -> None:
@@ -184,6 +231,8 @@ def export(run: Path, data: Path) -> str:
 
 
 def _write_card(card: dict) -> None:
+    if card.get("shipped"):
+        card = {**card, "shipped": {**card["shipped"], "optimizer_steps": lineage_steps(card)}}
     CARD_JSON.parent.mkdir(parents=True, exist_ok=True)
     tmp = CARD_JSON.with_name(CARD_JSON.name + ".tmp")
     tmp.write_text(json.dumps(card, indent=1) + "\n")
@@ -224,8 +273,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--from-scratch", action="store_true", help="a new run starts from random weights, not "
                     "from the committed model")
     ap.add_argument("--export-now", action="store_true", help="export the run's best checkpoint as it stands")
+    ap.add_argument("--recount", nargs="+", metavar="RUN", help="fill the card's per-epoch step counts from "
+                    "these run folders (nothing is trained or exported)")
     a = ap.parse_args(argv)
     data, run = Path(a.data), Path(a.run)
+    if a.recount:
+        recount([Path(r) for r in a.recount])
+        return 0
     if a.export_now:
         print(f"covpr-indoor: {export(run, data)}")
         return 0

@@ -255,7 +255,8 @@ def test_presets_load_and_bad_keys_are_named(tmp_path):
         load_bench_preset("smoke", ["bench.bogus=1"])
     with pytest.raises(ConfigError, match="bench.curve_roles"):
         load_bench_preset("smoke", ["bench.curve_roles=gibson_far"])             # the curve needs a test split
-    assert load_bench_preset("indoor").bench.curve_roles == ("gibson_like",)
+    indoor = load_bench_preset("indoor").bench
+    assert indoor.single == "covpr-indoor" and not indoor.quality_curve  # the shipped model, as it is
     with pytest.raises(ConfigError, match="train.epochs"):
         load_bench_preset("smoke", ["training.train.epochs=0"])
     (tmp_path / "x").mkdir()

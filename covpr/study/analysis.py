@@ -70,7 +70,9 @@ class Regime:
     pretraining_steps: int | None = None
 
     def describe(self, single_r1: float | None) -> str:
-        if self.steps_per_seed:
+        if self.steps_per_seed and not any(self.steps_per_seed):
+            steps = "no optimizer steps in the study (single-agent: the initial weights as they are)"
+        elif self.steps_per_seed:
             each = ", ".join(f"{s:,}" for s in self.steps_per_seed)
             steps = f"{each} optimizer steps per seed (single-agent)"
         elif self.steps is None:
@@ -79,7 +81,7 @@ class Regime:
             steps = f"{self.steps:.0f} optimizer steps (single-agent, mean over seeds)"
         if self.weights != "none":
             steps += (", after pretraining steps not recorded here" if self.pretraining_steps is None else
-                      f", after {self.pretraining_steps:,} pretraining steps of the initial weights")
+                      f", after {self.pretraining_steps:,} optimizer steps of pretraining")
         init = "random initialisation" if self.weights == "none" else f"{self.weights} weights"
         r1 = "" if single_r1 is None else f", single-agent R@1 {single_r1:.3f}"
         trained = "trained to a plateau" if self.plateau else "not trained to a plateau"

@@ -121,8 +121,10 @@ def study_meta(folder: BenchFolder, stage_names: Sequence[str], ran: Mapping[str
             "model": f"ResNet18 to {cfg0.model.layer} + NetVLAD K={cfg0.model.num_clusters}, "
                      f"{cfg0.data.image_size} px, weights {cfg0.model.weights}",
             "regime": {"weights": cfg0.model.weights, "image_size": cfg0.data.image_size,
-                       "layer": cfg0.model.layer, "precision": cfg0.train.precision},
-            "training_schedule": {"single_epochs": cfg0.train.epochs,
+                       "layer": cfg0.model.layer, "precision": cfg0.train.precision,
+                       "pretraining_steps": next((v["pretraining_steps"] for v in training.values()
+                                                  if v.get("pretraining_steps") is not None), None)},
+            "training_schedule": {"single_epochs": 0 if p.bench.single else cfg0.train.epochs,
                                   "fine_tune_epochs": training_config(
                                       p, RunSpec("x", "none", "none", fine_tune=True), p.bench.seeds[0],
                                       "x.pt").train.epochs, "lr": cfg0.train.lr},

@@ -10,14 +10,22 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from covpr_sim.records import write_atomic
+
+from ..errors import ConfigError
 from .bench_folder import BenchFolder
 from .preset import RunSpec, config_sha256, training_config
+
+INDOOR_CARD = Path(__file__).resolve().parents[2] / "docs" / "results" / "covpr_indoor" / "training.json"
+"""The shipped model's card (scripts/pretrain_indoor.py): which segment and epoch it is, and how that stopped."""
 
 
 def train_stage(folder: BenchFolder, spec: RunSpec, seed: int, *, log: Callable[[str], None],
                 progress: bool) -> dict[str, Any]:
     from ..training.trainer import CKPT_DIR, SUMMARY_JSON, train
 
+    if spec.label == "none" and folder.preset.bench.single:
+        return taken_stage(folder, spec, seed)
     init = str(folder.run_dir(f"{spec.init}_s{seed}") / CKPT_DIR / "best.pt") if spec.init else ""
     match = None
     if spec.match:  # the equal-training control: exactly the epochs the controlled fusion model ran
@@ -44,6 +52,54 @@ def train_stage(folder: BenchFolder, spec: RunSpec, seed: int, *, log: Callable[
             "config_sha256": config_sha256(cfg, init_run), "recipe_sha256": config_sha256(recipe, init_run, seed=False)}
 
 
+def taken_stage(folder: BenchFolder, spec: RunSpec, seed: int) -> dict[str, Any]:
+    """``bench.single``: the whole checkpoint becomes the seed's single-agent model as it is (written as the
+    run's ``best.pt`` under the study's training config, so its evaluation settings are the study's), with
+    0 optimizer steps in the study; the stop reason is the one its own training recorded."""
+    from ..models.backbone import INDOOR_WEIGHTS
+    from ..models.checkpoint import CheckpointError, check_model_matches, load_checkpoint, load_model_state
+    from ..models.placenet import model_from_config
+    from ..training.checkpoint import save_checkpoint
+    from ..training.trainer import CKPT_DIR, SUMMARY_JSON
+    from .per_query import sha256_file
+
+    source = folder.preset.bench.single
+    cfg = training_config(folder.preset, spec, seed, "")
+    try:
+        ck = load_checkpoint(source)
+        check_model_matches(ck, cfg)
+    except CheckpointError as e:
+        raise ConfigError(f"bench.single: {e}") from None
+    if ck.config.data.image_size != cfg.data.image_size or ck.config.train.fusion != "none":
+        raise ConfigError(f"bench.single: {ck.path} is a {ck.config.train.fusion!r} model at "
+                          f"{ck.config.data.image_size} px; the study's single-agent model is 'none' at "
+                          f"{cfg.data.image_size} px")
+    model = model_from_config(cfg)
+    load_model_state(model, ck)  # an fp16 file is cast to the model's fp32 here
+    run = folder.run_dir(spec.name(seed))
+    (run / CKPT_DIR).mkdir(parents=True, exist_ok=True)
+    save_checkpoint(run / CKPT_DIR / "best.pt", cfg, model, ck.epoch, ck.best_recall, ck.best_epoch, ck.history)
+    stop, pre = shipped_record() if source == INDOOR_WEIGHTS else (None, None)
+    write_atomic(run / SUMMARY_JSON, json.dumps({"epochs_run": 0, "taken": source, "stopped": stop}, indent=2) + "\n")
+    return {"label": spec.label, "fusion": "none", "seed": seed, "data": spec.role, "init": "", "matches": None,
+            "epochs": 0, "best_epoch": ck.best_epoch, "best_val_recall@1": ck.best_recall, "optimizer_steps": 0,
+            "stop_reason": stop, "pretraining_steps": pre, "taken": source, "taken_sha256": sha256_file(ck.path),
+            "image_size": cfg.data.image_size, "weights": source, "precision": cfg.train.precision,
+            "train_queries": 0, "images_per_s": 0.0,
+            "config_sha256": config_sha256(cfg), "recipe_sha256": config_sha256(cfg, seed=False)}
+
+
+def shipped_record() -> tuple[str | None, int | None]:
+    """How the shipped model's own training stopped and the optimizer steps that made it, from its card
+    (the segment it is), or None for what the card does not hold."""
+    if not INDOOR_CARD.is_file():  # an installed package without the repository's docs
+        return None, None
+    card = json.loads(INDOOR_CARD.read_text())
+    shipped = card.get("shipped") or {}
+    seg = next((s for s in card.get("segments", []) if s.get("run_id") == shipped.get("run_id")), {})
+    return seg.get("stopped"), shipped.get("optimizer_steps")
+
+
 def optimizer_steps(run: Path) -> int:
     """Optimizer steps of a training run: its ``log.jsonl`` step lines (a resumed run's log keeps them)."""
     from ..training.trainer import LOG_JSONL
@@ -58,4 +114,4 @@ def optimizer_steps(run: Path) -> int:
     return n
 
 
-__all__ = ["optimizer_steps", "train_stage"]
+__all__ = ["optimizer_steps", "shipped_record", "taken_stage", "train_stage"]

@@ -187,6 +187,11 @@ class BenchSettings:
     """Multi-agent models trained per seed (each init_from that seed's single-agent model)."""
     methods: tuple[str, ...] = EVAL_METHODS
     """Evaluation methods (``single`` is always included: it is the baseline of every gain)."""
+    single: str = ""
+    """The single-agent model ``none``: "" (trained per seed with ``[training]``), or a whole checkpoint taken
+    as it is, the same model in every seed: "covpr-indoor" (the shipped model, trained to its plateau;
+    docs/covpr_indoor.md) or a checkpoint path. For a model whose fine-tuning adds nothing measured
+    (docs/results/ablation_finetune); the fusion models and the controls still train from it, per seed."""
     equal_training: bool = False
     """Control: also train ``none-ft``, the single-agent model trained on with the fusion schedule."""
     far_training: bool = False
@@ -239,6 +244,10 @@ class BenchSettings:
         bad = [r for r in self.curve_roles if r not in TEST_ROLES]
         if bad:
             raise ConfigError(f"bench.curve_roles: expected some of {', '.join(TEST_ROLES)}, got {bad[0]!r}")
+        if self.single and self.quality_curve:
+            raise ConfigError("bench.quality_curve: needs a single-agent model trained in the study, and bench.single "
+                              f"= {self.single!r} takes one as it is (the curve along the shipped model's own "
+                              "training: benchmarks/quality_curve.py)")
         for m in self.methods:
             if m not in EVAL_METHODS:
                 raise ConfigError(f"bench.methods: expected some of {', '.join(EVAL_METHODS)}, got {m!r}")

@@ -312,6 +312,14 @@ def replace_results_blocks(text: str, folder: str, results: Mapping[str, Any]) -
     return text
 
 
+def _schedule(ts: Mapping[str, Any]) -> str:
+    """"single-agent up to 6 epochs, models started from it up to 4 more" (0 single-agent epochs: the model
+    was taken as it is, ``bench.single``)."""
+    single = "single-agent model taken as it is (no epochs in the study)" if not ts["single_epochs"] else \
+        f"single-agent up to {ts['single_epochs']} epochs"
+    return f"{single}, models started from it up to {ts['fine_tune_epochs']} more"
+
+
 def render_report(results: Mapping[str, Any]) -> str:
     """``report.md`` from the ``results.json`` document."""
     ks = results["ks"]
@@ -322,8 +330,7 @@ def render_report(results: Mapping[str, Any]) -> str:
     L += [f"- machine{'s' if len(results['machines']) > 1 else ''}: " + "; ".join(results["machines"]),
           f"- wall time: {results['wall_time_s'] / 60:.1f} min over {len(results['stages'])} stages",
           f"- seeds: {', '.join(map(str, seeds))}",
-          f"- model: {results['model']}; single-agent {results['training_schedule']['single_epochs']} epochs, "
-          f"models started from it {results['training_schedule']['fine_tune_epochs']} more",
+          f"- model: {results['model']}; {_schedule(results['training_schedule'])}",
           f"- correct = a top-K database image within {results['threshold_m']} m of the ego position",
           f"- regime: {(results.get('regime') or {}).get('text', 'not recorded')}",
           f"- every number: mean over seeds `[95% interval]`; {st['interval']}; {st['resamples']} replicates, "
