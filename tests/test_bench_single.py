@@ -30,6 +30,7 @@ def test_the_shipped_model_becomes_each_seeds_single_agent_model_unchanged(tmp_p
         assert ck.config.train.seed == seed and ck.config.data.image_size == shipped.config.data.image_size
         assert ck.config.eval == preset_eval(preset, seed)  # evaluated with the study's settings
         assert info["optimizer_steps"] == 0 and info["epochs"] == 0 and info["taken"] == "covpr-indoor"
+        assert info["best_val_recall@1"] is None  # no val epoch in the study: the report prints n/a
         assert info["stop_reason"] == next(s["stopped"] for s in card["segments"]
                                            if s["run_id"] == card["shipped"]["run_id"])
         assert info["pretraining_steps"] == card["shipped"]["optimizer_steps"] > 0

@@ -129,3 +129,26 @@ def test_rebuild_writes_whichever_blocks_a_file_holds(results):
     assert replace_results_blocks(only_full, folder, results).count("<!--") == 2
     with pytest.raises(ValueError, match="no results block"):
         replace_results_blocks("nothing here\n", folder, results)
+
+
+def test_training_curves_have_a_row_per_model_and_epoch_with_the_best_in_bold(tmp_path):
+    from covpr.study.bench_report import epoch_curve
+    from covpr.study.report import training_curves
+
+    run = tmp_path / "srf_s0"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps({"epochs": [
+        {"epoch": 1, "loss": 0.02, "lr": 3e-5, "val_recall@1": 0.78, "val_recall@5": 0.9, "val_recall@10": 0.95,
+         "checkpoint": "checkpoints/epoch_001.pt"},
+        {"epoch": 2, "loss": 0.01, "lr": 3e-5, "val_recall@1": 0.77, "val_recall@5": 0.91, "val_recall@10": 0.96,
+         "checkpoint": "checkpoints/epoch_002.pt"}]}))
+    curve = epoch_curve(run)
+    assert curve == [{"epoch": 1, "loss": 0.02, "val_recall@1": 0.78, "val_recall@5": 0.9, "val_recall@10": 0.95},
+                     {"epoch": 2, "loss": 0.01, "val_recall@1": 0.77, "val_recall@5": 0.91, "val_recall@10": 0.96}]
+    assert epoch_curve(tmp_path / "taken") == []  # a model taken as it is
+    lines = training_curves({"training": {"srf_s0": {"best_epoch": 1, "curve": curve},
+                                          "none_s0": {"best_epoch": None, "curve": []}}})
+    rows = [ln for ln in lines if ln.startswith("| `")]
+    assert rows == ["| `srf_s0` | **1** | 0.0200 | **0.780** | **0.900** | **0.950** |",
+                    "| `srf_s0` | 2 | 0.0100 | 0.770 | 0.910 | 0.960 |"]
+    assert training_curves({"training": {"x": {"label": "none"}}}) == []  # a study recorded before the curves

@@ -107,7 +107,7 @@ def study_meta(folder: BenchFolder, stage_names: Sequence[str], ran: Mapping[str
     training = {}
     for spec, s in folder.runs:
         st = json.loads(folder.stamp(f"train-{spec.name(s)}").read_text())
-        training[spec.name(s)] = {**st["info"], "wall_s": st["wall_s"]}
+        training[spec.name(s)] = {**st["info"], "wall_s": st["wall_s"], "curve": epoch_curve(folder.run_dir(spec.name(s)))}
     stages = {}
     for name in stage_names:
         path = folder.stamp(name)
@@ -134,6 +134,17 @@ def study_meta(folder: BenchFolder, stage_names: Sequence[str], ran: Mapping[str
             "wall_time_s": float(sum(v["wall_s"] for v in stages.values()))}
 
 
+def epoch_curve(run: Path) -> list[dict[str, Any]]:
+    """A trained run's per-epoch curve from its summary.json: epoch, train loss, val R@1/5/10 (empty for a
+    model taken as it is, or a run without validation)."""
+    from ..training.trainer import SUMMARY_JSON
+
+    path = run / SUMMARY_JSON
+    epochs = json.loads(path.read_text()).get("epochs", []) if path.is_file() else []
+    return [{"epoch": e["epoch"], "loss": e["loss"],
+             **{k: e.get(k) for k in ("val_recall@1", "val_recall@5", "val_recall@10")}} for e in epochs]
+
+
 def dataset_meta(split, threshold_m: float, test: bool) -> dict[str, Any]:
     """A dataset's entry in study.json (``groups_sha256`` is added by the caller for test splits)."""
     man, dist = split.manifest, [d for g in split.queries for d in g.distance_m]
@@ -157,5 +168,5 @@ def chance_recall(split, threshold_m: float) -> float:
     return float(np.concatenate(fr).mean())
 
 
-__all__ = ["chance_recall", "dataset_meta", "machine_info", "report_stage", "study_ks", "study_meta",
+__all__ = ["chance_recall", "dataset_meta", "epoch_curve", "machine_info", "report_stage", "study_ks", "study_meta",
            "write_per_query"]

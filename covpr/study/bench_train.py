@@ -82,7 +82,7 @@ def taken_stage(folder: BenchFolder, spec: RunSpec, seed: int) -> dict[str, Any]
     stop, pre = shipped_record() if source == INDOOR_WEIGHTS else (None, None)
     write_atomic(run / SUMMARY_JSON, json.dumps({"epochs_run": 0, "taken": source, "stopped": stop}, indent=2) + "\n")
     return {"label": spec.label, "fusion": "none", "seed": seed, "data": spec.role, "init": "", "matches": None,
-            "epochs": 0, "best_epoch": ck.best_epoch, "best_val_recall@1": ck.best_recall, "optimizer_steps": 0,
+            "epochs": 0, "best_epoch": None, "best_val_recall@1": None, "optimizer_steps": 0,  # no val in the study
             "stop_reason": stop, "pretraining_steps": pre, "taken": source, "taken_sha256": sha256_file(ck.path),
             "image_size": cfg.data.image_size, "weights": source, "precision": cfg.train.precision,
             "train_queries": 0, "images_per_s": 0.0,

@@ -606,6 +606,7 @@ def render_report(results: Mapping[str, Any]) -> str:
                   "n/a" if r["best_val_recall@1"] is None or r["best_val_recall@1"] < 0 else f"{r['best_val_recall@1']:.3f}",
                   f"{r['images_per_s']:.1f}", f"{r['wall_s']:.0f}", r["recipe_sha256"][:12]]
                  for name, r in results["training"].items()]) + [""]
+    L += training_curves(results)
     L += ["## Stages", ""]
     L += _table(["stage", "wall (s)", "this run"],
                 [[n, f"{s_['wall_s']:.1f}", "skipped (done before)" if s_.get("skipped") else "ran"]
@@ -613,6 +614,24 @@ def render_report(results: Mapping[str, Any]) -> str:
     L += ["Dataset spec sha256: " + ", ".join(f"`{r}` {d['spec_sha256'][:12]}" for r, d in results["datasets"].items()),
           ""]
     return "\n".join(_wrap(L)) + "\n"
+
+
+def training_curves(results: Mapping[str, Any]) -> list[str]:
+    """Every trained model's per-epoch curve, one row per model and epoch (val R@K on the val split; the
+    best epoch, the one evaluated, in bold). Studies recorded before the curves: nothing."""
+    rows = []
+    for name, r in results["training"].items():
+        for e in r.get("curve") or ():
+            best = e["epoch"] == r.get("best_epoch")
+            cells = [_n(e.get(f"val_recall@{k}"), ".3f") for k in (1, 5, 10)]
+            rows.append([f"`{name}`", f"**{e['epoch']}**" if best else str(e["epoch"]), f"{e['loss']:.4f}",
+                         *(f"**{c}**" if best else c for c in cells)])
+    if not rows:
+        return []
+    return ["### Per-epoch curves", "", "Each trained model's train loss and val recall per epoch (bold: the "
+            "best epoch, whose checkpoint is evaluated). A model taken as it is has no epochs here; its own "
+            "training is in its card.", ""] + _table(["run", "epoch", "loss", "val R@1", "val R@5", "val R@10"],
+                                                     rows) + [""]
 
 
 GATE_TARGETS = (("no_decided_loss", "no decided loss (sweep, heading)"),
