@@ -47,8 +47,9 @@ VALUES_FILE = "values_s{seed}.jsonl.gz"
 similarity ``c1`` of the ego's and the first collaborator's descriptors."""
 VALUES = "values.jsonl.gz"
 """In ``OUT/evals/<run>/<role>/``: the evaluation's per-query values (gathered into VALUES_FILE)."""
-WHY_ROLES = ("gibson_like", "sweep")
-"""Where the single-agent model's evaluation also records collaborator-only hits and ``c1``."""
+WHY_ROLES = ("gibson_like", "sweep", "control")
+"""Where the single-agent model's evaluation also records collaborator-only hits and ``c1`` (the control:
+for its table's "collaborator alone" row, :data:`covpr.study.analysis.QUERY_TIME`)."""
 GRID_PLOTS = ("qualitative", "failures")
 FORMAT = "covpr-bench"
 VERSION = 2
