@@ -208,3 +208,29 @@ def test_a_segment_that_does_not_beat_the_shipped_model_leaves_it_in_place(tmp_p
     card = json.loads((tmp_path / "training.json").read_text())
     assert len(card["segments"]) == 2 and card["shipped"]["val_recall@1"] == 0.6
     assert "the file is segment 2's epoch" in card_md.read_text()
+    steps = sum('"event": "step"' in ln for ln in (tmp_path / "r2" / "log.jsonl").read_text().split("\n"))
+    assert steps > 0 and card["segments"][1]["epochs"][0]["steps"] == steps
+    assert card["shipped"]["optimizer_steps"] == steps  # from random weights: its own steps only
+
+
+def test_the_steps_that_made_the_shipped_model_follow_its_lineage():
+    """Each segment starts from the shipped model of its day (the first best val R@1 before it), up to the
+    epoch that was shipped; a segment that did not beat it is not in the chain."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    from pretrain_indoor import lineage_steps
+
+    def seg(rid, init, best_epoch, r1, steps):
+        return {"run_id": rid, "init_from": init, "best_epoch": best_epoch, "best_val_recall@1": r1,
+                "epochs": [{"epoch": e, "steps": n} for e, n in enumerate(steps, 1)]}
+
+    segs = [seg("a", None, 2, 0.5, [10, 20, 30]),            # from random weights, ships epoch 2
+            seg("b", "covpr-indoor", 1, 0.45, [5, 5]),        # does not beat a: not in the chain
+            seg("c", "covpr-indoor", 2, 0.6, [7, 8, 9])]      # from a's epoch 2, ships epoch 2
+    card = {"segments": segs, "shipped": {"run_id": "c", "epoch": 2}}
+    assert lineage_steps(card) == 10 + 20 + 7 + 8
+    assert lineage_steps({**card, "shipped": {"run_id": "a", "epoch": 2}}) == 30
+    segs[0]["epochs"][0]["steps"] = None  # a segment recorded before the counts
+    assert lineage_steps(card) is None
+    assert lineage_steps({"segments": [segs[2]], "shipped": {"run_id": "c", "epoch": 2}}) is None  # unknown start
