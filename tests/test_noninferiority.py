@@ -184,7 +184,12 @@ def test_study_claims_of_absence_are_declared_noninferiority_endpoints(tmp_path)
     assert "confidence_not_below_srf" not in claims  # the study did not evaluate srf-confidence
     halves = claims["gain_shrinks_with_distance"]["halves"]
     assert halves == {"shrinks": "reproduced", "stays_positive_far": "not decided at this size"}
-    assert "stays positive far away' is not decided" in claims["gain_shrinks_with_distance"]["measured"]
+    from covpr.study.report import claims_table
+
+    row = next(ln for ln in claims_table(doc).splitlines() if "shrinks with inter-robot" in ln)
+    assert row.endswith("| reproduced (the half 'the gain shrinks'; the half 'it stays positive far away': not decided "
+                        "at this size) |")  # the verdict column says both halves; the measured column numbers only
+    assert "reproduced" not in claims["gain_shrinks_with_distance"]["measured"]
     control = doc["positive_control"]["gain"]
     assert {"srf", "avg", "reorder", "srf (query time)"} <= set(control)
     assert doc["positive_control"]["trained"]["srf (query time)"] == "none"

@@ -408,9 +408,8 @@ def paper_claims(study: Study, rss: Mapping[str, Resample], endpoints: Sequence[
             measured = (f"R@{ep.k} gain ({sm[1]} - {sb[1]}) at <= {ep.near_m:g} m minus at >= {ep.far_m:g} m: "
                         f"{e.value:+.3f} [{e.ci95[0]:+.3f}, {e.ci95[1]:+.3f}] ({int(near.sum())} and "
                         f"{int(far.sum())} groups); secondary: linear slope {100 * lin.value:+.2f} points/m "
-                        f"[{100 * lin.ci95[0]:+.2f}, {100 * lin.ci95[1]:+.2f}]; the verdict is the half 'the gain "
-                        f"shrinks' ({shrinks}); the half 'it stays positive far away' is {positive} (gain at >= "
-                        f"{ep.far_m:g} m {_fmt_gain(far_gain)})")
+                        f"[{100 * lin.ci95[0]:+.2f}, {100 * lin.ci95[1]:+.2f}]; gain at >= {ep.far_m:g} m "
+                        f"{_fmt_gain(far_gain)}")
             how = f"statistic: gain(<= {ep.near_m:g} m) - gain(>= {ep.far_m:g} m), > 0 when the gain shrinks"
             power_of = e
         v = noninferiority_verdict(ni, plateau) if ep.statistic == "noninferiority" else verdict(e, ep.direction,

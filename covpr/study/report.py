@@ -169,6 +169,10 @@ def claims_table(results: Mapping[str, Any]) -> str:
         if smoke:
             return SMOKE_VERDICT
         v = c["verdict"] or "n/a"
+        halves = c.get("halves")
+        if halves:  # the distance claim: the verdict is its first half; the second is said beside it
+            v += (f" (the half 'the gain shrinks'; the half 'it stays positive far away': "
+                  f"{halves['stays_positive_far']})")
         if c.get("detectable") is not None:
             v += f" (gain detectable with 80% power: {detectable_text(c['detectable'])})"
         return v + (f"; caveat: {c['caveat']}" if c.get("caveat") else "")
