@@ -44,14 +44,21 @@ def preset_eval(preset, seed):
     return training_config(preset, RunSpec("none", "none"), seed, "").eval
 
 
-def test_a_checkpoint_that_is_not_the_studys_single_agent_model_is_refused(tmp_path):
-    preset = load_bench_preset("indoor", ["bench.seeds=[0]", "training.data.image_size=128"])
+def test_a_checkpoint_that_is_not_the_studys_single_agent_model_is_refused(tmp_path, capsys):
     with pytest.raises(ConfigError, match=r"^bench.single: .*64 px.*128 px"):
-        taken_stage(BenchFolder(preset, tmp_path, tmp_path), RunSpec("none", "none"), 0)
-    preset = load_bench_preset("indoor", ["bench.seeds=[0]", f"bench.single={json.dumps(str(tmp_path / 'no.pt'))}"])
+        load_bench_preset("indoor", ["bench.seeds=[0]", "training.data.image_size=128"])
+    missing = json.dumps(str(tmp_path / "no.pt"))
     with pytest.raises(ConfigError, match=r"^bench.single: .*no such checkpoint file"):
-        taken_stage(BenchFolder(preset, tmp_path, tmp_path), RunSpec("none", "none"), 0)
-    assert not (tmp_path / "runs").exists()  # nothing written that looks like a model
+        load_bench_preset("indoor", ["bench.seeds=[0]", f"bench.single={missing}"])
+    # the command: one line, exit 2, before anything is generated or written
+    from covpr.cli import main
+
+    capsys.readouterr()
+    assert main(["bench", "--preset", "indoor", "--set", f"bench.single={missing}", "--out", str(tmp_path / "o"),
+                 "--data", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "bench.single: " in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "d").exists()
 
 
 def test_a_taken_model_has_no_quality_curve_in_the_study():

@@ -12,9 +12,8 @@ from typing import Any
 
 from covpr_sim.records import write_atomic
 
-from ..errors import ConfigError
 from .bench_folder import BenchFolder
-from .preset import RunSpec, config_sha256, training_config
+from .preset import RunSpec, config_sha256, single_checkpoint, training_config
 
 INDOOR_CARD = Path(__file__).resolve().parents[2] / "docs" / "results" / "covpr_indoor" / "training.json"
 """The shipped model's card (scripts/pretrain_indoor.py): which segment and epoch it is, and how that stopped."""
@@ -57,7 +56,7 @@ def taken_stage(folder: BenchFolder, spec: RunSpec, seed: int) -> dict[str, Any]
     run's ``best.pt`` under the study's training config, so its evaluation settings are the study's), with
     0 optimizer steps in the study; the stop reason is the one its own training recorded."""
     from ..models.backbone import INDOOR_WEIGHTS
-    from ..models.checkpoint import CheckpointError, check_model_matches, load_checkpoint, load_model_state
+    from ..models.checkpoint import load_model_state
     from ..models.placenet import model_from_config
     from ..training.checkpoint import save_checkpoint
     from ..training.trainer import CKPT_DIR, SUMMARY_JSON
@@ -65,15 +64,7 @@ def taken_stage(folder: BenchFolder, spec: RunSpec, seed: int) -> dict[str, Any]
 
     source = folder.preset.bench.single
     cfg = training_config(folder.preset, spec, seed, "")
-    try:
-        ck = load_checkpoint(source)
-        check_model_matches(ck, cfg)
-    except CheckpointError as e:
-        raise ConfigError(f"bench.single: {e}") from None
-    if ck.config.data.image_size != cfg.data.image_size or ck.config.train.fusion != "none":
-        raise ConfigError(f"bench.single: {ck.path} is a {ck.config.train.fusion!r} model at "
-                          f"{ck.config.data.image_size} px; the study's single-agent model is 'none' at "
-                          f"{cfg.data.image_size} px")
+    ck = single_checkpoint(folder.preset)
     model = model_from_config(cfg)
     load_model_state(model, ck)  # an fp16 file is cast to the model's fp32 here
     run = folder.run_dir(spec.name(seed))

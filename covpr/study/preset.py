@@ -373,8 +373,28 @@ def load_bench_preset(source: str | os.PathLike, overrides: Sequence[str] = ()) 
     # every training config and its overrides must be valid before anything runs
     for spec in run_specs(preset):
         training_config(preset, spec, preset.bench.seeds[0], "x.pt" if spec.init else "")
+    if preset.bench.single:
+        single_checkpoint(preset)
     _check_endpoints(preset, path)
     return preset
+
+
+def single_checkpoint(preset: BenchPreset):
+    """``bench.single``'s checkpoint, checked to be the study's single-agent model (a "none" model of the
+    training config's network at its image size); a ConfigError naming ``bench.single`` otherwise."""
+    from ..models.checkpoint import CheckpointError, check_model_matches, load_checkpoint
+
+    cfg = training_config(preset, RunSpec("none", "none"), preset.bench.seeds[0], "")
+    try:
+        ck = load_checkpoint(preset.bench.single)
+        check_model_matches(ck, cfg)
+    except (CheckpointError, UsageError) as e:
+        raise ConfigError(f"bench.single: {e}") from None
+    if ck.config.data.image_size != cfg.data.image_size or ck.config.train.fusion != "none":
+        raise ConfigError(f"bench.single: {ck.path} is a {ck.config.train.fusion!r} model at "
+                          f"{ck.config.data.image_size} px; the study's single-agent model is 'none' at "
+                          f"{cfg.data.image_size} px")
+    return ck
 
 
 def only_roles(preset: BenchPreset, path: Path) -> BenchPreset:
@@ -467,4 +487,5 @@ def config_sha256(cfg: RunConfig, init_run: str = "", seed: bool = True) -> str:
 
 __all__ = ["BENCH_PRESETS", "DEFAULT_ENDPOINTS", "EVAL_ROLES", "GATE_MODEL", "HEADLINE_MODEL", "ROLES", "TEST_ROLES", "BenchPreset",
            "BenchSettings", "DatasetEntry", "Endpoint", "RunSpec", "config_sha256", "flatten_overrides",
-           "gate_calibration_roles", "load_bench_preset", "run_specs", "spec_file", "training_config"]
+           "gate_calibration_roles", "load_bench_preset", "run_specs", "single_checkpoint", "spec_file",
+           "training_config"]
