@@ -227,6 +227,6 @@ def test_regime_gives_steps_per_seed_and_the_pretraining_it_started_from():
     text = r.describe(0.638)
     assert "71, 100, 114 optimizer steps per seed (single-agent)" in text and "mean" not in text
     assert "after pretraining steps not recorded here" in text and "not trained to a plateau" in text
-    assert "after 1,234 pretraining steps" in Regime("covpr-indoor", 128, 95.0, True, (95,), 1234).describe(None)
+    assert "after 1,234 optimizer steps of pretraining" in Regime("covpr-indoor", 128, 95.0, True, (95,), 1234).describe(None)
     assert "pretraining" not in Regime("none", 64, 10.0, True, (10,)).describe(None)
     assert "10 optimizer steps (single-agent, mean over seeds)" in Regime("none", 64, 10.0, True).describe(None)

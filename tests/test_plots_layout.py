@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-STUDY = REPO / "docs" / "results" / "indoor" / "results.json"  # a full study: every plot of make_plots
+STUDY = REPO / "docs" / "results" / "indoor_v1" / "results.json"  # a full study (heading, team, curve): every plot
 
 
 def _figures(monkeypatch, draw) -> dict[str, object]:
