@@ -1,6 +1,7 @@
 """The ``train-<run>`` stage of ``covpr bench`` (:func:`train_stage`): one model of one seed trained into
 ``OUT/runs/<run>/`` (resumed from ``last.pt`` after a kill), and what its stamp records of it, with
-:func:`optimizer_steps` read from the run's log."""
+:func:`optimizer_steps` read from the run's log; with ``bench.single`` the single-agent model is instead
+the given checkpoint taken as it is (:func:`taken_stage`)."""
 
 from __future__ import annotations
 
