@@ -34,6 +34,7 @@ def _p_values(node):
             yield from _p_values(v)
 
 
+@pytest.mark.slow  # about 10 s of bootstraps: runs in `make test-scale` (CI runs it too)
 def test_known_step_is_found_and_verdicts_are_stable_across_bootstrap_seeds(study_dir):
     study = Study.load(study_dir / "per_query", KS)
     methods = ("single", "avg", "reorder", "srf")

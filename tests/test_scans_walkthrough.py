@@ -92,6 +92,7 @@ def _run(argv: list[str], capsys) -> tuple[int, str, str]:
     return rc, cap.out, cap.err
 
 
+@pytest.mark.slow  # about 15 s: runs in `make test-scale` (CI runs it too), keeping `make test` under 5 minutes
 def test_the_walkthrough_runs_at_tiny_size(tmp_path, monkeypatch, capsys):
     from covpr_sim.preview import nearest_database
     from covpr_sim.records import read_manifest, read_split, resolve_in
