@@ -60,7 +60,7 @@ def _segment(run: Path) -> dict:
     summary = json.loads((run / "summary.json").read_text())
     log = [r for r, _ in read_log(run / "log.jsonl")]
     timing = {r["epoch"]: r for r in log if r.get("event") == "epoch"}
-    steps = epoch_steps(run)
+    steps = epoch_steps(log)
     start = next((r for r in log if r.get("event") == "start"), {})
     init = next((r.get("checkpoint") for r in log if r.get("event") == "init_from"), None)
     epochs = [{"epoch": e["epoch"], "loss": e["loss"], **{k: e.get(k) for k in ("val_recall@1", "val_recall@5",
@@ -82,12 +82,10 @@ def _segment(run: Path) -> dict:
             "best_val_recall@1": summary["best_val_recall@1"], "stopped": summary["stopped"], "epochs": epochs}
 
 
-def epoch_steps(run: Path) -> dict[int, int]:
-    """Optimizer steps of each epoch of a run, counted from its log (a resumed run's log keeps them)."""
-    from covpr.training.trainer import read_log
-
+def epoch_steps(log: list[dict]) -> dict[int, int]:
+    """Optimizer steps of each epoch of a run, counted from its log records (a resumed run's log keeps them)."""
     out: dict[int, int] = {}
-    for r, _ in read_log(run / "log.jsonl"):
+    for r in log:
         if r.get("event") == "step":
             out[r["epoch"]] = out.get(r["epoch"], 0) + 1
     return out
@@ -117,8 +115,10 @@ def lineage_steps(card: dict) -> int | None:
 
 def recount(runs: list[Path]) -> None:
     """Fill the per-epoch step counts of the card's segments from their run folders (matched by run id)."""
+    from covpr.training.trainer import read_log
+
     card = json.loads(CARD_JSON.read_text())
-    by_id = {run_id(r): epoch_steps(r) for r in runs}
+    by_id = {run_id(r): epoch_steps([rec for rec, _ in read_log(r / "log.jsonl")]) for r in runs}
     for seg in card["segments"]:
         for e in seg["epochs"] if seg["run_id"] in by_id else ():
             e["steps"] = by_id[seg["run_id"]].get(e["epoch"], 0)

@@ -716,8 +716,9 @@ def _ni(t: Mapping[str, Any] | None) -> str:
 
 
 def fusion_targets_section(results: Mapping[str, Any]) -> list[str]:
-    """The fusion rules (``srf-confidence``, ``avg-range``) against their four targets, and every query-time method's numbers
-    on the same model as its trade-off (``fusion_targets``, :func:`covpr.study.gates.fusion_targets`)."""
+    """The fusion rules (``srf-confidence``, ``avg-range``, ``avg-range-margin``) against their four targets, and
+    every query-time method's numbers on the same model as its trade-off (``fusion_targets``,
+    :func:`covpr.study.gates.fusion_targets`)."""
     t = results.get("fusion_targets")
     if not t or not t.get("methods"):
         return []
@@ -726,7 +727,8 @@ def fusion_targets_section(results: Mapping[str, Any]) -> list[str]:
     L = ["## A fusion rule that keeps averaging's gain near and loses nothing far", "",
          "`srf-confidence` weights each collaborator by what the robots can know (measured range, both robots' "
          "own retrieval confidence, the agreement of their top-5 lists); `avg-range` averages the collaborators "
-         "whose measured range is short enough; both are calibrated on val splits; every method here "
+         "whose measured range is short enough, `avg-range-margin` those within the widest range whose val R@1 "
+         "is within a point of the best; all are calibrated on val splits; every method here "
          f"runs at query time on the `{t['model']}` model, at R@{k}. Targets: a positive-control gain at least "
          f"{t['control_share']:.0%} of averaging's (the interval of the ratio above it), non-inferior to single "
          f"from {far:g} m on and to SRF on `gibson_like` (margin {100 * t['margin']:g} point), and within "
